@@ -1,0 +1,41 @@
+# Task 2 of the paper: press the blue button N in {1, 2, 3} times, then open the gripper.
+name: buttons
+num_demos: 350
+
+env:  # kwargs of fmvla.tasks.buttons.ButtonsEnv (everything needed to rebuild the env is stored per demo)
+  control_freq: 20  # Hz; each control step must hold a whole number of 100 Hz wrench samples (20 or 25)
+  horizon_s: 45.0  # time limit of an episode
+  wrench_freq: 100  # Hz, sampled inside the 2 ms physics substeps
+  wrench_noise:  # F/T sensor model: white noise + slowly drifting bias (Ornstein-Uhlenbeck)
+    force_white_std: 0.15  # N
+    torque_white_std: 0.004  # N m
+    force_bias_std: 0.6  # N
+    torque_bias_std: 0.015  # N m
+    bias_tau_s: 30.0  # s
+  cameras: [head, right_wrist, left_wrist]
+  camera_height: 64
+  camera_width: 64
+  render_geoms: collision  # collision geoms painted like the visuals: ~5x faster than visual meshes on CPU
+  still_duration_s: 3.0  # success needs the gripper open and the arms still this long (paper: ~3 s)
+  still_speed: 0.02  # m/s: hands slower than this count as still
+  end_on_failure: true  # stop an episode as soon as it cannot succeed any more (e.g. overcount)
+  init_joint_noise: 0.02  # rad, std of the initial joint perturbation
+  targets: [1, 2, 3]
+  button_x_range: [-0.05, 0.08]  # m, table frame
+  button_y_range: [-0.32, -0.18]  # m, in front of the right arm
+  click_depth: 0.009  # m of cap travel that clicks
+  rearm_depth: 0.004  # m: the cap must rise above this before it can click again
+
+expert:  # fmvla.tasks.buttons_expert.ButtonsExpertConfig: ranges are drawn per episode or per press
+  start_delay_s: [0.1, 0.8]
+  hover_height: [0.035, 0.07]
+  hover_dwell_s: [0.3, 1.8]
+  descent_speed: [0.05, 0.12]
+  extra_depth: [0.002, 0.005]
+  hold_s: [0.05, 0.3]
+  push_ramp: [0.002, 0.004]
+  transit_speed: 0.25
+
+eval:  # the paper's protocol: 6 trials per N, seeds disjoint from every demo seed
+  trials: {1: 6, 2: 6, 3: 6}
+  seed_start: 1000000

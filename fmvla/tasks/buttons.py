@@ -1,0 +1,123 @@
+"""Task 2 of the paper: press a blue button exactly N times, then open the gripper.
+
+The button's cap rides a spring-loaded slide joint. A press counts ("clicks") only when the cap
+passes `click_depth`; the detector then waits until the cap rises above `rearm_depth` before it can
+click again (hysteresis), so a soft tap or chatter at the bottom never counts twice. Depth and the
+click counter are hidden internals: observations carry only the button's pose, which is the same
+after every press, so only the wrench history tells how many presses were made.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from robosuite.models.objects import MujocoXMLObject
+
+from fmvla.tasks.base import TABLE_TOP_Z, BimanualWrenchEnv
+
+ASSETS = Path(__file__).parent / "assets"
+COUNT_WORDS = {1: "once", 2: "twice", 3: "three times"}
+CAP_TOP_HEIGHT = 0.058  # m above the button base: the cap's top surface at rest
+
+
+def button_instruction(target: int) -> str:
+    return f"Press the blue button {COUNT_WORDS[target]}."
+
+
+class ButtonsEnv(BimanualWrenchEnv):
+    task_name = "buttons"
+
+    def __init__(
+        self,
+        *,
+        targets: tuple[int, ...] | list[int] = (1, 2, 3),
+        button_x_range: tuple[float, float] = (-0.05, 0.08),
+        button_y_range: tuple[float, float] = (-0.32, -0.18),
+        click_depth: float = 0.009,
+        rearm_depth: float = 0.004,
+        **kwargs,
+    ):
+        bad = [t for t in targets if t not in COUNT_WORDS]
+        if bad:
+            raise ValueError(f"targets: {bad} not supported; valid: {sorted(COUNT_WORDS)}")
+        if not 0 < rearm_depth < click_depth < 0.016:
+            raise ValueError(f"need 0 < rearm_depth < click_depth < 0.016 m, got {rearm_depth}, {click_depth}")
+        self.targets = tuple(int(t) for t in targets)
+        self.button_x_range = tuple(button_x_range)
+        self.button_y_range = tuple(button_y_range)
+        self.click_depth = float(click_depth)
+        self.rearm_depth = float(rearm_depth)
+        super().__init__(**kwargs)
+
+    # ---------------------------------------------------------------- scene
+    def _load_task_objects(self, arena):
+        self.button = MujocoXMLObject(str(ASSETS / "button.xml"), name="button", joints=None, obj_type="all",
+                                      duplicate_collision_geoms=True)
+        return [self.button]
+
+    def _setup_task_references(self):
+        model = self.sim.model
+        self._button_body = model.body_name2id(self.button.root_body)
+        self._press_qpos = model.get_joint_qpos_addr(self.button.naming_prefix + "press")
+
+    def _sample_target(self, rng):
+        return int(rng.choice(self.targets))
+
+    def _sample_layout(self, rng):
+        return {"button_pos": [float(rng.uniform(*self.button_x_range)), float(rng.uniform(*self.button_y_range)),
+                               TABLE_TOP_Z]}
+
+    def _apply_layout(self, layout):
+        self.sim.model.body_pos[self._button_body] = layout["button_pos"]
+
+    # ---------------------------------------------------------------- events
+    def _reset_task(self):
+        self.click_times: list[float] = []
+        self._armed = True
+        self.max_depth = 0.0
+        self._gripper_was_closed = False
+
+    def button_depth(self) -> float:
+        """How far the cap is pushed in (m). Hidden internal: never part of the observation."""
+        return float(-self.sim.data.qpos[self._press_qpos])
+
+    def cap_top(self) -> np.ndarray:
+        """World position of the cap's top centre at rest (what an expert aims at)."""
+        return self.sim.data.body_xpos[self._button_body] + (0.0, 0.0, CAP_TOP_HEIGHT)
+
+    def _task_substep(self):
+        depth = self.button_depth()
+        self.max_depth = max(self.max_depth, depth)
+        if self._armed and depth >= self.click_depth:
+            self.click_times.append(self.episode_time)
+            self._armed = False
+        elif not self._armed and depth <= self.rearm_depth:
+            self._armed = True
+
+    def task_event_counts(self):
+        return {"click": len(self.click_times)}
+
+    def event_times(self) -> dict[str, list[float]]:
+        return {"click": list(self.click_times)}
+
+    def visible_object_state(self):
+        return np.concatenate([self.sim.data.body_xpos[self._button_body], self.sim.data.body_xquat[self._button_body]])
+
+    @property
+    def instruction(self):
+        return button_instruction(self.target)
+
+    # ---------------------------------------------------------------- outcome
+    def _task_started(self):
+        # Standing still with an open gripper only means "done" after the gripper was closed to press.
+        self._gripper_was_closed |= bool(self.gripper_openings()[0] < self.gripper_closed_threshold)
+        return self._gripper_was_closed
+
+    def _task_outcome(self, settled):
+        clicks = len(self.click_times)
+        if clicks > self.target:
+            return False, False, "overcount"
+        if settled:
+            return (True, True, None) if clicks == self.target else (True, False, "undercount")
+        return False, False, None

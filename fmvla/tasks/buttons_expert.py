@@ -1,0 +1,127 @@
+"""Scripted expert for the buttons task: close the right gripper, press N times, open, stay still.
+
+Between presses the hand returns to one hover pose that is fixed for the episode, so the scene at the
+hover looks the same after 0, 1 or 2 presses. Timing is randomised per episode and per press (start
+delay, hover dwell, descent speed, press depth beyond the click, hold at the bottom), so that neither
+the episode length nor the elapsed time gives the count away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from fmvla.tasks.expert_base import GRIP_CLOSE, GRIP_OPEN, HandTarget, PhaseExpert, bimanual_action, hand_pos
+
+
+@dataclass(frozen=True)
+class ButtonsExpertConfig:
+    start_delay_s: tuple[float, float] = (0.1, 0.8)
+    hover_height: tuple[float, float] = (0.035, 0.07)  # m above the cap's top, one draw per episode
+    hover_dwell_s: tuple[float, float] = (0.3, 1.8)  # each time at the hover
+    descent_speed: tuple[float, float] = (0.05, 0.12)  # m/s, one draw per press
+    extra_depth: tuple[float, float] = (0.002, 0.005)  # m past the click depth, one draw per press
+    hold_s: tuple[float, float] = (0.05, 0.3)
+    push_ramp: tuple[float, float] = (0.002, 0.004)  # m of extra OSC goal lead per step while pressing
+    transit_speed: float = 0.25  # m/s
+    presses: int | None = None  # None: the instruction's N (tests override it: overcount, soft taps)
+    press_depth: float | None = None  # m; None: click depth + extra_depth (tests: a soft tap)
+
+    @classmethod
+    def from_dict(cls, cfg: dict | None) -> "ButtonsExpertConfig":
+        cfg = dict(cfg or {})
+        unknown = set(cfg) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"expert: unknown keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+
+
+class ButtonsExpert(PhaseExpert):
+    def __init__(self, env, rng: np.random.Generator, config: ButtonsExpertConfig | dict | None = None):
+        self.cfg = config if isinstance(config, ButtonsExpertConfig) else ButtonsExpertConfig.from_dict(config)
+        super().__init__(env, rng)
+
+    def describe(self) -> dict:
+        return {"expert": "buttons", **asdict(self.cfg), "hover": self.hover.tolist(), "presses": self.presses}
+
+    def build_plan(self):
+        env, cfg, u = self.env, self.cfg, self.rng.uniform
+        self.presses = env.target if cfg.presses is None else int(cfg.presses)
+        cap_top = env.cap_top().astype(float)
+        self.hover = cap_top + (0.0, 0.0, u(*cfg.hover_height))
+        self.grip = GRIP_OPEN
+        self.hold_target = hand_pos(env, "right")
+        plan = [("start", self._wait(self.seconds(*cfg.start_delay_s))), ("close", self._close()),
+                ("to_hover", self._goto(self.hover))]
+        for i in range(self.presses):
+            depth = cfg.press_depth if cfg.press_depth is not None else env.click_depth + u(*cfg.extra_depth)
+            plan += [
+                (f"dwell_{i}", self._wait(self.seconds(*cfg.hover_dwell_s))),
+                (f"press_{i}", self._press(depth, u(*cfg.descent_speed), u(*cfg.push_ramp), self.seconds(*cfg.hold_s))),
+                (f"lift_{i}", self._goto(self.hover)),
+            ]
+        plan += [("dwell_end", self._wait(self.seconds(*cfg.hover_dwell_s))), ("open", self._open())]
+        return plan
+
+    # ------------------------------------------------------------------ phases
+    def _action(self, target: HandTarget, push: float = 0.0):
+        return bimanual_action(self.env, target, self.left_idle(), push)
+
+    def hold_action(self):
+        return self._action(HandTarget(self.hold_target, grip=self.grip))
+
+    def _wait(self, steps: int):
+        def phase(k):
+            return self.hold_action() if k < steps else None
+        return phase
+
+    def _close(self):
+        def phase(k):
+            if k > 4 and (self.env.gripper_openings()[0] < 0.15 or k > 30):
+                return None
+            self.grip = GRIP_CLOSE
+            return self.hold_action()
+        return phase
+
+    def _open(self):
+        def phase(k):
+            if k > 4 and (self.env.gripper_openings()[0] > 0.95 or k > 30):
+                return None
+            self.grip = GRIP_OPEN
+            return self.hold_action()
+        return phase
+
+    def _goto(self, goal: np.ndarray, tol: float = 0.002, timeout_s: float = 6.0):
+        def phase(k):
+            self.hold_target = goal
+            pos = hand_pos(self.env, "right")
+            if (np.linalg.norm(pos - goal) < tol and k > 2) or k > timeout_s * self.env.control_freq:
+                return None
+            return self._action(HandTarget(goal, grip=self.grip, max_speed=self.cfg.transit_speed))
+        return phase
+
+    def _press(self, depth: float, speed: float, ramp: float, hold_steps: int):
+        """Descend at `speed`; once the cap is touched, lead the OSC goal further each step (building force
+        like a person pushing harder) until the cap reaches `depth`, then hold that lead for `hold_steps`."""
+        # OSC tracks a goal `lead` ahead with a ~0.15 s time constant: this lead gives about `speed` in free air.
+        state = {"lead": speed * 0.15, "held": None}
+
+        def phase(k):
+            env = self.env
+            if state["held"] is None and env.button_depth() >= depth:
+                state["held"] = 0
+                state["lead"] = min(state["lead"], 0.012)  # ease off once it clicked: hold, don't crush
+            if state["held"] is not None:
+                state["held"] += 1
+                if state["held"] > hold_steps:
+                    self.hold_target = hand_pos(env, "right")
+                    return None
+            elif env.button_depth() > 0.0005:
+                state["lead"] = min(state["lead"] + ramp, 0.05)
+            if k > 8 * env.control_freq:
+                return None
+            pos = hand_pos(env, "right")
+            goal = np.array([self.hover[0], self.hover[1], pos[2] - state["lead"]])
+            return self._action(HandTarget(goal, grip=self.grip, max_speed=1.0))
+        return phase

@@ -1,0 +1,84 @@
+"""Run one episode in a task env and record it as an `Episode` (the unit the store writes)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from fmvla.data.episode import Episode
+from fmvla.tasks.base import BimanualWrenchEnv
+from fmvla.tasks.registry import make_expert
+from fmvla.tasks.wrench import ARMS
+
+PER_STEP_OBS = ("joint_state", "eef_pose", "object_state", "time")
+
+
+def expert_rng(seed: int) -> np.random.Generator:
+    """The expert's own random stream: independent of the env's, reproducible from the episode seed."""
+    return np.random.default_rng([int(seed), 7919])
+
+
+def record_episode(
+    env: BimanualWrenchEnv,
+    act: Callable[[dict], np.ndarray],
+    *,
+    task: str,
+    seed: int,
+    env_kwargs: dict,
+    target: int | None = None,
+    on_reset: Callable[[], None] | None = None,
+) -> Episode:
+    """Reset to `seed`, step `act(obs)` until the env ends the episode, return the full record."""
+    obs = env.reset(seed=seed, target=target)
+    if on_reset is not None:
+        on_reset()
+    keys = PER_STEP_OBS + tuple(f"{cam}_rgb" for cam in env.camera_keys)
+    frames = {k: [] for k in keys}
+    states, actions, wrench_index = [], [], []
+    events = {name: [] for name in env.task_event_counts()}
+    done, info = False, {}
+    while not done:
+        for k in keys:
+            frames[k].append(obs[k])
+        states.append(env.flat_state())
+        wrench_index.append(int(obs["wrench_index"]))
+        for name, count in env.task_event_counts().items():
+            events[name].append(count)
+        action = np.asarray(act(obs), dtype=np.float32)
+        actions.append(action)
+        obs, _, done, info = env.step(action)
+    success, reason = env.outcome if env.outcome else (False, "not finished")
+    return Episode(
+        task=task,
+        seed=int(seed),
+        target=int(env.target),
+        instruction=env.instruction,
+        env_kwargs=dict(env_kwargs),
+        layout=env.layout,
+        actions=np.stack(actions),
+        states=np.stack(states),
+        obs={k: np.stack(v) for k, v in frames.items()},
+        wrench={arm: env.wrench_history(arm).copy() for arm in ARMS},
+        wrench_clean={arm: env.wrench_history(arm, clean=True).copy() for arm in ARMS},
+        wrench_time=env.wrench_times(),
+        obs_wrench_index=np.asarray(wrench_index, dtype=np.int64),
+        events={k: np.asarray(v, dtype=np.int32) for k, v in events.items()},
+        event_times={k: np.asarray(v, dtype=np.float64) for k, v in env.event_times().items()},
+        success=bool(success),
+        failure_reason=reason,
+        info={"final_events": info.get("events", {}), "duration_s": float(env.episode_time)},
+    )
+
+
+def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert_config: dict | None = None,
+                          target: int | None = None) -> Episode:
+    holder = {}
+
+    def start_expert():
+        holder["expert"] = make_expert(task, env, expert_rng(seed), expert_config)
+
+    episode = record_episode(env, lambda obs: holder["expert"].act(), task=task, seed=seed, env_kwargs=env_kwargs,
+                             target=target, on_reset=start_expert)
+    episode.info["expert"] = holder["expert"].describe()
+    return episode

@@ -1,0 +1,84 @@
+"""Wrist force/torque recording at a fixed rate inside the physics substeps, with a sensor-noise model.
+
+MuJoCo's force/torque sensors are noise-free. A real wrist F/T sensor is not: each reading carries
+white noise, and its zero offset (bias) drifts slowly with temperature and cable strain. We model
+per axis: reading = clean + bias(t) + white, where bias is an Ornstein-Uhlenbeck process (stationary
+std `*_bias_std`, time constant `bias_tau_s`) started from its stationary distribution. The paper's
+EMA smoothing and quantile normalisation exist for exactly this kind of stream.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+ARMS = ("right", "left")
+
+
+@dataclass(frozen=True)
+class WrenchNoise:
+    force_white_std: float = 0.15  # N, per sample
+    torque_white_std: float = 0.004  # N m, per sample
+    force_bias_std: float = 0.6  # N, stationary std of the drifting offset
+    torque_bias_std: float = 0.015  # N m
+    bias_tau_s: float = 30.0  # s, correlation time of the drift
+
+    @classmethod
+    def from_dict(cls, cfg: dict | None) -> "WrenchNoise":
+        cfg = dict(cfg or {})
+        unknown = set(cfg) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"wrench_noise: unknown keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
+        noise = cls(**{k: float(v) for k, v in cfg.items()})
+        if min(asdict(noise).values()) < 0 or noise.bias_tau_s == 0:
+            raise ValueError(f"wrench_noise: stds must be >= 0 and bias_tau_s > 0, got {asdict(noise)}")
+        return noise
+
+    def white_std(self) -> np.ndarray:
+        return np.array([self.force_white_std] * 3 + [self.torque_white_std] * 3)
+
+    def bias_std(self) -> np.ndarray:
+        return np.array([self.force_bias_std] * 3 + [self.torque_bias_std] * 3)
+
+
+class WrenchRecorder:
+    """Holds the episode's wrench streams of both wrists, appended one sample at a time."""
+
+    def __init__(self, capacity: int, rate_hz: float, noise: WrenchNoise):
+        self.rate_hz = float(rate_hz)
+        self.noise = noise
+        self._capacity = int(capacity)
+        self.reset(np.random.default_rng(0))
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self.count = 0
+        self._clean = {arm: np.zeros((self._capacity, 6), np.float32) for arm in ARMS}
+        self._noisy = {arm: np.zeros((self._capacity, 6), np.float32) for arm in ARMS}
+        self._bias = {arm: rng.standard_normal(6) * self.noise.bias_std() for arm in ARMS}
+        dt = 1.0 / self.rate_hz
+        self._decay = np.exp(-dt / self.noise.bias_tau_s)
+        self._drift_std = np.sqrt(1.0 - self._decay**2) * self.noise.bias_std()
+
+    def append(self, readings: dict[str, np.ndarray]) -> None:
+        if self.count == self._capacity:  # grow rather than fail: a long manual rollout is legitimate
+            for store in (self._clean, self._noisy):
+                for arm in ARMS:
+                    store[arm] = np.concatenate([store[arm], np.zeros_like(store[arm])])
+            self._capacity *= 2
+        k = self.count
+        for arm in ARMS:
+            clean = readings[arm]
+            bias = self._bias[arm]
+            self._clean[arm][k] = clean
+            self._noisy[arm][k] = clean + bias + self._rng.standard_normal(6) * self.noise.white_std()
+            self._bias[arm] = bias * self._decay + self._rng.standard_normal(6) * self._drift_std
+        self.count += 1
+
+    def history(self, arm: str, clean: bool = False) -> np.ndarray:
+        """Samples 0..count-1 of one wrist, (count, 6) float32 (a view: copy before keeping it)."""
+        return (self._clean if clean else self._noisy)[arm][: self.count]
+
+    def times(self) -> np.ndarray:
+        return np.arange(self.count, dtype=np.float64) / self.rate_hz

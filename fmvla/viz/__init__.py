@@ -1,0 +1,1 @@
+"""Plots of recorded episodes (wrench streams, trajectories, events)."""
