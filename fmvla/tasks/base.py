@@ -259,9 +259,12 @@ class BimanualWrenchEnv(TwoArmEnv):
         if force:
             return
         self._substep += 1
-        self._task_substep()
         if self._substep % self._substeps_per_sample == 0:
+            # step2 leaves sensors describing the state BEFORE its integration; a forward pass makes sample
+            # k describe exactly t = k / wrench_freq (and the last sample of a step the obs instant).
+            self.sim.forward()
             self._record_wrench()
+        self._task_substep()
 
     def _record_wrench(self):
         data = self.sim.data.sensordata
@@ -333,9 +336,8 @@ class BimanualWrenchEnv(TwoArmEnv):
         return self._wrench.times()
 
     def _get_observations(self, force_update=False):
-        # lite_physics leaves positions one substep stale after step2; refresh them so that the images,
-        # poses and the stored flat state all describe the same instant (and re-rendering is exact).
-        self.sim.forward()
+        # The last substep of every control step takes a wrench sample after a forward pass (see
+        # _update_observables), so positions, images and the stored flat state describe the same instant.
         count = self._wrench.count
         new = slice(self._last_obs_sample + 1, count)
         self._last_obs_sample = count - 1

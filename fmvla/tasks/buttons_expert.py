@@ -105,13 +105,13 @@ class ButtonsExpert(PhaseExpert):
         """Descend at `speed`; once the cap is touched, lead the OSC goal further each step (building force
         like a person pushing harder) until the cap reaches `depth`, then hold that lead for `hold_steps`."""
         # OSC tracks a goal `lead` ahead with a ~0.15 s time constant: this lead gives about `speed` in free air.
-        state = {"lead": speed * 0.15, "held": None}
+        state = {"lead": speed * 0.15, "held": None, "hold_z": None}
 
         def phase(k):
             env = self.env
             if state["held"] is None and env.button_depth() >= depth:
                 state["held"] = 0
-                state["lead"] = min(state["lead"], 0.012)  # ease off once it clicked: hold, don't crush
+                state["hold_z"] = hand_pos(env, "right")[2]  # hold here: no deeper than asked (soft taps stay soft)
             if state["held"] is not None:
                 state["held"] += 1
                 if state["held"] > hold_steps:
@@ -122,6 +122,7 @@ class ButtonsExpert(PhaseExpert):
             if k > 8 * env.control_freq:
                 return None
             pos = hand_pos(env, "right")
-            goal = np.array([self.hover[0], self.hover[1], pos[2] - state["lead"]])
+            z = state["hold_z"] if state["held"] is not None else pos[2] - state["lead"]
+            goal = np.array([self.hover[0], self.hover[1], z])
             return self._action(HandTarget(goal, grip=self.grip, max_speed=1.0))
         return phase

@@ -1,0 +1,50 @@
+# fmvla: every target sets itself up (creates .venv on first use). `make help` lists them.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+TORCH_VERSION ?= 2.13.0
+STAMP := $(VENV)/.fmvla-installed
+
+# Headless rendering, offline logging, caches inside the checkout.
+export MUJOCO_GL ?= egl
+export WANDB_MODE ?= offline
+export MPLBACKEND ?= Agg
+export XDG_CACHE_HOME ?= $(CURDIR)/.cache
+export MESA_SHADER_CACHE_DIR ?= $(CURDIR)/.cache/mesa
+
+.DEFAULT_GOAL := help
+.PHONY: help install test test-fast lint run bench clean
+
+help: ## show this help
+	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+
+$(STAMP): pyproject.toml requirements.txt
+	@test -x $(PY) || python3 -m venv $(VENV)
+	@# torch first (the CPU wheel), unless a torch (e.g. a CUDA build) is already in the venv
+	@$(PY) -c "import torch" 2>/dev/null || $(PIP) install "torch==$(TORCH_VERSION)"
+	$(PIP) install -r requirements.txt
+	$(PIP) install --no-deps -e .
+	@$(PY) -c "import torch, robosuite, mujoco, lightning, hydra; print('torch', torch.__version__, '| mujoco', mujoco.__version__, '| robosuite', robosuite.__version__)"
+	@touch $(STAMP)
+
+install: $(STAMP) ## create .venv with torch (CPU), the pinned stack and fmvla (idempotent)
+
+test: install ## run the whole test suite (real MuJoCo physics, real files; ~10 min on 2 cores)
+	$(PY) -m pytest -q
+
+test-fast: install ## the tests not marked slow
+	$(PY) -m pytest -q -m "not slow"
+
+lint: install ## ruff over the code
+	$(VENV)/bin/ruff check fmvla tests experiments generate.py
+
+run: install ## quickstart: generate a small buttons dataset, validate it and plot one demo's wrench
+	$(PY) generate.py task=buttons num_demos=6 out=data/quickstart/buttons.hdf5 overwrite=true plot_first=true
+	$(PY) -m fmvla.cli inspect data/quickstart/buttons.hdf5
+
+bench: install ## benchmarks: env steps/s (cameras off / three 64x64 cameras) and demos/min
+	$(PY) experiments/bench_env.py
+
+clean: ## remove generated data, outputs and caches (keeps .venv)
+	rm -rf data outputs multirun wandb .cache .pytest_cache .ruff_cache

@@ -1,0 +1,79 @@
+"""Measure a scripted expert's success rate over a range of seeds (the issue target: >= 98%).
+
+    python experiments/expert_success.py --task buttons --episodes 100 --workers 2
+Prints the success rate, per-target breakdown, failure reasons and episode-length statistics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from collections import Counter, defaultdict
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from fmvla.paths import CONF_DIR
+
+_ENV = {}
+
+
+def _init(task, env_kwargs, expert_cfg):
+    from fmvla.tasks.registry import make_env
+
+    _ENV.update(task=task, env=make_env(task, **env_kwargs), env_kwargs=env_kwargs, expert=expert_cfg)
+
+
+def _episode(seed):
+    from fmvla.tasks.rollout import record_expert_episode
+
+    ep = record_expert_episode(_ENV["env"], task=_ENV["task"], seed=seed, env_kwargs=_ENV["env_kwargs"],
+                               expert_config=_ENV["expert"])
+    return seed, ep.target, ep.success, ep.failure_reason, ep.info["duration_s"], ep.info["final_events"]
+
+
+def task_config(task: str):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("generate", overrides=[f"task={task}"]).task
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--task", default="buttons")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed-start", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    cfg = task_config(args.task)
+    env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
+    expert_cfg = OmegaConf.to_container(cfg.expert, resolve=True)
+    start = time.monotonic()
+    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"), initializer=_init,
+                             initargs=(args.task, env_kwargs, expert_cfg)) as pool:
+        results = list(pool.map(_episode, range(args.seed_start, args.seed_start + args.episodes)))
+    wall = time.monotonic() - start
+
+    ok = sum(r[2] for r in results)
+    by_target = defaultdict(lambda: [0, 0])
+    for _, target, success, *_ in results:
+        by_target[target][0] += success
+        by_target[target][1] += 1
+    reasons = Counter(r[3] for r in results if not r[2])
+    durations = np.array([r[4] for r in results])
+    print(f"task {args.task}: expert success {ok}/{len(results)} = {100 * ok / len(results):.1f}% "
+          f"(seeds {args.seed_start}..{args.seed_start + args.episodes - 1})")
+    for target in sorted(by_target):
+        s, n = by_target[target]
+        print(f"  target {target}: {s}/{n}")
+    print(f"  failures: {dict(reasons) or 'none'}" + "".join(
+        f"\n    seed {r[0]}: {r[3]} (target {r[1]}, events {r[5]})" for r in results if not r[2]))
+    print(f"  episode length: mean {durations.mean():.1f} s, min {durations.min():.1f} s, max {durations.max():.1f} s")
+    print(f"  wall {wall:.0f} s with {args.workers} workers ({60 * len(results) / wall:.1f} episodes/min)")
+
+
+if __name__ == "__main__":
+    main()
