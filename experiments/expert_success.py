@@ -32,7 +32,24 @@ def _episode(seed):
 
     ep = record_expert_episode(_ENV["env"], task=_ENV["task"], seed=seed, env_kwargs=_ENV["env_kwargs"],
                                expert_config=_ENV["expert"])
-    return seed, ep.target, ep.success, ep.failure_reason, ep.info["duration_s"], ep.info["final_events"]
+    return (seed, ep.target, ep.success, ep.failure_reason, ep.info["duration_s"], ep.info["final_events"],
+            ep.info["phases"])
+
+
+def time_leak(results, bin_s: float = 0.5) -> tuple[float, float, int]:
+    """How well elapsed time alone predicts the events so far at the expert's 'same-looking' waypoints
+    (phases named dwell_<k>, k = events so far). Majority class per time bin, scored on the same data
+    (an optimistic upper bound), against always guessing the most common class."""
+    samples = [(t, int(name.split("_")[1])) for r in results for name, t in r[6]
+               if name.startswith("dwell_") and name.split("_")[1].isdigit()]
+    if not samples:
+        return float("nan"), float("nan"), 0
+    bins = defaultdict(Counter)
+    for t, k in samples:
+        bins[int(t // bin_s)][k] += 1
+    best = sum(c.most_common(1)[0][1] for c in bins.values()) / len(samples)
+    chance = Counter(k for _, k in samples).most_common(1)[0][1] / len(samples)
+    return best, chance, len(samples)
 
 
 def task_config(task: str):
@@ -72,6 +89,9 @@ def main():
     print(f"  failures: {dict(reasons) or 'none'}" + "".join(
         f"\n    seed {r[0]}: {r[3]} (target {r[1]}, events {r[5]})" for r in results if not r[2]))
     print(f"  episode length: mean {durations.mean():.1f} s, min {durations.min():.1f} s, max {durations.max():.1f} s")
+    leak, chance, n = time_leak(results)
+    print(f"  elapsed-time leak at the waypoints: {100 * leak:.1f}% accuracy from time alone "
+          f"(chance {100 * chance:.1f}%, {n} waypoints)")
     print(f"  wall {wall:.0f} s with {args.workers} workers ({60 * len(results) / wall:.1f} episodes/min)")
 
 

@@ -27,9 +27,9 @@ env:  # kwargs of fmvla.tasks.buttons.ButtonsEnv (everything needed to rebuild t
   rearm_depth: 0.004  # m: the cap must rise above this before it can click again
 
 expert:  # fmvla.tasks.buttons_expert.ButtonsExpertConfig: ranges are drawn per episode or per press
-  start_delay_s: [0.1, 0.8]
+  start_delay_s: [0.2, 4.0]  # wide, so elapsed time at the hover does not tell the press count
   hover_height: [0.035, 0.07]
-  hover_dwell_s: [0.3, 1.8]
+  hover_dwell_s: [0.3, 3.0]
   descent_speed: [0.05, 0.12]
   extra_depth: [0.002, 0.005]
   hold_s: [0.05, 0.3]

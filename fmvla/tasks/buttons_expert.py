@@ -13,13 +13,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from fmvla.tasks.expert_base import GRIP_CLOSE, GRIP_OPEN, HandTarget, PhaseExpert, bimanual_action, hand_pos
+from fmvla.utils import dataclass_from_dict
 
 
 @dataclass(frozen=True)
 class ButtonsExpertConfig:
-    start_delay_s: tuple[float, float] = (0.1, 0.8)
+    start_delay_s: tuple[float, float] = (0.2, 4.0)
     hover_height: tuple[float, float] = (0.035, 0.07)  # m above the cap's top, one draw per episode
-    hover_dwell_s: tuple[float, float] = (0.3, 1.8)  # each time at the hover
+    hover_dwell_s: tuple[float, float] = (0.3, 3.0)  # each time at the hover
     descent_speed: tuple[float, float] = (0.05, 0.12)  # m/s, one draw per press
     extra_depth: tuple[float, float] = (0.002, 0.005)  # m past the click depth, one draw per press
     hold_s: tuple[float, float] = (0.05, 0.3)
@@ -29,12 +30,8 @@ class ButtonsExpertConfig:
     press_depth: float | None = None  # m; None: click depth + extra_depth (tests: a soft tap)
 
     @classmethod
-    def from_dict(cls, cfg: dict | None) -> "ButtonsExpertConfig":
-        cfg = dict(cfg or {})
-        unknown = set(cfg) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"expert: unknown keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+    def from_dict(cls, cfg: dict | None) -> ButtonsExpertConfig:
+        return dataclass_from_dict(cls, cfg, "expert")
 
 
 class ButtonsExpert(PhaseExpert):

@@ -69,6 +69,7 @@ class PhaseExpert:
         self.phase = 0
         self.phase_steps = 0
         self.left_home = hand_pos(env, "left")
+        self.phase_log: list[tuple[str, float]] = []  # (phase name, episode time it started)
         self.plan = self.build_plan()
 
     def build_plan(self) -> list:
@@ -81,6 +82,8 @@ class PhaseExpert:
     def act(self) -> np.ndarray:
         while self.phase < len(self.plan):
             _, phase_fn = self.plan[self.phase]
+            if self.phase_steps == 0:
+                self.phase_log.append((self.plan[self.phase][0], float(self.env.episode_time)))
             action = phase_fn(self.phase_steps)
             if action is not None:
                 self.phase_steps += 1

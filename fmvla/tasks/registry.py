@@ -1,28 +1,41 @@
-"""Task registry: task name -> env class and scripted expert (one place to add a task)."""
+"""Task registry: task name -> env class and scripted expert (the one place to add a task).
+
+Entries are "module:Class" strings imported on first use, so listing tasks costs no imports and a
+task's module is only loaded when it is used.
+"""
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 
-from fmvla.tasks.base import BimanualWrenchEnv
-from fmvla.tasks.buttons import ButtonsEnv
-from fmvla.tasks.buttons_expert import ButtonsExpert
-
-TASKS: dict[str, tuple[type[BimanualWrenchEnv], type]] = {
-    "buttons": (ButtonsEnv, ButtonsExpert),
+TASKS: dict[str, tuple[str, str]] = {
+    "buttons": ("fmvla.tasks.buttons:ButtonsEnv", "fmvla.tasks.buttons_expert:ButtonsExpert"),
+    "wipe": ("fmvla.tasks.wipe:WipeEnv", "fmvla.tasks.wipe_expert:WipeExpert"),
+    "cups": ("fmvla.tasks.cups:CupsEnv", "fmvla.tasks.cups_expert:CupsExpert"),
 }
 
 
-def _lookup(task: str):
+def _load(ref: str):
+    module, name = ref.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _lookup(task: str) -> tuple[str, str]:
     if task not in TASKS:
         raise ValueError(f"task: unknown task {task!r}; available: {sorted(TASKS)}")
     return TASKS[task]
 
 
-def make_env(task: str, **env_kwargs) -> BimanualWrenchEnv:
-    return _lookup(task)[0](**env_kwargs)
+def env_class(task: str):
+    return _load(_lookup(task)[0])
 
 
-def make_expert(task: str, env: BimanualWrenchEnv, rng: np.random.Generator, config: dict | None = None):
+def make_env(task: str, **env_kwargs):
+    return env_class(task)(**env_kwargs)
+
+
+def make_expert(task: str, env, rng: np.random.Generator, config: dict | None = None):
     """The task's scripted expert for the episode the env was just reset to."""
-    return _lookup(task)[1](env, rng, config)
+    return _load(_lookup(task)[1])(env, rng, config)

@@ -81,4 +81,5 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
     episode = record_episode(env, lambda obs: holder["expert"].act(), task=task, seed=seed, env_kwargs=env_kwargs,
                              target=target, on_reset=start_expert)
     episode.info["expert"] = holder["expert"].describe()
+    episode.info["phases"] = holder["expert"].phase_log
     return episode

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fmvla.utils import dataclass_from_dict
+
 ARMS = ("right", "left")
 
 
@@ -25,12 +27,8 @@ class WrenchNoise:
     bias_tau_s: float = 30.0  # s, correlation time of the drift
 
     @classmethod
-    def from_dict(cls, cfg: dict | None) -> "WrenchNoise":
-        cfg = dict(cfg or {})
-        unknown = set(cfg) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"wrench_noise: unknown keys {sorted(unknown)}; valid: {sorted(cls.__dataclass_fields__)}")
-        noise = cls(**{k: float(v) for k, v in cfg.items()})
+    def from_dict(cls, cfg: dict | None) -> WrenchNoise:
+        noise = dataclass_from_dict(cls, {k: float(v) for k, v in (cfg or {}).items()}, "wrench_noise")
         if min(asdict(noise).values()) < 0 or noise.bias_tau_s == 0:
             raise ValueError(f"wrench_noise: stds must be >= 0 and bias_tau_s > 0, got {asdict(noise)}")
         return noise
