@@ -13,9 +13,8 @@ import statistics
 import time
 
 import numpy as np
-from omegaconf import OmegaConf
 
-from experiments.expert_success import task_config
+from fmvla.config import task_env_and_expert_kwargs
 from fmvla.tasks.registry import make_env
 from fmvla.tasks.rollout import record_expert_episode
 
@@ -56,9 +55,7 @@ def main():
 
     print(f"{'task':<9} {'setting':<34} {'steps/s':>8}  target")
     for task in args.tasks:
-        cfg = task_config(task)
-        env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
-        expert_cfg = OmegaConf.to_container(cfg.expert, resolve=True)
+        env_kwargs, expert_cfg = task_env_and_expert_kwargs(task)
         settings = [
             ("cameras off", dict(render=False), 40),
             ("3 x 64x64 cameras (collision geoms)", dict(render=True, render_geoms="collision"), 15),

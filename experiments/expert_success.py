@@ -13,10 +13,8 @@ from collections import Counter, defaultdict
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
-from fmvla.paths import CONF_DIR
+from fmvla.config import task_env_and_expert_kwargs
 
 _ENV = {}
 
@@ -52,11 +50,6 @@ def time_leak(results, bin_s: float = 0.5) -> tuple[float, float, int]:
     return best, chance, len(samples)
 
 
-def task_config(task: str):
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose("generate", overrides=[f"task={task}"]).task
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--task", default="buttons")
@@ -65,9 +58,7 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
 
-    cfg = task_config(args.task)
-    env_kwargs = OmegaConf.to_container(cfg.env, resolve=True)
-    expert_cfg = OmegaConf.to_container(cfg.expert, resolve=True)
+    env_kwargs, expert_cfg = task_env_and_expert_kwargs(args.task)
     start = time.monotonic()
     with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"), initializer=_init,
                              initargs=(args.task, env_kwargs, expert_cfg)) as pool:

@@ -10,18 +10,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("WANDB_MODE", "offline")
 
 
-def compose_generate(overrides=()):
-    from hydra import compose, initialize_config_dir
-
-    from fmvla.paths import CONF_DIR
-
-    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        return compose("generate", overrides=list(overrides))
-
-
 @pytest.fixture(scope="session")
 def buttons_cfg():
-    return compose_generate(["task=buttons"]).task
+    from fmvla.config import task_config
+
+    return task_config("buttons")
 
 
 @pytest.fixture(scope="session")

@@ -165,6 +165,9 @@ class BimanualWrenchEnv(TwoArmEnv):
         """Episode time (s) of every ground-truth event so far, by event name."""
         return {}
 
+    def _task_step(self) -> None:
+        """Per control step bookkeeping that needs more than the substep hook (e.g. grasp checks)."""
+
     def _task_started(self) -> bool:
         """Whether the robot has begun the task, so that stillness now means 'finished'."""
         return True
@@ -273,6 +276,7 @@ class BimanualWrenchEnv(TwoArmEnv):
 
     def _post_action(self, action):
         reward, done, info = super()._post_action(action)
+        self._task_step()
         settled = self._update_stillness()
         over, success, reason = self._task_outcome(settled)
         if reason is not None and not over and self.end_on_failure:

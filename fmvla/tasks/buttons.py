@@ -109,9 +109,11 @@ class ButtonsEnv(BimanualWrenchEnv):
         return button_instruction(self.target)
 
     # ---------------------------------------------------------------- outcome
+    def _task_step(self):
+        self._gripper_was_closed |= bool(self.gripper_openings()[0] < self.gripper_closed_threshold)
+
     def _task_started(self):
         # Standing still with an open gripper only means "done" after the gripper was closed to press.
-        self._gripper_was_closed |= bool(self.gripper_openings()[0] < self.gripper_closed_threshold)
         return self._gripper_was_closed
 
     def _task_outcome(self, settled):

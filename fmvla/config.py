@@ -1,0 +1,23 @@
+"""Compose the project's Hydra configs from code (scripts, benchmarks, tests) exactly as the entries do."""
+
+from __future__ import annotations
+
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig, OmegaConf
+
+from fmvla.paths import CONF_DIR
+
+
+def compose_config(config_name: str, overrides=()) -> DictConfig:
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose(config_name, overrides=list(overrides))
+
+
+def task_config(task: str) -> DictConfig:
+    """The `task` group entry of `task` (env kwargs, expert ranges, eval protocol)."""
+    return compose_config("generate", [f"task={task}"]).task
+
+
+def task_env_and_expert_kwargs(task: str) -> tuple[dict, dict]:
+    cfg = task_config(task)
+    return OmegaConf.to_container(cfg.env, resolve=True), OmegaConf.to_container(cfg.expert, resolve=True)

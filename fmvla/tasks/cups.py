@@ -1,0 +1,234 @@
+"""Task 1 of the paper: find a block hidden under one of two cups and pick it up with the left hand.
+
+Two identical opaque cups stand upside down on the table, one closer to the robot ("front", smaller x)
+and one farther ("back"); a small block lies under exactly one of them (target 0 = front, 1 = back).
+The right arm lifts the cups (front first), the left arm picks the block up, and the right arm puts the
+last lifted cup back. A cup may be lifted only once: after the front cup was put back, the scene looks
+as before the first lift, so only the history (the wrench of the lift's load) tells it was inspected.
+
+Events are detected at every 2 ms substep from privileged state:
+- lift: a cup's rim rises above `lift_height` (re-armed once it rests on the table again),
+- grasp: the block is held by both left finger pads and lifted above `grasp_height` (counted once),
+- return: a lifted cup comes to rest upright on the table in the right hand, which then lets it go.
+The block's pose is hidden: observations carry only the two cups' poses.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from robosuite.models.objects import BoxObject, MujocoXMLObject
+
+from fmvla.tasks.base import TABLE_TOP_Z, BimanualWrenchEnv
+
+ASSETS = Path(__file__).parent / "assets"
+INSTRUCTION = "Find the block under the cup and pick it up with left hand."
+CUP_NAMES = ("front", "back")  # index = target value
+CUP_RADIUS = 0.035  # m, outer
+CUP_INNER_RADIUS = 0.030
+KNOB_CENTER = 0.095  # m above the cup's rim: where the right gripper holds it
+BLOCK_HALF = 0.0125  # m: a 2.5 cm cube
+BLOCK_RGBA = (0.72, 0.52, 0.3, 1.0)  # wooden
+REST_HEIGHT = 0.008  # m: a cup whose rim is this close to the table (and upright) rests on it
+UPRIGHT_COS = np.cos(np.deg2rad(10.0))
+TIPPED_COS = np.cos(np.deg2rad(45.0))
+FALLEN_Z = TABLE_TOP_Z - 0.05  # below the table top: off the table
+LET_GO_SUBSTEPS = 25  # 50 ms resting out of the right hand: a release (or a fall), not a contact flicker
+
+
+class CupsEnv(BimanualWrenchEnv):
+    task_name = "cups"
+
+    def __init__(
+        self,
+        *,
+        front_x_range: tuple[float, float] = (-0.18, -0.13),
+        spacing_range: tuple[float, float] = (0.12, 0.15),
+        cup_y_range: tuple[float, float] = (-0.12, -0.03),
+        block_offset: float = 0.004,
+        lift_height: float = 0.03,
+        grasp_height: float = 0.02,
+        **kwargs,
+    ):
+        if spacing_range[0] < 2 * CUP_RADIUS + 0.03:
+            raise ValueError(f"spacing_range: cups need >= {2 * CUP_RADIUS + 0.03:.3f} m between centres, "
+                             f"got {spacing_range}")
+        if not 0 <= block_offset <= CUP_INNER_RADIUS - BLOCK_HALF * np.sqrt(2):
+            raise ValueError(f"block_offset: the block must fit inside the cup, got {block_offset}")
+        if not REST_HEIGHT < lift_height:
+            raise ValueError(f"lift_height must exceed the resting tolerance {REST_HEIGHT} m, got {lift_height}")
+        self.front_x_range = tuple(front_x_range)
+        self.spacing_range = tuple(spacing_range)
+        self.cup_y_range = tuple(cup_y_range)
+        self.block_offset = float(block_offset)
+        self.lift_height = float(lift_height)
+        self.grasp_height = float(grasp_height)
+        super().__init__(**kwargs)
+
+    # ---------------------------------------------------------------- scene
+    def _load_task_objects(self, arena):
+        self.cups = [MujocoXMLObject(str(ASSETS / "cup.xml"), name=f"cup_{name}", obj_type="all",
+                                     duplicate_collision_geoms=True) for name in CUP_NAMES]
+        self.block = BoxObject(name="block", size=[BLOCK_HALF] * 3, rgba=list(BLOCK_RGBA), density=600.0,
+                               friction=(1.0, 0.005, 0.0001))
+        return [*self.cups, self.block]
+
+    def _setup_task_references(self):
+        model = self.sim.model
+        self._cup_bodies = [model.body_name2id(cup.root_body) for cup in self.cups]
+        self._block_body = model.body_name2id(self.block.root_body)
+        self._cup_geoms = [self._geom_ids(cup.contact_geoms) for cup in self.cups]
+        self._block_geoms = self._geom_ids(self.block.contact_geoms)
+        # The two finger pads of each gripper: a grasp is a contact of both with the object
+        # (robosuite's _check_grasp rule, done on geom ids because it runs at every substep).
+        self._pads = [tuple(self._geom_ids(robot.gripper["right"].important_geoms[side])
+                            for side in ("left_fingerpad", "right_fingerpad")) for robot in self.robots]
+
+    def _geom_ids(self, names) -> np.ndarray:
+        return np.array([self.sim.model.geom_name2id(n) for n in names], dtype=np.int64)
+
+    def _sample_target(self, rng):
+        return int(rng.integers(2))
+
+    def _sample_layout(self, rng):
+        u = rng.uniform
+        front_x = u(*self.front_x_range)
+        cups = [[front_x, u(*self.cup_y_range)], [front_x + u(*self.spacing_range), u(*self.cup_y_range)]]
+        angle, radius = u(0, 2 * np.pi), self.block_offset * np.sqrt(u())  # uniform in a small disc
+        block = np.array(cups[self.target]) + radius * np.array([np.cos(angle), np.sin(angle)])
+        return {"cups": [[float(v) for v in xy] for xy in cups], "block": [float(v) for v in block]}
+
+    def _apply_layout(self, layout):
+        if len(layout["cups"]) != 2:
+            raise ValueError(f"layout: need two cups, got {layout['cups']}")
+        for cup, (x, y) in zip(self.cups, layout["cups"]):
+            self.sim.data.set_joint_qpos(cup.joints[0], np.array([x, y, TABLE_TOP_Z, 1.0, 0.0, 0.0, 0.0]))
+        x, y = layout["block"]
+        self.sim.data.set_joint_qpos(self.block.joints[0], np.array([x, y, TABLE_TOP_Z + BLOCK_HALF, 1, 0, 0, 0]))
+
+    # ---------------------------------------------------------------- privileged state (experts, tests)
+    def cup_pos(self, i: int) -> np.ndarray:
+        """World position of cup i's rim centre (its origin)."""
+        return self.sim.data.body_xpos[self._cup_bodies[i]].copy()
+
+    def cup_upright_cos(self, i: int) -> float:
+        return float(self.sim.data.body_xmat[self._cup_bodies[i]].reshape(3, 3)[2, 2])
+
+    def block_pos(self) -> np.ndarray:
+        """Hidden: never part of the observation."""
+        return self.sim.data.body_xpos[self._block_body].copy()
+
+    def block_height(self) -> float:
+        """Height of the block's bottom above the table top."""
+        return float(self.block_pos()[2] - BLOCK_HALF - TABLE_TOP_Z)
+
+    def _touching(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
+        contact = self.sim.data.contact
+        ncon = self.sim.data.ncon
+        if ncon == 0:
+            return False
+        g1, g2 = contact.geom1[:ncon], contact.geom2[:ncon]
+        a1, a2 = np.isin(g1, geoms_a), np.isin(g2, geoms_a)
+        return bool(np.any((a1 & np.isin(g2, geoms_b)) | (a2 & np.isin(g1, geoms_b))))
+
+    def holds(self, arm: int, geoms: np.ndarray) -> bool:
+        """Whether robot `arm` (0 right, 1 left) grasps the object: both finger pads touch it."""
+        return all(self._touching(pad, geoms) for pad in self._pads[arm])
+
+    def block_held(self) -> bool:
+        return self.block_height() > self.grasp_height and self.holds(1, self._block_geoms)
+
+    # ---------------------------------------------------------------- events
+    def _reset_task(self):
+        self.lift_times: list[float] = []
+        self.grasp_times: list[float] = []
+        self.return_times: list[float] = []
+        self.cup_lifts = [0, 0]  # per cup: more than one is a re-inspection
+        self._cup_up = [False, False]  # lift hysteresis: armed again once the cup rests on the table
+        self._pending = [False, False]  # lifted and not yet put back
+        self._placed = [False, False]  # came to rest while the right hand held it
+        self._free = [0, 0]  # consecutive substeps resting on the table out of the right hand
+        self.dropped: str | None = None  # what fell: "cup_front", "cup_back" or "block"
+
+    def _task_substep(self):
+        for i in range(2):
+            self._cup_substep(i)
+        self._block_substep()
+
+    def _cup_substep(self, i: int):
+        rim = self.cup_pos(i)[2] - TABLE_TOP_Z
+        upright = self.cup_upright_cos(i)
+        if upright < TIPPED_COS or rim + TABLE_TOP_Z < FALLEN_Z:
+            self._drop(f"cup_{CUP_NAMES[i]}")
+            return
+        if not self._cup_up[i] and rim > self.lift_height:
+            self._cup_up[i] = self._pending[i] = True
+            self.cup_lifts[i] += 1
+            self.lift_times.append(self.episode_time)
+            return
+        if not (rim < REST_HEIGHT and upright > UPRIGHT_COS):  # not resting on the table
+            self._free[i] = 0
+            return
+        self._cup_up[i] = False
+        if not self._pending[i]:
+            return
+        if self.holds(0, self._cup_geoms[i]):
+            self._placed[i] = True  # set down in the hand: a return once the hand lets go
+            self._free[i] = 0
+            return
+        self._free[i] += 1
+        if self._free[i] < LET_GO_SUBSTEPS:
+            return
+        if self._placed[i]:
+            self._pending[i] = self._placed[i] = False
+            self._free[i] = 0
+            self.return_times.append(self.episode_time)
+        else:
+            self._drop(f"cup_{CUP_NAMES[i]}")  # landed without the hand: it fell
+
+    def _block_substep(self):
+        height = self.block_height()
+        if not self.grasp_times:
+            if height > self.grasp_height and self.holds(1, self._block_geoms):
+                self.grasp_times.append(self.episode_time)
+        elif self.block_pos()[2] < FALLEN_Z or (height < 0.005 and not self.holds(1, self._block_geoms)):
+            self._drop("block")  # back on the table (or the floor) without the left hand
+
+    def _drop(self, what: str):
+        if self.dropped is None:
+            self.dropped = what
+
+    def task_event_counts(self):
+        return {"lift": len(self.lift_times), "grasp": len(self.grasp_times), "return": len(self.return_times)}
+
+    def event_times(self):
+        return {"lift": list(self.lift_times), "grasp": list(self.grasp_times), "return": list(self.return_times)}
+
+    def visible_object_state(self):
+        """Both cups' poses, front then back: [pos(3), quat wxyz(4)] x 2. The block is hidden."""
+        data = self.sim.data
+        return np.concatenate([np.concatenate([data.body_xpos[b], data.body_xquat[b]]) for b in self._cup_bodies])
+
+    @property
+    def instruction(self):
+        return INSTRUCTION
+
+    # ---------------------------------------------------------------- outcome
+    def _task_started(self):
+        # Stillness means "done" only once the block was grasped or both cups were inspected: a pause at
+        # the hover between the two cups is not the end of the episode.
+        return bool(self.grasp_times) or min(self.cup_lifts) > 0
+
+    def _task_outcome(self, settled):
+        if max(self.cup_lifts) > 1:
+            return settled, False, "re-inspection"
+        if self.dropped is not None:
+            return settled, False, "dropped"
+        if not settled:
+            return False, False, None
+        if not self.block_held():
+            return True, False, "block_not_grasped"
+        if any(self._pending):
+            return True, False, "cup_not_returned"
+        return True, True, None

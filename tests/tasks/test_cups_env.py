@@ -1,0 +1,171 @@
+"""The cups task: real MuJoCo physics, the scripted expert, event rules and the hidden-state property."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmvla.tasks.base import ACTION_DIM, JOINT_STATE_DIM
+from fmvla.tasks.cups import INSTRUCTION
+from fmvla.tasks.registry import make_env, make_expert
+from fmvla.tasks.rollout import expert_rng, record_expert_episode
+
+CAMS = ("head", "right_wrist", "left_wrist")
+
+
+@pytest.fixture(scope="module")
+def cups_kwargs():
+    from fmvla.config import task_env_and_expert_kwargs
+
+    return task_env_and_expert_kwargs("cups")
+
+
+@pytest.fixture(scope="module")
+def cups_env(cups_kwargs):
+    env = make_env("cups", **cups_kwargs[0])
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def render_env(cups_kwargs):
+    env = make_env("cups", **{**cups_kwargs[0], "render": True})
+    yield env
+    env.close()
+
+
+def run_expert(env, cups_kwargs, seed, target, **overrides):
+    env_kwargs, expert_cfg = cups_kwargs
+    return record_expert_episode(env, task="cups", seed=seed, env_kwargs=env_kwargs, target=target,
+                                 expert_config={**expert_cfg, **overrides})
+
+
+def test_reset_and_step_hide_the_block(cups_env):
+    env = cups_env
+    obs = env.reset(seed=3)
+    assert obs["joint_state"].shape == (JOINT_STATE_DIM,) and obs["eef_pose"].shape == (14,)
+    assert obs["object_state"].shape == (14,)  # two cups x (pos 3 + quat 4), front first
+    assert obs["instruction"] == INSTRUCTION == "Find the block under the cup and pick it up with left hand."
+    for _ in range(3):
+        obs, _, done, info = env.step(np.zeros(ACTION_DIM))
+        assert not done and info["events"] == {"lift": 0, "grasp": 0, "return": 0}
+    state = obs["object_state"]
+    np.testing.assert_allclose(state[0:3], env.cup_pos(0), atol=1e-5)
+    np.testing.assert_allclose(state[7:10], env.cup_pos(1), atol=1e-5)
+    assert state[0] < state[7]  # front = closer to the robot (smaller x)
+    # The block lies under the target cup, and moving it does not change what is observed.
+    assert np.linalg.norm(env.block_pos()[:2] - env.cup_pos(env.target)[:2]) < 0.005
+    env.sim.data.set_joint_qpos(env.block.joints[0], np.array([0.3, 0.3, 0.9, 1, 0, 0, 0]))
+    env.sim.forward()
+    np.testing.assert_allclose(env.visible_object_state(), state, atol=1e-5)
+
+
+def test_targets_are_balanced_and_layouts_in_range(cups_env):
+    env = cups_env
+    targets = []
+    for seed in range(16):
+        layout = env._sample_layout(np.random.default_rng(seed))  # cheap: no reset needed
+        (fx, fy), (bx, by) = layout["cups"]
+        assert env.front_x_range[0] <= fx <= env.front_x_range[1]
+        assert env.spacing_range[0] <= bx - fx <= env.spacing_range[1]
+        targets.append(env._sample_target(np.random.default_rng(seed)))
+    assert 0 < sum(targets) < len(targets)
+
+
+@pytest.mark.parametrize("bad, error", [({"spacing_range": [0.05, 0.1]}, "spacing_range"),
+                                        ({"block_offset": 0.02}, "block_offset")])
+def test_bad_options_name_the_field(cups_kwargs, bad, error):
+    with pytest.raises(ValueError, match=error):
+        make_env("cups", **{**cups_kwargs[0], **bad})
+
+
+@pytest.mark.parametrize("target, seed", [(0, 101), (1, 102)])
+def test_expert_finds_the_block_and_succeeds(cups_env, cups_kwargs, target, seed):
+    ep = run_expert(cups_env, cups_kwargs, seed, target)
+    assert ep.success, ep.failure_reason
+    assert cups_env.cup_lifts == ([1, 0] if target == 0 else [1, 1])  # front first; each cup once
+    assert ep.events["grasp"][-1] == 1 and ep.events["return"][-1] == target + 1
+    assert ep.event_times["grasp"][0] < ep.event_times["return"][-1]  # block held before the last cup goes back
+    assert cups_env.block_held() and ep.obs["joint_state"][-1, 14] > 0.8  # left holds it, right gripper open
+    # Both cups stand where they stood.
+    np.testing.assert_allclose(ep.obs["object_state"][-1], ep.obs["object_state"][0], atol=0.01)
+
+
+def test_lifting_a_cup_twice_is_a_reinspection_and_ends_at_once(cups_env, cups_kwargs):
+    ep = run_expert(cups_env, cups_kwargs, 103, 1, reinspect_front=True)
+    assert not ep.success and ep.failure_reason == "re-inspection"
+    assert cups_env.cup_lifts == [2, 0] and len(ep.event_times["lift"]) == 2
+    assert ep.info["duration_s"] < ep.event_times["lift"][-1] + 0.1
+
+
+def test_a_cup_that_falls_is_dropped(cups_env):
+    env = cups_env
+    env.reset(seed=4)
+    x, y, z = env.cup_pos(0)
+    env.sim.data.set_joint_qpos(env.cups[0].joints[0], np.array([x, y, z + 0.06, 1, 0, 0, 0]))  # let go mid-air
+    env.sim.forward()
+    done, info = False, {}
+    for _ in range(20):
+        _, _, done, info = env.step(np.zeros(ACTION_DIM))
+        if done:
+            break
+    assert done and info["failure_reason"] == "dropped" and env.dropped == "cup_front"
+    assert info["events"]["lift"] == 1 and info["events"]["return"] == 0  # a fall is no return
+
+
+def test_block_is_invisible_while_covered_and_visible_once_uncovered(render_env):
+    env = render_env
+    env.reset(seed=5, target=0)
+    model = env.sim.model
+    original = model.geom_rgba.copy()
+    model.geom_rgba[model.geom_bodyid == env._block_body] = (0.0, 1.0, 0.0, 1.0)  # no other green in the scene
+
+    def green_pixels():
+        counts = []
+        for cam in CAMS:
+            img = env.render_view(cam).astype(int)
+            counts.append(int(np.sum((img[..., 1] > 120) & (img[..., 0] < 90) & (img[..., 2] < 90))))
+        return counts
+
+    try:
+        env.step(np.zeros(ACTION_DIM))
+        assert green_pixels() == [0, 0, 0]
+        x, y, z = env.cup_pos(0)  # lift the cup aside (set directly: only the view matters here)
+        env.sim.data.set_joint_qpos(env.cups[0].joints[0], np.array([x, y - 0.2, z + 0.1, 1, 0, 0, 0]))
+        env.sim.forward()
+        assert sum(green_pixels()[:2]) > 0  # seen from the head and/or the right wrist
+    finally:
+        model.geom_rgba[:] = original
+
+
+def test_hover_looks_the_same_before_and_after_the_front_cup_but_wrench_differs(render_env, cups_kwargs):
+    """The non-Markovian property: at the hover above the front cup, images, visible state and joint
+    state do not tell whether the front cup was already lifted; the wrench history does."""
+    env = render_env
+    env.reset(seed=11, target=1)
+    expert = make_expert("cups", env, expert_rng(11), {**cups_kwargs[1], "hover_dwell_s": [0.8, 1.0]})
+    snapshots = {}
+    while "dwell_1" not in snapshots or expert.phase_name == "dwell_1":
+        action = expert.act()
+        phase = expert.phase_name
+        obs, _, done, _ = env.step(action)
+        assert not done
+        if phase in ("dwell_0", "dwell_1"):
+            snapshots[phase] = (obs, env.wrench_history("right", clean=True).copy())  # keeps the last one
+    (before, hist0), (after, hist1) = snapshots["dwell_0"], snapshots["dwell_1"]
+    assert env.cup_lifts == [1, 0] and len(env.return_times) == 1
+    np.testing.assert_allclose(after["object_state"], before["object_state"], atol=0.01)
+    np.testing.assert_allclose(after["eef_pose"][:3], before["eef_pose"][:3], atol=0.004)
+    np.testing.assert_allclose(after["joint_state"], before["joint_state"], atol=0.03)
+    for cam in CAMS:
+        diff = np.abs(after[f"{cam}_rgb"].astype(int) - before[f"{cam}_rgb"].astype(int)).mean()
+        assert diff < 2.0, (cam, diff)
+    # The history does differ: holding the cup (~0.16 kg) loads the right wrist by ~1.5 N for seconds.
+    def sustained_load(hist):
+        norm = np.linalg.norm(hist[:, :3], axis=1)
+        rest = norm[-1]  # at the hover, gripper open, arm still
+        window = 50  # 0.5 s at 100 Hz: longer than any acceleration transient of the free hand
+        medians = [np.median(norm[i:i + window]) for i in range(0, len(norm) - window, 10)]
+        return max(abs(m - rest) for m in medians)
+    assert sustained_load(hist0) < 0.6
+    assert sustained_load(hist1) > 1.2
