@@ -13,11 +13,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from fmvla.tasks.expert_base import DOWN, GRIP_CLOSE, GRIP_OPEN, HandTarget, PhaseExpert, bimanual_action, hand_pos
-
-# Hand pointing down, turned 90 deg about the vertical: the fingers then pinch the sponge along the wipe
-# axis (y), so the drag of the bowl on the sponge's bottom cannot roll it about the pinch axis.
-DOWN_PINCH_Y = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ DOWN
 from fmvla.utils import dataclass_from_dict
+
+# Hand pointing down, turned 90 deg about the vertical: the fingers pinch along world y instead of x
+# (env option pinch_axis; the default x squeezes the sponge's long sides).
+DOWN_PINCH_Y = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ DOWN
 
 
 @dataclass(frozen=True)
