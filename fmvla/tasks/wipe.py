@@ -285,11 +285,12 @@ class WipeEnv(BimanualWrenchEnv):
             self._set_grasp_weld(True)
         elif self.welded and opening > width + 0.08:
             self._set_grasp_weld(False)  # the fingers opened: let go
-        grasped = self.welded
-        self._was_grasped |= grasped
-        # The fingers closed past the sponge's width with nothing between them: it slipped out.
-        if self._was_grasped and not grasped and len(self.round_times) < self.target:
-            self.dropped = True  # released before the last round
+        self._was_grasped |= self.welded
+        # Letting go anywhere but over the bowl drops the sponge (a release in the bowl is judged by
+        # the round count when the robot settles).
+        if self._was_grasped and not self.welded and len(self.round_times) < self.target:
+            off = self.sponge_pos()[:2] - self.bowl_center()[:2]
+            self.dropped |= bool(np.linalg.norm(off) > self.bowl.rim_radius)
 
     def _task_started(self):
         return self._was_grasped
