@@ -34,20 +34,25 @@ def _episode(seed):
             ep.info["phases"])
 
 
-def time_leak(results, bin_s: float = 0.5) -> tuple[float, float, int]:
-    """How well elapsed time alone predicts the events so far at the expert's 'same-looking' waypoints
-    (phases named dwell_<k>, k = events so far). Majority class per time bin, scored on the same data
-    (an optimistic upper bound), against always guessing the most common class."""
-    samples = [(t, int(name.split("_")[1])) for r in results for name, t in r[6]
-               if name.startswith("dwell_") and name.split("_")[1].isdigit()]
-    if not samples:
+def time_leak(results, bin_s: float = 1.0) -> tuple[float, float, int]:
+    """How well elapsed time alone predicts the events so far at the expert's same-looking waypoints
+    (phases named dwell_<k>, k = events so far): majority class per time bin, fitted on even seeds and
+    scored on odd seeds, against always guessing the most common class of the fitting half."""
+    def waypoints(rows):
+        return [(t, int(name.split("_")[1])) for r in rows for name, t in r[6]
+                if name.startswith("dwell_") and name.split("_")[1].isdigit()]
+
+    fit, test = waypoints(results[0::2]), waypoints(results[1::2])
+    if not fit or not test:
         return float("nan"), float("nan"), 0
     bins = defaultdict(Counter)
-    for t, k in samples:
+    for t, k in fit:
         bins[int(t // bin_s)][k] += 1
-    best = sum(c.most_common(1)[0][1] for c in bins.values()) / len(samples)
-    chance = Counter(k for _, k in samples).most_common(1)[0][1] / len(samples)
-    return best, chance, len(samples)
+    prior = Counter(k for _, k in fit).most_common(1)[0][0]
+    guess = {b: c.most_common(1)[0][0] for b, c in bins.items()}
+    accuracy = sum(guess.get(int(t // bin_s), prior) == k for t, k in test) / len(test)
+    chance = sum(k == prior for _, k in test) / len(test)
+    return accuracy, chance, len(test)
 
 
 def main():
@@ -81,8 +86,8 @@ def main():
         f"\n    seed {r[0]}: {r[3]} (target {r[1]}, events {r[5]})" for r in results if not r[2]))
     print(f"  episode length: mean {durations.mean():.1f} s, min {durations.min():.1f} s, max {durations.max():.1f} s")
     leak, chance, n = time_leak(results)
-    print(f"  elapsed-time leak at the waypoints: {100 * leak:.1f}% accuracy from time alone "
-          f"(chance {100 * chance:.1f}%, {n} waypoints)")
+    print(f"  elapsed-time leak at the same-looking waypoints: {100 * leak:.1f}% of held-out waypoints' "
+          f"event count guessed from elapsed time alone (majority-class baseline {100 * chance:.1f}%, {n} waypoints)")
     print(f"  wall {wall:.0f} s with {args.workers} workers ({60 * len(results) / wall:.1f} episodes/min)")
 
 

@@ -47,6 +47,9 @@ class BimanualWrenchEnv(TwoArmEnv):
 
     task_name = "base"
     table_full_size = (0.9, 1.2, 0.05)
+    # The head camera looks at the right-hand work area where all three tasks happen; a task may re-aim it.
+    head_look_at = (0.02, -0.08, 0.8)
+    head_fovy = 60.0
 
     def __init__(
         self,
@@ -193,9 +196,9 @@ class BimanualWrenchEnv(TwoArmEnv):
         )
         arena.set_origin([0, 0, 0])
         base_x = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])[0]
-        head_pos = (base_x - 0.05, 0.0, 1.55)  # above and behind the shoulders, like a humanoid head
-        arena.set_camera("head", pos=head_pos, quat=look_at_quat(head_pos, (0.05, 0.0, TABLE_TOP_Z)),
-                         camera_attribs={"fovy": "70"})
+        head_pos = (base_x + 0.2, 0.0, 1.75)  # high between the shoulders, looking down like a humanoid head
+        arena.set_camera("head", pos=head_pos, quat=look_at_quat(head_pos, self.head_look_at),
+                         camera_attribs={"fovy": str(self.head_fovy)})
         self.task_objects = self._load_task_objects(arena)
         self.model = ManipulationTask(
             mujoco_arena=arena,
@@ -219,7 +222,7 @@ class BimanualWrenchEnv(TwoArmEnv):
                 adr = int(model.sensor_adr[sid])
                 slices.append(slice(adr, adr + 3))
             self._sensor_slices[arm] = slices
-        self._ft_site = {arm: robot.eef_site_id["right"] for arm, robot in zip(ARMS, self.robots)}
+        self._eef_site = {arm: robot.eef_site_id["right"] for arm, robot in zip(ARMS, self.robots)}
         self._arm_qpos = [robot._ref_joint_pos_indexes for robot in self.robots]
         self._finger_qpos = [robot._ref_gripper_joint_pos_indexes["right"] for robot in self.robots]
         self._setup_task_references()
@@ -250,7 +253,7 @@ class BimanualWrenchEnv(TwoArmEnv):
         self.sim.forward()
         self._substep = 0
         self._still_steps = 0
-        self._last_hands = np.stack([self.sim.data.site_xpos[site] for site in self._ft_site.values()])
+        self._last_hands = np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
         self._last_obs_sample = -1
         self.outcome = None  # (success, reason) once the episode is over
         self._reset_task()
@@ -299,7 +302,7 @@ class BimanualWrenchEnv(TwoArmEnv):
     def _update_stillness(self) -> bool:
         """Gripper(s) open and both hands still for `still_duration_s` once the task has started."""
         opening = self.gripper_openings()
-        hands = np.stack([self.sim.data.site_xpos[site] for site in self._ft_site.values()])
+        hands = np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
         speed = np.linalg.norm(hands - self._last_hands, axis=1).max() * self.control_freq
         self._last_hands = hands
         if self._task_started() and opening[0] >= self.gripper_open_threshold and speed < self.still_speed:
@@ -324,7 +327,7 @@ class BimanualWrenchEnv(TwoArmEnv):
     def eef_pose(self) -> np.ndarray:
         """[right pos(3), right quat xyzw(4), left pos(3), left quat xyzw(4)] in the world frame."""
         parts = []
-        for site in self._ft_site.values():
+        for site in self._eef_site.values():
             parts += [self.sim.data.site_xpos[site], T.mat2quat(self.sim.data.site_xmat[site].reshape(3, 3))]
         return np.concatenate(parts).astype(np.float32)
 
