@@ -143,8 +143,14 @@ class BimanualWrenchEnv(TwoArmEnv):
     def _setup_task_references(self) -> None:
         pass
 
+    targets: tuple[int, ...] = (0,)  # the instruction targets this task can be given (subclasses set it)
+
+    def target_for_seed(self, seed: int) -> int:
+        """Targets cycle with the seed, so consecutive seeds give a balanced dataset (1, 2, 3, 1, ...)."""
+        return int(self.targets[int(seed) % len(self.targets)])
+
     def _sample_target(self, rng: np.random.Generator) -> int:
-        return 0
+        return int(rng.choice(self.targets))
 
     def _sample_layout(self, rng: np.random.Generator) -> dict:
         return {}
@@ -238,7 +244,10 @@ class BimanualWrenchEnv(TwoArmEnv):
         noise; `target`/`layout` override what the seed would draw (used to rebuild a stored episode)."""
         self._episode_seed = seed
         self.rng = np.random.default_rng(seed)
-        self.target = int(target) if target is not None else self._sample_target(self.rng)
+        if target is not None:
+            self.target = int(target)
+        else:
+            self.target = self.target_for_seed(seed) if seed is not None else self._sample_target(self.rng)
         self.layout = copy.deepcopy(layout) if layout is not None else self._sample_layout(self.rng)
         self._noise_rng = np.random.default_rng(self.rng.integers(2**63))
         return super().reset()

@@ -61,9 +61,6 @@ class ButtonsEnv(BimanualWrenchEnv):
         self._button_body = model.body_name2id(self.button.root_body)
         self._press_qpos = model.get_joint_qpos_addr(self.button.naming_prefix + "press")
 
-    def _sample_target(self, rng):
-        return int(rng.choice(self.targets))
-
     def _sample_layout(self, rng):
         return {"button_pos": [float(rng.uniform(*self.button_x_range)), float(rng.uniform(*self.button_y_range)),
                                TABLE_TOP_Z]}

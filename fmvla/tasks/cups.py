@@ -39,6 +39,7 @@ LET_GO_SUBSTEPS = 25  # 50 ms resting out of the right hand: a release (or a fal
 
 class CupsEnv(BimanualWrenchEnv):
     task_name = "cups"
+    targets = (0, 1)  # 0: the block is under the front cup, 1: under the back cup
 
     def __init__(
         self,
@@ -87,9 +88,6 @@ class CupsEnv(BimanualWrenchEnv):
 
     def _geom_ids(self, names) -> np.ndarray:
         return np.array([self.sim.model.geom_name2id(n) for n in names], dtype=np.int64)
-
-    def _sample_target(self, rng):
-        return int(rng.integers(2))
 
     def _sample_layout(self, rng):
         u = rng.uniform

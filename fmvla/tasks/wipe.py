@@ -164,9 +164,6 @@ class WipeEnv(BimanualWrenchEnv):
         self._grasp_weld = mujoco.mj_name2id(model._model, mujoco.mjtObj.mjOBJ_EQUALITY, "sponge_grasp")
         self._hand_body = model.body_name2id(self._gripper.root_body)
 
-    def _sample_target(self, rng):
-        return int(rng.choice(self.targets))
-
     def _sample_layout(self, rng):
         return {
             "bowl_pos": [float(rng.uniform(*self.bowl_x_range)), float(rng.uniform(*self.bowl_y_range)),
