@@ -1,0 +1,1 @@
+"""Episode store, wrench processing, datasets and datamodules."""

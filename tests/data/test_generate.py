@@ -1,0 +1,169 @@
+"""Dataset generation end to end: tiny real datasets, resume after a kill, re-rendering, bad files."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from fmvla.cli import main as cli_main
+from fmvla.data import store
+from fmvla.data.generate import generate_dataset, parts_dir_for
+from fmvla.data.rerender import render_env_kwargs, render_states
+from fmvla.paths import REPO_ROOT
+from fmvla.tasks.registry import make_env
+from fmvla.tasks.rollout import record_episode
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory, buttons_env_kwargs, buttons_expert_cfg):
+    out = tmp_path_factory.mktemp("gen") / "buttons.hdf5"
+    report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
+                              expert_config=buttons_expert_cfg, workers=2, progress=False)
+    return out, report
+
+
+def test_generate_tiny_dataset_and_read_it_back(tiny_dataset):
+    out, report = tiny_dataset
+    assert report.succeeded == 3 and report.attempted == 3 + report.failed
+    assert not parts_dir_for(out).exists()  # merged and cleaned up
+    summary = store.validate_dataset(out)
+    assert summary["num_demos"] == 3 and summary["train"] + summary["valid"] == 3
+    with h5py.File(out) as f:
+        data = f["data"]
+        assert data.attrs["task"] == "buttons" and data.attrs["wrench_freq"] == 100
+        assert "mask/train" in f and "mask/valid" in f
+    for i in range(3):
+        ep = store.read_episode(out, i)
+        T = ep.num_steps
+        assert ep.success and ep.events["click"].shape == (T,)
+        assert len(ep.event_times["click"]) == ep.target  # only successful episodes are stored
+        assert ep.instruction.startswith("Press the blue button")
+        # 100 Hz wrench aligned to 20 Hz steps: 5 samples per step, obs t sees samples 0..5t.
+        np.testing.assert_array_equal(ep.obs_wrench_index, 5 * np.arange(T))
+        assert ep.wrench["right"].shape == (1 + 5 * T, 6) and ep.wrench_clean["left"].shape == (1 + 5 * T, 6)
+        assert ep.states.shape[0] == T and ep.obs["joint_state"].shape == (T, 16)
+        assert ep.env_kwargs["control_freq"] == 20 and "button_pos" in ep.layout
+
+
+def test_generation_is_deterministic_per_seed(tiny_dataset, buttons_env_kwargs, buttons_expert_cfg):
+    """A stored demo is reproduced exactly by re-running its seed: the dataset does not depend on workers."""
+    from fmvla.tasks.rollout import record_expert_episode
+
+    out, _ = tiny_dataset
+    stored = store.read_episode(out, 1)
+    env = make_env("buttons", **buttons_env_kwargs)
+    again = record_expert_episode(env, task="buttons", seed=stored.seed, env_kwargs=buttons_env_kwargs,
+                                  expert_config=buttons_expert_cfg)
+    env.close()
+    np.testing.assert_array_equal(again.actions, stored.actions)
+    np.testing.assert_array_equal(again.wrench["right"], stored.wrench["right"])
+
+
+def test_existing_complete_dataset_is_not_regenerated(tiny_dataset, buttons_env_kwargs):
+    out, _ = tiny_dataset
+    report = generate_dataset(task="buttons", out=out, num_demos=2, env_kwargs=buttons_env_kwargs, progress=False)
+    assert report.already_complete
+    with pytest.raises(FileExistsError, match="overwrite=true"):
+        generate_dataset(task="buttons", out=out, num_demos=5, env_kwargs=buttons_env_kwargs, progress=False)
+
+
+def test_resume_after_killed_run_keeps_finished_episodes(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
+    out = tmp_path / "buttons.hdf5"
+    parts = parts_dir_for(out)
+    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=3", "workers=1", f"out={out}",
+           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not list(parts.glob("seed_*.hdf5")):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)  # the whole group: the spawned worker dies too
+    proc.wait()
+    finished_before = sorted(parts.glob("seed_*.hdf5"))
+    assert finished_before and not out.exists()  # nothing half-written is readable as a dataset
+    kept = {p.name: p.stat().st_mtime_ns for p in finished_before}
+
+    report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
+                              expert_config=buttons_expert_cfg, workers=1, progress=False)
+    assert report.resumed_parts >= len(kept)
+    summary = store.validate_dataset(out)
+    assert summary["num_demos"] == 3
+    with h5py.File(out) as f:
+        seeds = sorted(int(f["data"][d].attrs["seed"]) for d in store.demo_names(f["data"]))
+    assert seeds[: len(kept)] == sorted(int(n[5:14]) for n in kept)
+
+
+def test_rerendered_images_equal_live_rendered(buttons_env_kwargs):
+    kwargs = render_env_kwargs(dict(buttons_env_kwargs, horizon_s=0.6), height=48, width=48)
+    env = make_env("buttons", **kwargs)
+    rng = np.random.default_rng(0)
+    live = record_episode(env, lambda obs: rng.uniform(-1, 1, 14), task="buttons", seed=4, env_kwargs=kwargs)
+    assert live.failure_reason == "timeout" and live.obs["head_rgb"].shape == (12, 48, 48, 3)
+    other = make_env("buttons", **kwargs)  # a fresh env, as `fmvla rerender` would build
+    again = render_states(other, seed=live.seed, target=live.target, layout=live.layout, states=live.states)
+    for cam in ("head", "right_wrist", "left_wrist"):
+        assert live.obs[f"{cam}_rgb"].std() > 5  # a real picture, not a blank frame
+        np.testing.assert_array_equal(again[f"{cam}_rgb"], live.obs[f"{cam}_rgb"])
+    env.close()
+    other.close()
+
+
+def test_rerender_command_adds_images_at_a_new_size(tiny_dataset, tmp_path):
+    out, _ = tiny_dataset
+    dst = tmp_path / "buttons_32.hdf5"
+    assert cli_main(["rerender", str(out), "--out", str(dst), "--size", "32", "--cameras", "head"]) == 0
+    summary = store.validate_dataset(dst)
+    assert summary["obs"]["head_rgb"] == (32, 32, 3) and summary["cameras"] == ["head"]
+
+
+def test_inspect_and_plot_commands(tiny_dataset, tmp_path, capsys):
+    out, _ = tiny_dataset
+    assert cli_main(["inspect", str(out)]) == 0
+    assert "click" in capsys.readouterr().out
+    png = tmp_path / "demo.png"
+    assert cli_main(["plot", str(out), "--demo", "0", "--channel", "fz", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_corrupt_and_incomplete_files_get_clear_errors(tiny_dataset, tmp_path, capsys):
+    out, _ = tiny_dataset
+    truncated = tmp_path / "truncated.hdf5"
+    truncated.write_bytes(Path(out).read_bytes()[: Path(out).stat().st_size // 3])
+    assert cli_main(["inspect", str(truncated)]) == 2
+    assert "truncated.hdf5" in capsys.readouterr().err
+
+    missing_key = tmp_path / "missing.hdf5"
+    missing_key.write_bytes(Path(out).read_bytes())
+    with h5py.File(missing_key, "r+") as f:
+        del f["data/demo_2/wrench/left"]
+    with pytest.raises(store.DatasetError, match=r"missing\.hdf5.*demo_2.*wrench/left"):
+        store.validate_dataset(missing_key)
+    with pytest.raises(store.DatasetError, match="no such file"):
+        store.validate_dataset(tmp_path / "nope.hdf5")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["wipe", "cups"])
+def test_other_tasks_generate_tiny_datasets(task, tmp_path):
+    from fmvla.config import task_env_and_expert_kwargs
+
+    env_kwargs, expert_cfg = task_env_and_expert_kwargs(task)
+    out = tmp_path / f"{task}.hdf5"
+    report = generate_dataset(task=task, out=out, num_demos=1, env_kwargs=env_kwargs, expert_config=expert_cfg,
+                              workers=1, progress=False)
+    assert report.succeeded == 1
+    summary = store.validate_dataset(out)
+    assert summary["task"] == task and summary["num_demos"] == 1
+    ep = store.read_episode(out, 0)
+    assert ep.success and ep.events  # the task's ground-truth event counters are stored per step
+    png = tmp_path / "plot.png"
+    assert cli_main(["plot", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 5000
