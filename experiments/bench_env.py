@@ -47,7 +47,7 @@ def demos_per_minute(task: str, env_kwargs: dict, expert_cfg: dict, demos: int) 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--tasks", nargs="+", default=["buttons"])
+    parser.add_argument("--tasks", nargs="+", default=["buttons", "wipe", "cups"])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--demos", type=int, default=3)

@@ -1,0 +1,101 @@
+"""Wrench history processing of the paper's appendix, causal end to end.
+
+raw 100 Hz stream -> anti-aliased resample to 30 Hz -> first-order EMA (alpha 0.3) -> quantile
+normalisation to [-1, 1] from the training split's q01/q99 -> (training only) a random-length
+Gaussian noise prefix, so the history's length cannot leak episode progress.
+
+Every step is causal: frame j (at t = j / out_rate) depends only on samples up to that time, so a
+robot that processes its stream online gets exactly the frames training saw.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def lowpass_taps(in_rate: float, cutoff_hz: float, num_taps: int = 21) -> np.ndarray:
+    """A Hamming-windowed sinc low-pass FIR (unit DC gain), applied causally before decimation."""
+    n = np.arange(num_taps) - (num_taps - 1) / 2
+    taps = np.sinc(2 * cutoff_hz / in_rate * n) * np.hamming(num_taps)
+    return taps / taps.sum()
+
+
+def causal_fir(x: np.ndarray, taps: np.ndarray) -> np.ndarray:
+    """y[k] = sum_i taps[i] x[k - i]; the first samples are padded with x[0] (no start-up transient)."""
+    x = np.asarray(x, dtype=np.float64)
+    padded = np.concatenate([np.repeat(x[:1], len(taps) - 1, axis=0), x], axis=0)
+    out = np.empty_like(x)
+    for c in range(x.shape[1]):
+        out[:, c] = np.convolve(padded[:, c], taps, mode="valid")
+    return out
+
+
+def resample_causal(x: np.ndarray, in_rate: float = 100.0, out_rate: float = 30.0,
+                    num_taps: int = 21) -> np.ndarray:
+    """(N, C) at in_rate -> (M, C) at out_rate, M = floor((N - 1) * out_rate / in_rate) + 1.
+
+    Low-pass below 0.4 x out_rate (anti-aliasing), then linear interpolation at the output times,
+    using only samples at or before each output time."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise ValueError(f"wrench history must be (N, C) with N >= 1, got shape {x.shape}")
+    filtered = causal_fir(x, lowpass_taps(in_rate, 0.4 * out_rate, num_taps))
+    n_out = int(np.floor((x.shape[0] - 1) * out_rate / in_rate + 1e-9)) + 1
+    pos = np.arange(n_out) * in_rate / out_rate  # fractional input index of each output frame
+    lo = np.floor(pos + 1e-9).astype(int)
+    hi = np.minimum(lo + 1, x.shape[0] - 1)
+    frac = (pos - lo)[:, None]
+    return filtered[lo] * (1 - frac) + filtered[hi] * frac
+
+
+def ema(x: np.ndarray, alpha: float = 0.3) -> np.ndarray:
+    """Causal first-order EMA: y[0] = x[0], y[t] = alpha x[t] + (1 - alpha) y[t - 1]."""
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"ema alpha must be in (0, 1], got {alpha}")
+    x = np.asarray(x, dtype=np.float64)
+    out = np.empty_like(x)
+    acc = x[0]
+    for t in range(x.shape[0]):
+        acc = alpha * x[t] + (1 - alpha) * acc
+        out[t] = acc
+    return out
+
+
+@dataclass
+class QuantileNormalizer:
+    """Maps q01 -> -1 and q99 -> +1 per channel, linearly and unclipped: contact peaks beyond the 99th
+    percentile are exactly the events the memory must keep, so they may exceed 1."""
+
+    q01: np.ndarray
+    q99: np.ndarray
+
+    @classmethod
+    def fit(cls, data: np.ndarray, low: float = 0.01, high: float = 0.99) -> QuantileNormalizer:
+        data = np.asarray(data, dtype=np.float64)
+        if not np.isfinite(data).all():
+            raise ValueError("quantile statistics: data contains NaN or inf")
+        return cls(np.quantile(data, low, axis=0), np.quantile(data, high, axis=0))
+
+    def _scale(self) -> np.ndarray:
+        return np.maximum(self.q99 - self.q01, 1e-8)  # a constant channel maps to 0, not to inf
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        return 2.0 * (np.asarray(x) - self.q01) / self._scale() - 1.0
+
+    def denormalize(self, y: np.ndarray) -> np.ndarray:
+        return (np.asarray(y) + 1.0) / 2.0 * self._scale() + self.q01
+
+    def state_dict(self) -> dict:
+        return {"q01": np.asarray(self.q01).tolist(), "q99": np.asarray(self.q99).tolist()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> QuantileNormalizer:
+        return cls(np.asarray(state["q01"], dtype=np.float64), np.asarray(state["q99"], dtype=np.float64))
+
+
+def noise_prepad(x: np.ndarray, rng: np.random.Generator, max_len: int = 1000, sigma: float = 0.05) -> np.ndarray:
+    """Prefix a normalised history with 0..max_len frames of N(0, sigma^2) noise (training only)."""
+    n = int(rng.integers(0, max_len + 1))
+    return np.concatenate([rng.normal(0.0, sigma, size=(n, x.shape[1])), x], axis=0)

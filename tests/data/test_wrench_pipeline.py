@@ -1,0 +1,67 @@
+"""The wrench history pipeline: causal resampling, causal EMA, quantile normalisation, noise pre-pad."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+
+
+def sine(freq_hz, seconds=4.0, rate=100.0):
+    t = np.arange(int(seconds * rate) + 1) / rate
+    return np.sin(2 * np.pi * freq_hz * t)[:, None].repeat(6, axis=1)
+
+
+def test_resample_gives_30hz_frames_of_the_same_span():
+    x = np.random.default_rng(0).normal(size=(1001, 6))  # 10 s at 100 Hz
+    y = resample_causal(x)
+    assert y.shape == (301, 6)  # 10 s at 30 Hz, both ends included
+
+
+def test_resample_is_causal_appending_samples_never_changes_past_frames():
+    x = np.random.default_rng(1).normal(size=(500, 6))
+    short, long = resample_causal(x[:301]), resample_causal(x)
+    np.testing.assert_allclose(long[: len(short)], short, atol=1e-12)
+
+
+def test_resample_is_anti_aliased():
+    slow, fast = resample_causal(sine(2.0)), resample_causal(sine(40.0))  # 40 Hz would alias to 10 Hz
+    assert slow[30:].std() > 0.5 and fast[30:].std() < 0.1
+
+
+def test_ema_is_causal_and_smooths():
+    x = np.random.default_rng(2).normal(size=(200, 6))
+    y = ema(x, 0.3)
+    np.testing.assert_allclose(ema(x[:120], 0.3), y[:120])
+    np.testing.assert_allclose(y[0], x[0])
+    np.testing.assert_allclose(y[1], 0.3 * x[1] + 0.7 * x[0])
+    assert y.std() < 0.6 * x.std()
+    with pytest.raises(ValueError, match="alpha"):
+        ema(x, 0.0)
+
+
+def test_quantile_normaliser_round_trips_and_maps_quantiles_to_unit_range():
+    data = np.random.default_rng(3).normal(5.0, 2.0, size=(10000, 6))
+    norm = QuantileNormalizer.fit(data)
+    y = norm.normalize(data)
+    assert np.mean((y >= -1) & (y <= 1)) == pytest.approx(0.98, abs=0.005)
+    np.testing.assert_allclose(norm.denormalize(y), data, atol=1e-9)
+    again = QuantileNormalizer.from_state_dict(norm.state_dict())
+    np.testing.assert_allclose(again.normalize(data), y)
+    with pytest.raises(ValueError, match="NaN"):
+        QuantileNormalizer.fit(np.array([[np.nan] * 6]))
+
+
+def test_noise_prepad_length_and_scale():
+    rng = np.random.default_rng(4)
+    x = np.ones((50, 6))
+    lengths = []
+    for _ in range(200):
+        y = noise_prepad(x, rng, max_len=100, sigma=0.05)
+        pad = y[: len(y) - 50]
+        lengths.append(len(pad))
+        np.testing.assert_array_equal(y[len(pad):], x)
+        if len(pad) > 20:
+            assert 0.03 < pad.std() < 0.07
+    assert min(lengths) < 15 and max(lengths) > 85
