@@ -38,3 +38,14 @@ def buttons_env(buttons_env_kwargs):
     env = make_env("buttons", **buttons_env_kwargs)
     yield env
     env.close()
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory, buttons_env_kwargs, buttons_expert_cfg):
+    """A real 3-demo buttons dataset generated once per test session: (path, GenerationReport)."""
+    from fmvla.data.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("gen") / "buttons.hdf5"
+    report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
+                              expert_config=buttons_expert_cfg, workers=2, progress=False)
+    return out, report

@@ -22,14 +22,6 @@ from fmvla.tasks.registry import make_env
 from fmvla.tasks.rollout import record_episode
 
 
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory, buttons_env_kwargs, buttons_expert_cfg):
-    out = tmp_path_factory.mktemp("gen") / "buttons.hdf5"
-    report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
-                              expert_config=buttons_expert_cfg, workers=2, progress=False)
-    return out, report
-
-
 def test_generate_tiny_dataset_and_read_it_back(tiny_dataset):
     out, report = tiny_dataset
     assert report.succeeded == 3 and report.attempted == 3 + report.failed

@@ -1,0 +1,116 @@
+"""Stage-1 data: long wrench (or joint-state) histories from every task file, as the Force-VAE sees them.
+
+Each demo's stream is processed once at load (causal resample to 30 Hz, causal EMA); the training
+split's q01/q99 fix the normaliser. An item is the history from the episode start to a random cut
+point (or the whole episode), normalised, and in training pre-padded with a random-length noise
+prefix, so the history length does not reveal how far the episode got. Task files are sampled with
+inverse-frequency weights so a small task is not drowned by a large one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset, WeightedRandomSampler
+
+from fmvla.data import store
+from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+
+
+@dataclass
+class History:
+    task: str
+    demo: str
+    frames: np.ndarray  # (T, C) float64 at `rate`, resampled + EMA, not yet normalised
+
+
+def _stream(f: h5py.File, path: str, demo: str, stream: str, arm: str) -> tuple[np.ndarray, float]:
+    g = f["data"][demo]
+    if stream == "wrench":
+        key = f"wrench/{arm}"
+        rate = float(f["data"].attrs["wrench_freq"])
+    elif stream == "joint_state":
+        key = "obs/joint_state"
+        rate = float(f["data"].attrs["control_freq"])
+    else:
+        raise ValueError(f"stream must be 'wrench' or 'joint_state', got {stream!r}")
+    if key not in g:
+        raise store.DatasetError(f"{path}: {demo} has no '{key}' (a dataset without {stream} cannot train this VAE)")
+    x = g[key][()].astype(np.float64)
+    if x.ndim != 2 or x.shape[0] == 0:
+        raise store.DatasetError(f"{path}: {demo} '{key}' must be a non-empty (N, C) array, got {x.shape}")
+    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    if bad.size:
+        raise store.DatasetError(f"{path}: {demo} '{key}' has NaN/inf at sample {int(bad[0])}")
+    return x, rate
+
+
+def load_histories(paths, *, stream: str = "wrench", arm: str = "right", rate: float = 30.0,
+                   ema_alpha: float = 0.3, split: str = "train") -> list[History]:
+    """Every demo of the given split (mask/train or mask/valid) of every file, processed up to EMA."""
+    out = []
+    for path in paths:
+        store.validate_dataset(path)  # clear errors for missing/corrupt files and keys first
+        with h5py.File(path, "r") as f:
+            task = str(f["data"].attrs["task"])
+            demos = [d.decode() for d in f[f"mask/{split}"][()]]
+            for demo in demos:
+                x, in_rate = _stream(f, str(path), demo, stream, arm)
+                out.append(History(task, demo, ema(resample_causal(x, in_rate, rate), ema_alpha)))
+    if not out:
+        raise ValueError(f"no '{split}' demos in {list(map(str, paths))}")
+    return out
+
+
+def fit_normalizer(histories: list[History]) -> QuantileNormalizer:
+    return QuantileNormalizer.fit(np.concatenate([h.frames for h in histories], axis=0))
+
+
+def inverse_frequency_weights(histories: list[History]) -> torch.Tensor:
+    """Per-item sampling weights so that every task is drawn equally often."""
+    counts: dict[str, int] = {}
+    for h in histories:
+        counts[h.task] = counts.get(h.task, 0) + 1
+    return torch.tensor([1.0 / counts[h.task] for h in histories], dtype=torch.double)
+
+
+def task_balanced_sampler(histories: list[History], num_samples: int, seed: int = 0) -> WeightedRandomSampler:
+    return WeightedRandomSampler(inverse_frequency_weights(histories), num_samples, replacement=True,
+                                 generator=torch.Generator().manual_seed(seed))
+
+
+class HistoryDataset(Dataset):
+    """Items: a normalised history prefix (L, C) float32; training adds the noise pre-pad."""
+
+    def __init__(self, histories: list[History], normalizer: QuantileNormalizer, *, train: bool,
+                 whole_prob: float = 0.2, prepad_max: int = 1000, prepad_sigma: float = 0.05, seed: int = 0):
+        self.histories, self.normalizer, self.train = histories, normalizer, train
+        self.whole_prob, self.prepad_max, self.prepad_sigma = whole_prob, prepad_max, prepad_sigma
+        self.seed = seed
+        self._epoch_rng = np.random.default_rng(seed)
+
+    def __len__(self) -> int:
+        return len(self.histories)
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        rng = self._epoch_rng if self.train else np.random.default_rng([self.seed, i])
+        frames = self.histories[i].frames
+        cut = len(frames) if rng.random() < self.whole_prob else int(rng.integers(1, len(frames) + 1))
+        x = self.normalizer.normalize(frames[:cut])
+        if self.train and self.prepad_max > 0:  # never at inference: the paper disables it there
+            x = noise_prepad(x, rng, self.prepad_max, self.prepad_sigma)
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+
+def pad_collate(items: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-pad to the longest item: frames (B, L, C) and mask (B, L), True on real frames."""
+    longest = max(len(x) for x in items)
+    frames = torch.zeros(len(items), longest, items[0].shape[1])
+    mask = torch.zeros(len(items), longest, dtype=torch.bool)
+    for b, x in enumerate(items):
+        frames[b, : len(x)] = x
+        mask[b, : len(x)] = True
+    return frames, mask
