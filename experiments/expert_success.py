@@ -36,13 +36,21 @@ def _episode(seed):
 
 def time_leak(results, bin_s: float = 1.0) -> tuple[float, float, int]:
     """How well elapsed time alone predicts the events so far at the expert's same-looking waypoints
-    (phases named dwell_<k>, k = events so far): majority class per time bin, fitted on even seeds and
-    scored on odd seeds, against always guessing the most common class of the fitting half."""
+    (phases named dwell_<k>, k = events so far): majority class per time bin, fitted on one half of the
+    seeds and scored on the other, against always guessing the fitting half's most common class.
+
+    Targets cycle with the seed, so the halves are even/odd seeds when the number of targets is odd
+    (buttons, wipe: 3) and alternating seed pairs when it is even (cups: 2); each half then holds every
+    target."""
+    period = len({r[1] for r in results})
+    stride = 1 if period % 2 else 2
+
     def waypoints(rows):
         return [(t, int(name.split("_")[1])) for r in rows for name, t in r[6]
                 if name.startswith("dwell_") and name.split("_")[1].isdigit()]
 
-    fit, test = waypoints(results[0::2]), waypoints(results[1::2])
+    fit = waypoints([r for r in results if (r[0] // stride) % 2 == 0])
+    test = waypoints([r for r in results if (r[0] // stride) % 2 == 1])
     if not fit or not test:
         return float("nan"), float("nan"), 0
     bins = defaultdict(Counter)
