@@ -28,7 +28,7 @@ def main(cfg: DictConfig) -> float:
     if cfg.plot_first and not report.already_complete:
         from fmvla.viz.wrench_plot import plot_demo_wrench
 
-        print(f"plot: {plot_demo_wrench(cfg.out, 0)}")
+        print(f"plot: {plot_demo_wrench(cfg.out, 0, channel=cfg.plot_channel)}")
     return report.success_rate
 
 

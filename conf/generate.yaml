@@ -11,7 +11,8 @@ render: false  # cameras during generation (slow); `fmvla rerender` adds images 
 overwrite: false
 valid_fraction: 0.1
 progress: true
-plot_first: false  # also plot demo 0's wrench to <out stem>_demo_0_fnorm.png
+plot_first: false  # also plot demo 0's wrench (channel plot_channel) next to the dataset
+plot_channel: fz  # fx fy fz tx ty tz fnorm tnorm: a press pushes along the sensor's z
 
 hydra:
   run:
