@@ -100,7 +100,6 @@ class WipeEnv(BimanualWrenchEnv):
         sponge_y_range: tuple[float, float] = (-0.36, -0.30),
         rim_zone: float = 0.045,
         contact_gap_s: float = 0.15,
-        pinch_axis: str = "x",
         **kwargs,
     ):
         bad = [t for t in targets if t not in ROUND_WORDS]
@@ -113,9 +112,6 @@ class WipeEnv(BimanualWrenchEnv):
         self.sponge_x_range, self.sponge_y_range = tuple(sponge_x_range), tuple(sponge_y_range)
         self.rim_zone = float(rim_zone)
         self.contact_gap_s = float(contact_gap_s)
-        if pinch_axis not in ("x", "y"):
-            raise ValueError(f"pinch_axis must be 'x' or 'y', got {pinch_axis!r}")
-        self.pinch_axis = pinch_axis  # along which world axis the expert's fingers squeeze the sponge
         super().__init__(**kwargs)
 
     # ---------------------------------------------------------------- scene
@@ -277,7 +273,7 @@ class WipeEnv(BimanualWrenchEnv):
 
     def _task_step(self):
         opening = self.gripper_openings()[0]
-        width = 2 * self.SPONGE_HALF[0 if self.pinch_axis == "x" else 1] / 0.08
+        width = 2 * self.SPONGE_HALF[0] / 0.08  # the fingers (closing along world x) squeeze its long sides
         if not self.welded and self.sponge_grasped() and opening < width + 0.02:
             self._set_grasp_weld(True)
         elif self.welded and opening > width + 0.08:

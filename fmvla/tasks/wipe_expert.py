@@ -12,12 +12,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from fmvla.tasks.expert_base import DOWN, GRIP_CLOSE, GRIP_OPEN, HandTarget, PhaseExpert, bimanual_action, hand_pos
+from fmvla.tasks.expert_base import GRIP_CLOSE, GRIP_OPEN, HandTarget, PhaseExpert, bimanual_action, hand_pos
 from fmvla.utils import dataclass_from_dict
-
-# Hand pointing down, turned 90 deg about the vertical: the fingers pinch along world y instead of x
-# (env option pinch_axis; the default x squeezes the sponge's long sides).
-DOWN_PINCH_Y = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) @ DOWN
 
 
 @dataclass(frozen=True)
@@ -50,13 +46,12 @@ class WipeExpert(PhaseExpert):
         self.rounds = env.target if cfg.rounds is None else int(cfg.rounds)
         self.grip = GRIP_OPEN
         self.hold_target = hand_pos(env, "right")
-        self.hand_rot = DOWN_PINCH_Y if env.pinch_axis == "y" else DOWN
         self.press = u(*cfg.press)
         self.reach = u(*cfg.stroke_reach)
         sponge = env.sponge_pos()
         above_sponge = sponge + (0.0, 0.0, 0.09)
         plan = [
-            ("start", self._wait(self.seconds(*cfg.start_delay_s))),  # the hand turns to DOWN_PINCH_Y here
+            ("start", self._wait(self.seconds(*cfg.start_delay_s))),
             ("to_sponge", self._goto(above_sponge, tol=0.004)),
             # grasp the upper part: the sponge must stick out below the fingertips to wipe with it
             ("descend", self._goto(sponge + (0.0, 0.0, 0.016), tol=0.003)),
@@ -97,7 +92,6 @@ class WipeExpert(PhaseExpert):
 
     # ------------------------------------------------------------------ phases
     def _action(self, target: HandTarget):
-        target.rot = self.hand_rot
         return bimanual_action(self.env, target, self.left_idle())
 
     def hold_action(self):
