@@ -43,8 +43,9 @@ run: install ## quickstart: generate a small buttons dataset, validate it and pl
 	$(PY) generate.py task=buttons num_demos=6 out=data/quickstart/buttons.hdf5 overwrite=true plot_first=true
 	$(PY) -m fmvla.cli inspect data/quickstart/buttons.hdf5
 
-bench: install ## benchmarks per task: env steps/s (cameras off / three 64x64 cameras) and demos/min
+bench: install ## benchmarks: env steps/s and demos/min per task; streaming vs full Force-VAE encode per call
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups
+	$(PY) experiments/bench_vae_streaming.py
 
 clean: ## remove generated data, outputs and caches (keeps .venv)
 	rm -rf data outputs multirun wandb .cache .pytest_cache .ruff_cache

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from fmvla.paths import CONF_DIR
 
@@ -21,3 +21,20 @@ def task_config(task: str) -> DictConfig:
 def task_env_and_expert_kwargs(task: str) -> tuple[dict, dict]:
     cfg = task_config(task)
     return OmegaConf.to_container(cfg.env, resolve=True), OmegaConf.to_container(cfg.expert, resolve=True)
+
+
+def compose_train_config(overrides=(), output_dir=None) -> DictConfig:
+    """`train.yaml` + overrides as `python train.py ...` would compose it, usable outside a Hydra run.
+
+    The `${hydra:...}` interpolations need a live HydraConfig, so it is set here; `output_dir`
+    replaces the timestamped run folder (tests and scripts pass a temporary one)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=list(overrides), return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        del cfg["hydra"]  # like a real run: the job's config has no hydra node
+    if output_dir is not None:
+        cfg.paths.output_dir = str(output_dir)
+    return cfg

@@ -9,6 +9,7 @@ inverse-frequency weights so a small task is not drowned by a large one.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 
 import h5py
@@ -69,12 +70,15 @@ def fit_normalizer(histories: list[History]) -> QuantileNormalizer:
     return QuantileNormalizer.fit(np.concatenate([h.frames for h in histories], axis=0))
 
 
+def task_weights(tasks: list[str]) -> torch.Tensor:
+    """Weight 1 / (items of its task) per item, so that every task is drawn equally often."""
+    counts = Counter(tasks)
+    return torch.tensor([1.0 / counts[t] for t in tasks], dtype=torch.double)
+
+
 def inverse_frequency_weights(histories: list[History]) -> torch.Tensor:
     """Per-item sampling weights so that every task is drawn equally often."""
-    counts: dict[str, int] = {}
-    for h in histories:
-        counts[h.task] = counts.get(h.task, 0) + 1
-    return torch.tensor([1.0 / counts[h.task] for h in histories], dtype=torch.double)
+    return task_weights([h.task for h in histories])
 
 
 def task_balanced_sampler(histories: list[History], num_samples: int, seed: int = 0) -> WeightedRandomSampler:

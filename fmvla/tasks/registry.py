@@ -16,6 +16,9 @@ TASKS: dict[str, tuple[str, str]] = {
     "cups": ("fmvla.tasks.cups:CupsEnv", "fmvla.tasks.cups_expert:CupsExpert"),
 }
 
+# The event whose running count is the task's memory: what a policy must remember to act right.
+MEMORY_EVENT: dict[str, str] = {"buttons": "click", "wipe": "round", "cups": "lift"}
+
 
 def _load(ref: str):
     module, name = ref.split(":")

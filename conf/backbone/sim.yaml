@@ -1,0 +1,31 @@
+# CPU-scale pi0.5 backbone: same architecture as pi05.yaml, small enough to train from scratch on 2 cores.
+# Read by fmvla.modules.pi05.config.backbone_preset("sim"): the one source of these numbers.
+vision:  # SigLIP-style ViT
+  image_size: 64  # px, square
+  patch_size: 16  # -> 16 patch tokens per image
+  width: 128
+  depth: 4
+  heads: 4
+  mlp_dim: 256
+  layer_norm_eps: 1.0e-6
+  temporal_every: 4  # pi-MEM: causal temporal attention after the spatial attention of layers 3, 7, ...
+lm:  # PaliGemma's Gemma (the prefix stream)
+  width: 128
+  depth: 4
+  heads: 4
+  kv_heads: 1  # multi-query attention, as Gemma 2B
+  head_dim: 32
+  mlp_dim: 256
+  rms_eps: 1.0e-6
+  rope_theta: 10000.0
+  vocab_size: 259  # fmvla.modules.pi05.tokenizer.ByteTokenizer: 256 bytes + pad/bos/eos
+expert:  # the action expert (the suffix stream): same depth/heads/kv_heads/head_dim as lm, own width
+  width: 96
+  depth: 4
+  heads: 4
+  kv_heads: 1
+  head_dim: 32
+  mlp_dim: 256
+  rms_eps: 1.0e-6
+  rope_theta: 10000.0
+  vocab_size: 0  # the expert has no token embedding

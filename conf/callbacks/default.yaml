@@ -1,0 +1,12 @@
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: best
+  monitor: ${optimized_metric}
+  mode: ${monitor_mode}
+  save_last: true
+  save_top_k: 1
+  auto_insert_metric_name: false
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: step

@@ -1,0 +1,17 @@
+# Stage 2: training windows of the task's dataset; the memory variant picks what an item carries
+_target_: fmvla.data.vla_datamodule.VLADataModule
+memory: ${memory}
+obs: ${obs.kind}
+cameras: ${obs.cameras}
+horizon: ${model.policy.horizon}
+data_dir: ${paths.data_dir}
+tasks: [ "${task.name}" ]
+files: null
+batch_size: 32  # paper: global batch 32
+val_batch_size: 32
+steps_per_epoch: 1000
+val_items: 256  # fixed, evenly spread validation windows
+num_workers: 2
+prepad_max_frames: 1000
+prepad_sigma: 0.05
+seed: ${seed}

@@ -1,0 +1,7 @@
+# architecture ablation: a single-layer GRU (6 -> 256) over the same wrench history, trained end to end
+defaults:
+  - none
+name: gru
+long_history: force
+encoder: gru
+state_window: true

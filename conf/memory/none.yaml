@@ -1,0 +1,19 @@
+# pi0.5: the current observation only (Table 1 "pi0.5")
+name: none
+long_history: none
+encoder: none
+vae_checkpoint: null
+state_window: false
+state_window_s: 0.9  # FM-VLA's short joint-state window: 10 taps over 0.9 s
+state_taps: 10
+gru_hidden: 256
+qformer_queries: 8
+qformer_layers: 8
+qformer_heads: 8
+qformer_width: 256
+force_window: false
+force_window_s: 0.9  # TA-VLA: 10 wrench taps over 0.9 s
+force_taps: 10
+force_loss_weight: 0.1
+visual_frames: 1
+visual_stride_s: 1.5

@@ -1,0 +1,29 @@
+# The paper's Force-VAE (appendix: Force-VAE pretraining hyperparameters)
+_target_: fmvla.lit.vae_module.HistoryVAEModule
+kind: force_vae
+net:
+  in_dim: 6
+  width: 384
+  num_latents: 8  # K: the token ablation is K in {4, 8, 16, 32}
+  latent_dim: 96  # d_z
+  fourier_bands: 32
+  fourier_max_freq: 1500.0
+  max_frames: 20000  # fixed position scale (11 min at 30 Hz): a frame's encoding never changes as history grows
+  enc_cross_blocks: 2
+  enc_cross_head_dim: 64
+  self_blocks: 10
+  self_heads: 8
+  self_head_dim: 32
+  dec_cross_blocks: 2
+  dec_heads: 8
+  mlp_ratio: 4
+  dropout: 0.1
+  input_dropout: 0.2
+beta: 1.0e-3
+free_bits: 0.5  # nats per latent dimension
+lr: 3.0e-4
+betas: [0.9, 0.95]
+weight_decay: 0.01  # not stated by the paper: torch's AdamW default
+warmup_steps: 1000
+decode_frames: null  # null: reconstruct every frame; N: a random subset of N frames per item (CPU presets)
+plot_every_n_epochs: 1

@@ -1,0 +1,20 @@
+# Stage 2: the pi0.5-style policy (fmvla.policy) with the memory variant of the `memory` group
+_target_: fmvla.lit.vla_module.VLAModule
+policy:
+  obs: ${obs.kind}
+  cameras: ${obs.cameras}
+  image_dropout: ${obs.image_dropout}
+  state_bins: 256
+  state_tokens: embedding  # embedding: a token per discretised state dim; text: spelled in the prompt (pi0.5)
+  action_pad_dim: 32  # the loss covers only the env's real action dims (14); the rest are padding
+  horizon: 30  # H
+  max_text_tokens: 80  # the byte tokenizer spells the longest instruction (wipe) in ~75 tokens
+  flow_steps: 10  # Euler steps at inference
+  time_beta: [1.5, 1.0]
+  time_min: 0.001
+  memory: ${memory}
+backbone: ${backbone}
+lr: 5.0e-5  # paper (Table 5): AdamW, 1k warm-up, peak 5e-5, no decay
+betas: [0.9, 0.95]
+weight_decay: 1.0e-10  # openpi's AdamW default
+warmup_steps: 1000

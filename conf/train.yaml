@@ -1,0 +1,26 @@
+# The one training entry:  python train.py +experiment=<name>   (experiments: conf/experiment/)
+#   Stage 1:  python train.py +experiment=vae_stage1        (paper recipe; vae_stage1_cpu: 2-core CPU preset)
+#   Stage 2:  python train.py +experiment=paper/fm_vla task=buttons   (+preset=sim: the CPU sizes and budget)
+# `experiment` is not in these defaults on purpose: an experiment file overrides groups and values.
+defaults:
+  - task: buttons
+  - paths: default
+  - data: history
+  - model: force_vae
+  - backbone: sim  # Stage 2 only: sim (CPU) | pi05 (real sizes)
+  - obs: rgb  # Stage 2 only: rgb | lowdim
+  - memory: none  # Stage 2 only: none | fm_vae | force_only | state_only | gru | qformer | ta_vla | pi_mem
+  - trainer: default
+  - logger: default
+  - callbacks: default
+  - hydra: default
+  - _self_
+
+name: train  # run name: output folder, wandb run name and group (experiments set it)
+stage: stage1  # wandb job_type
+seed: 0
+tags: []
+ckpt_path: null  # resume a run from this Lightning checkpoint
+optimized_metric: valid/recon  # what train.py returns (sweepers minimise/maximise it)
+monitor_mode: min
+publish_to: null  # also copy the best checkpoint here (Stage 1 publishes the encoder Stage 2 reads)

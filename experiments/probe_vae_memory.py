@@ -1,0 +1,167 @@
+"""Does the Force-VAE latent carry the memory? A linear probe on frozen posterior means.
+
+On held-out episodes (the files' mask/valid: never seen in Stage-1 training), cut every episode every
+`--stride-s` seconds, encode the history up to the cut with the checkpoint's frozen encoder, and fit a
+multinomial logistic-regression probe that predicts the number of memory events so far (clicks for
+buttons, rounds for wipe, cup lifts for cups). Accuracy is 2-fold cross-validated over EPISODES (no
+episode is in both the probe's train and test half). Baselines, same probe and folds:
+  length   the history length alone (frames, and its log): what a length-leaking encoder could use
+  random   a randomly initialised encoder of the same architecture and normaliser
+  majority always the most frequent count
+
+  python experiments/probe_vae_memory.py --ckpt outputs/vae_stage1_cpu/<run>/checkpoints/last.ckpt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fmvla.data.history_dataset import pad_collate  # noqa: E402
+from fmvla.modules.force_vae import ForceVAE  # noqa: E402
+from fmvla.modules.history_encoder import FrozenHistoryEncoder, load_history_encoder  # noqa: E402
+from fmvla.tasks.registry import MEMORY_EVENT  # noqa: E402
+
+
+def frames_at(obs_wrench_index: np.ndarray, in_rate: float, rate: float) -> np.ndarray:
+    """Number of processed frames that exist at each obs (same count rule as resample_causal)."""
+    return np.floor(obs_wrench_index * rate / in_rate + 1e-9).astype(int) + 1
+
+
+def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float):
+    """(processed prefix list, events-so-far labels, episode ids, task names) over every cut."""
+    p = enc.pipeline
+    if p["stream"] != "wrench":
+        raise SystemExit("this probe reads wrench histories; the checkpoint's stream is " + p["stream"])
+    prefixes, labels, episodes, tasks = [], [], [], []
+    for path in files:
+        with h5py.File(path, "r") as f:
+            task = str(f["data"].attrs["task"])
+            control = float(f["data"].attrs["control_freq"])
+            event = MEMORY_EVENT[task]
+            for demo in (d.decode() for d in f[f"mask/{split}"][()]):
+                g = f["data"][demo]
+                full = enc.process(g[f"wrench/{p['arm']}"][()])  # causal: a prefix of it = processing the prefix
+                counts = g[f"events/{event}"][()]
+                n_frames = frames_at(g["wrench/obs_index"][()], p["in_rate"], p["rate"])
+                for t in range(0, len(counts), max(int(round(stride_s * control)), 1)):
+                    prefixes.append(full[: n_frames[t]])
+                    labels.append(int(counts[t]))
+                    episodes.append(f"{path}:{demo}")
+                    tasks.append(task)
+    return prefixes, np.array(labels), np.array(episodes), np.array(tasks)
+
+
+@torch.no_grad()
+def encode_all(enc: FrozenHistoryEncoder, prefixes, batch_size: int = 32) -> np.ndarray:
+    out = []
+    order = np.argsort([len(x) for x in prefixes])  # similar lengths together: less padding
+    for i in range(0, len(order), batch_size):
+        idx = order[i: i + batch_size]
+        frames, mask = pad_collate([torch.from_numpy(prefixes[j]).float() for j in idx])
+        out.append((idx, enc.encode_frames(frames, mask).flatten(1).numpy()))
+    feats = np.zeros((len(prefixes), out[0][1].shape[1]))
+    for idx, f in out:
+        feats[idx] = f
+    return feats
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, classes: int, l2: float = 1e-2, iters: int = 300):
+    """Multinomial logistic regression on standardised features (full-batch L-BFGS)."""
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    xt = torch.tensor((x - mean) / std, dtype=torch.float64)
+    yt = torch.tensor(y)
+    w = torch.zeros(x.shape[1], classes, dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(classes, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=iters, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(xt @ w + b, yt) + l2 * w.pow(2).sum()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return lambda z: ((torch.tensor((z - mean) / std) @ w + b).argmax(1)).numpy()
+
+
+def cross_validated_accuracy(x, y, episodes, folds: int = 2, seed: int = 0) -> float:
+    unique = np.unique(episodes)
+    rng = np.random.default_rng(seed)
+    fold_of = dict(zip(rng.permutation(unique), np.arange(len(unique)) % folds))
+    fold = np.array([fold_of[e] for e in episodes])
+    classes = int(y.max()) + 1
+    correct = 0
+    for k in range(folds):
+        train, test = fold != k, fold == k
+        predict = fit_logistic(x[train], y[train], classes)
+        correct += int((predict(x[test]) == y[test]).sum())
+    return correct / len(y)
+
+
+def length_features(prefixes) -> np.ndarray:
+    n = np.array([len(x) for x in prefixes], dtype=float)
+    return np.stack([n, np.log(n)], axis=1)
+
+
+def random_encoder_like(enc: FrozenHistoryEncoder, seed: int) -> FrozenHistoryEncoder:
+    torch.manual_seed(seed)
+    return FrozenHistoryEncoder(ForceVAE(enc.vae.cfg), enc.pipeline, "random")
+
+
+def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
+    enc = load_history_encoder(ckpt)
+    files = files or enc.pipeline["files"]
+    prefixes, labels, episodes, tasks = probe_samples(enc, files, split, stride_s)
+    feats = {"force_vae": encode_all(enc, prefixes), "random_encoder": encode_all(random_encoder_like(enc, seed),
+                                                                                prefixes),
+             "length": length_features(prefixes)}
+    results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "tasks": {}}
+    for task in sorted(set(tasks)):
+        sel = tasks == task
+        y, ep = labels[sel], episodes[sel]
+        row = {"samples": int(sel.sum()), "episodes": int(len(np.unique(ep))),
+               "majority": float(np.bincount(y).max() / len(y))}
+        for name, x in feats.items():
+            row[name] = cross_validated_accuracy(x[sel], y, ep, seed=seed)
+        results["tasks"][task] = row
+    return results
+
+
+def format_table(results: dict) -> str:
+    lines = ["| task | episodes | cuts | Force-VAE probe | history length | random encoder | majority |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for task, r in results["tasks"].items():
+        lines.append(f"| {task} | {r['episodes']} | {r['samples']} | {100 * r['force_vae']:.1f}% | "
+                     f"{100 * r['length']:.1f}% | {100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ckpt", required=True, help="Stage-1 checkpoint (train.py +experiment=vae_stage1*)")
+    ap.add_argument("--files", nargs="*", help="datasets (default: the files the VAE was trained on)")
+    ap.add_argument("--split", default="valid", help="mask/<split> episodes to probe (default: held out)")
+    ap.add_argument("--stride-s", type=float, default=0.5, help="seconds between cut points")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", help="also write the results JSON here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(max(torch.get_num_threads(), 1))
+    results = run(args.ckpt, args.files, args.split, args.stride_s, args.seed)
+    print(format_table(results))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()

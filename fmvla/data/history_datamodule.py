@@ -1,0 +1,127 @@
+"""LightningDataModule of Stage 1: long wrench (or joint-state) histories pooled over task files.
+
+Train/valid come from each file's mask/train and mask/valid; the normaliser is fitted on the training
+split only and travels with the checkpoint. Training draws `steps_per_epoch * batch_size` items per
+epoch with inverse-frequency task weights (random cut + noise pre-pad each draw); validation is a
+fixed set of deterministic cuts with no pre-pad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import lightning as L
+import numpy as np
+from torch.utils.data import DataLoader
+
+from fmvla.data.history_dataset import (
+    History,
+    HistoryDataset,
+    fit_normalizer,
+    load_histories,
+    pad_collate,
+    task_balanced_sampler,
+)
+from fmvla.data.wrench_pipeline import QuantileNormalizer
+from fmvla.tasks.registry import MEMORY_EVENT
+
+
+def dataset_files(data_dir: str | Path, tasks, files=None) -> list[Path]:
+    """Explicit `files`, else <data_dir>/<task>.hdf5 per task; a missing file says how to make it."""
+    paths = [Path(p) for p in files] if files else [Path(data_dir) / f"{t}.hdf5" for t in tasks]
+    if not paths:
+        raise ValueError("data: give `tasks` (files <data_dir>/<task>.hdf5) or `files`")
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"data: dataset file {p} does not exist; make it with "
+                                    f"`python generate.py task={p.stem} out={p}`")
+    return paths
+
+
+@dataclass
+class PlotExample:
+    """A whole held-out episode for reconstruction plots: normalised frames + memory-event frames."""
+
+    label: str
+    frames: np.ndarray  # (T, C) normalised
+    event_frames: np.ndarray  # frame indices of the task's memory events
+
+
+class HistoryDataModule(L.LightningDataModule):
+    def __init__(self, *, data_dir: str = "data", tasks=("buttons", "wipe", "cups"), files=None,
+                 stream: str = "wrench", arm: str = "right", rate: float = 30.0, ema_alpha: float = 0.3,
+                 batch_size: int = 512, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
+                 num_workers: int = 0, whole_prob: float = 0.2, prepad_max: int = 1000,
+                 prepad_sigma: float = 0.05, seed: int = 0):
+        super().__init__()
+        self.paths = dataset_files(data_dir, tasks, files)
+        self.stream, self.arm, self.rate, self.ema_alpha = stream, arm, float(rate), float(ema_alpha)
+        self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or min(batch_size, 64))
+        self.steps_per_epoch, self.num_workers, self.seed = int(steps_per_epoch), int(num_workers), int(seed)
+        self.item_kwargs = dict(whole_prob=whole_prob, prepad_max=int(prepad_max), prepad_sigma=float(prepad_sigma))
+        self.normalizer: QuantileNormalizer | None = None
+        self.train_histories: list[History] = []
+        self.valid_histories: list[History] = []
+
+    # ----------------------------------------------------------------- setup
+    def setup(self, stage: str | None = None) -> None:
+        if self.normalizer is not None:
+            return
+        load = dict(stream=self.stream, arm=self.arm, rate=self.rate, ema_alpha=self.ema_alpha)
+        self.train_histories = load_histories(self.paths, split="train", **load)
+        self.valid_histories = load_histories(self.paths, split="valid", **load)
+        self.normalizer = fit_normalizer(self.train_histories)
+
+    @property
+    def channels(self) -> int:
+        self.setup()
+        return int(self.train_histories[0].frames.shape[1])
+
+    def pipeline(self) -> dict:
+        """Everything needed to turn a raw stream into the encoder's input: saved in the checkpoint."""
+        self.setup()
+        with h5py.File(self.paths[0], "r") as f:  # the raw stream's rate (100 Hz wrench, 20 Hz joint state)
+            in_rate = float(f["data"].attrs["wrench_freq" if self.stream == "wrench" else "control_freq"])
+        return {"stream": self.stream, "arm": self.arm, "in_rate": in_rate, "rate": self.rate,
+                "ema_alpha": self.ema_alpha,
+                "channels": self.channels, "normalizer": self.normalizer.state_dict(),
+                "tasks": sorted({h.task for h in self.train_histories}),
+                "files": [str(p) for p in self.paths]}
+
+    def model_kwargs(self) -> dict:
+        """What the model must carry in its checkpoint (see fmvla.training)."""
+        return {"pipeline": self.pipeline()}
+
+    # ----------------------------------------------------------------- loaders
+    def train_dataloader(self) -> DataLoader:
+        ds = HistoryDataset(self.train_histories, self.normalizer, train=True, seed=self.seed, **self.item_kwargs)
+        sampler = task_balanced_sampler(self.train_histories, self.steps_per_epoch * self.batch_size, self.seed)
+        return DataLoader(ds, batch_size=self.batch_size, sampler=sampler, collate_fn=pad_collate,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def val_dataloader(self) -> DataLoader:
+        ds = HistoryDataset(self.valid_histories, self.normalizer, train=False, seed=self.seed, **self.item_kwargs)
+        return DataLoader(ds, batch_size=self.val_batch_size, shuffle=False, collate_fn=pad_collate,
+                          num_workers=self.num_workers)
+
+    # ----------------------------------------------------------------- plots
+    def plot_examples(self, per_task: int = 1) -> list[PlotExample]:
+        """The first `per_task` held-out episodes of each task, whole, with their memory events."""
+        self.setup()
+        out, seen = [], {}
+        by_file = {}
+        for h in self.valid_histories:
+            if seen.get(h.task, 0) >= per_task:
+                continue
+            seen[h.task] = seen.get(h.task, 0) + 1
+            by_file.setdefault(h.task, []).append(h)
+        for path in self.paths:
+            with h5py.File(path, "r") as f:
+                task = str(f["data"].attrs["task"])
+                for h in by_file.get(task, []):
+                    times = f["data"][h.demo].get(f"event_times/{MEMORY_EVENT.get(task, '')}")
+                    frames = np.round(np.asarray(times[()] if times is not None else []) * self.rate).astype(int)
+                    out.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames), frames))
+        return out

@@ -1,0 +1,113 @@
+"""LightningDataModule of Stage 2: training windows for the policy, fields chosen by the memory config.
+
+The memory variant decides what an item carries (force history, state history, state window, TA-VLA
+wrench windows, pi-MEM visual history). A frozen VAE brings its own normaliser for the stream it
+reads (the Stage-1 training split's statistics), so the policy sees its memory input exactly as the
+VAE was trained; every other statistic is fitted on this data's training split.
+"""
+
+from __future__ import annotations
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from fmvla.data.history_datamodule import dataset_files
+from fmvla.data.vla_dataset import (
+    VLAWindowDataset,
+    WindowConfig,
+    fit_vla_normalizers,
+    normalizers_state_dict,
+    vla_collate,
+)
+from fmvla.data.wrench_pipeline import QuantileNormalizer
+from fmvla.modules.history_encoder import load_history_encoder
+from fmvla.policy.config import MemoryConfig
+from fmvla.utils import dataclass_from_dict
+
+
+def window_fields(memory: MemoryConfig) -> set[str]:
+    fields = set()
+    if memory.long_history == "force":
+        fields.add("force_history")
+    if memory.long_history == "joint_state":
+        fields.add("state_history")
+    if memory.state_window:
+        fields.add("state_window")
+    if memory.force_window:
+        fields.add("ta_vla")
+    if memory.visual_frames > 1:
+        fields.add("visual_history")
+    return fields
+
+
+def window_config(memory: MemoryConfig, *, obs: str, cameras, horizon: int, **overrides) -> WindowConfig:
+    """The dataset's WindowConfig for a memory variant (the policy's time settings are the one source)."""
+    return WindowConfig(fields=window_fields(memory), obs=obs, cams=tuple(cameras), action_horizon=horizon,
+                        state_window_s=memory.state_window_s, state_taps=memory.state_taps,
+                        wrench_window_s=memory.force_window_s, wrench_taps=memory.force_taps,
+                        visual_history_frames=memory.visual_frames, visual_stride_s=memory.visual_stride_s,
+                        **overrides)
+
+
+class VLADataModule(L.LightningDataModule):
+    def __init__(self, *, memory: dict, obs: str = "rgb", cameras=("head", "right_wrist", "left_wrist"),
+                 horizon: int = 30, data_dir: str = "data", tasks=("buttons",), files=None,
+                 batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
+                 val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
+                 prepad_sigma: float = 0.05):
+        super().__init__()
+        self.paths = dataset_files(data_dir, tasks, files)
+        self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
+        self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
+                                    prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma))
+        self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
+        self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)
+        self.num_workers, self.seed = int(num_workers), int(seed)
+        self.normalizers: dict[str, QuantileNormalizer] | None = None
+        self.train_set = self.valid_set = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.normalizers is not None:
+            return
+        norms = fit_vla_normalizers(self.paths, self.window)
+        if self.memory.encoder == "vae":  # the frozen VAE's own statistics for the stream it reads
+            vae = load_history_encoder(self.memory.vae_checkpoint)
+            key = "wrench" if self.memory.long_history == "force" else "joint_history"
+            norms[key] = vae.normalizer
+        self.normalizers = norms
+        self.train_set = VLAWindowDataset(self.paths, "train", self.window, norms, train=True, seed=self.seed)
+        self.valid_set = VLAWindowDataset(self.paths, "valid", self.window, norms, train=False, seed=self.seed)
+
+    def data_meta(self) -> dict:
+        """Facts about the data the policy and its checkpoint need (shapes, rates, statistics, windows)."""
+        self.setup()
+        item = self.train_set[0]
+        with_files = {"files": [str(p) for p in self.paths], "tasks": sorted({d.task for d in self.train_set.demos})}
+        lowdim = item["object_state"].shape[-1] if "object_state" in item else 0
+        return {"lowdim_dim": int(lowdim), "action_dim": int(item["actions"].shape[-1]),
+                "state_dim": int(item["state"].shape[-1]), "control_freq": float(self.train_set.demos[0].control_rate),
+                "wrench_freq": float(self.train_set.demos[0].wrench_rate),
+                "normalizers": normalizers_state_dict(self.normalizers), "window": self.window_dict(), **with_files}
+
+    def window_dict(self) -> dict:
+        w = self.window
+        return {k: (sorted(v) if isinstance(v, frozenset) else list(v) if isinstance(v, tuple) else v)
+                for k, v in vars(w).items()}
+
+    def model_kwargs(self) -> dict:
+        return {"data_meta": self.data_meta()}
+
+    def train_dataloader(self) -> DataLoader:
+        sampler = self.train_set.sampler(self.steps_per_epoch * self.batch_size, self.seed)
+        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=vla_collate,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def val_dataloader(self) -> DataLoader:
+        # a fixed, evenly spread subset of validation windows keeps validation cheap and comparable
+        n = len(self.valid_set)
+        step = max(n // max(self.val_items, 1), 1)
+        from torch.utils.data import Subset
+
+        subset = Subset(self.valid_set, list(range(0, n, step))[: self.val_items])
+        return DataLoader(subset, batch_size=self.val_batch_size, shuffle=False, collate_fn=vla_collate,
+                          num_workers=self.num_workers)

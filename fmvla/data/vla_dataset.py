@@ -1,0 +1,527 @@
+"""Stage-2 training windows: one item per (demo, obs step t), carrying the context a memory variant needs.
+
+Every item has the action chunk from obs t, the current state, the observation and metadata; the fields
+of `WindowConfig.fields` add the variant's memory context (shapes at 20 Hz control, 30 Hz history rate,
+C = 6 x number of arms):
+
+    field           keys                                                   variants
+    (always)        actions (H, 14), action_pad_mask (H,), state (16,),    all
+                    object_state (D,) | images (V, 3, h, w), instruction,
+                    task, demo, path, target, t, events_so_far {name: ()}
+    force_history   force_history (L_t [+ pre-pad], C)                     fm_vae, force_only, gru, qformer
+    state_history   state_history (L_t [+ pre-pad], 16)                    state_only
+    state_window    state_window (taps, 16)                                fm_vae, gru, qformer, state_only
+    ta_vla          wrench_window (taps, C), future_wrench (H, C)          ta_vla
+    visual_history  object_state / images gain a leading K axis            pi_mem
+
+Actions. The stored actions are OSC_POSE deltas relative to the current end-effector pose (+ the gripper
+command), i.e. already pi0.5's "delta actions relative to the current state": nothing is subtracted here.
+Past the episode end a chunk is padded with the hold action (zero motion, the last gripper command: what
+the robot does once the task is over) and `action_pad_mask` is True on the real steps only.
+
+Normalisation. Actions, state (and state windows), object_state and the histories are quantile-normalised
+to [-1, 1] with statistics of the training split (`fit_vla_normalizers`); a checkpoint carries them as
+`normalizers_state_dict`. For a frozen Stage-1 encoder pass that checkpoint's normaliser as "wrench" (or
+"joint_history"), so the encoder sees exactly the frames it was trained on.
+
+Histories. Each demo's stream is processed once at load (`process_stream`: causal resample to 30 Hz, then
+causal EMA, as Stage 1 does) and sliced per item: the pipeline is causal, so the first `frames_at(...)`
+frames of the whole processed stream equal processing the prefix that existed at obs t. Training adds
+the random noise pre-pad; evaluation never does. The offset helpers (`tap_offsets`, `stride_offsets`,
+`frames_at`, `window_indices`, `future_sample_indices`) are pure so the online policy reuses them as is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset, WeightedRandomSampler
+
+from fmvla.data import store
+from fmvla.data.history_dataset import _stream, pad_collate, task_weights
+from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+
+FIELDS = ("force_history", "state_history", "state_window", "ta_vla", "visual_history")
+OBS_MODES = ("lowdim", "rgb")
+ACTION_DIM = 14
+GRIPPER_DIMS = (6, 13)  # per arm [dx, dy, dz, drx, dry, drz, gripper], right arm first
+VARIABLE_KEYS = ("force_history", "state_history")  # padded by vla_collate, with a <key>_mask
+SPLITS = ("train", "valid")
+
+# normaliser name -> the _Demo array it is fitted on
+NORM_SOURCES = {
+    "state": "joint_state",
+    "action": "actions",
+    "wrench": "wrench",
+    "joint_history": "joint_history",
+    "object_state": "object_state",
+}
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass
+class WindowConfig:
+    """What an item holds. Times in seconds (paper values); frame counts follow from the file's rates."""
+
+    fields: Sequence[str] = ("force_history", "state_window")  # FM-VLA; see the module docstring
+    obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state)
+    cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
+    arms: Sequence[str] = ("right",)  # wrist F/T streams, concatenated channel-wise in this order
+    action_horizon: int = 30  # H
+    state_window_s: float = 0.9
+    state_taps: int = 10
+    wrench_window_s: float = 0.9  # TA-VLA's short window
+    wrench_taps: int = 10
+    visual_history_frames: int = 5  # pi-MEM's K (1 = the current frame only)
+    visual_stride_s: float = 1.5
+    history_rate: float = 30.0  # Hz of the processed histories
+    ema_alpha: float = 0.3
+    prepad_max_frames: int = 1000  # noise pre-pad length ~ U{0..max} frames at history_rate (~10 s)
+    prepad_sigma: float = 0.05
+
+    def __post_init__(self):
+        # Hydra hands over ListConfigs: normalise to plain immutable containers first.
+        self.fields = frozenset(str(f) for f in self.fields)
+        self.cams, self.arms = tuple(str(c) for c in self.cams), tuple(str(a) for a in self.arms)
+        unknown = sorted(self.fields - set(FIELDS))
+        if unknown:
+            raise ValueError(f"WindowConfig.fields: unknown {unknown}; valid: {list(FIELDS)}")
+        if self.obs not in OBS_MODES:
+            raise ValueError(f"WindowConfig.obs must be one of {OBS_MODES}, got {self.obs!r}")
+        if self.obs == "rgb" and not self.cams:
+            raise ValueError("WindowConfig.cams: obs=rgb needs at least one camera")
+        if not self.arms or set(self.arms) - set(store.ARMS):
+            raise ValueError(f"WindowConfig.arms must be a non-empty subset of {store.ARMS}, got {self.arms}")
+        for name in ("action_horizon", "state_taps", "wrench_taps", "visual_history_frames"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    @property
+    def needs_wrench(self) -> bool:
+        return bool(self.fields & {"force_history", "ta_vla"})
+
+    @property
+    def needs_joint_history(self) -> bool:
+        return "state_history" in self.fields
+
+    def normalizer_keys(self) -> list[str]:
+        keys = ["state", "action"]
+        keys += ["wrench"] * self.needs_wrench + ["joint_history"] * self.needs_joint_history
+        return keys + ["object_state"] * (self.obs == "lowdim")
+
+
+# ----------------------------------------------------------------------------- pure window maths
+
+
+def tap_offsets(window_s: float, taps: int, rate: float) -> np.ndarray:
+    """`taps` step offsets spaced evenly over the last window_s seconds, oldest first, ending at 0.
+
+    0.9 s, 10 taps: at 20 Hz -18, -16, ..., 0 (stride 2); at 30 Hz -27, -24, ..., 0 (stride 3)."""
+    if taps < 1:
+        raise ValueError(f"taps must be >= 1, got {taps}")
+    steps_back = np.arange(taps - 1, -1, -1) / max(taps - 1, 1)  # 1 .. 0; a single tap is the current step
+    return np.round(-window_s * rate * steps_back).astype(np.int64)
+
+
+def stride_offsets(count: int, stride_s: float, rate: float) -> np.ndarray:
+    """`count` offsets stride_s apart ending at 0: pi-MEM's 5 frames at 1.5 s, 20 Hz -> -120, -90, ..., 0."""
+    stride = int(round(stride_s * rate))
+    return -stride * np.arange(count - 1, -1, -1, dtype=np.int64)
+
+
+def frames_at(sample_index, in_rate: float, out_rate: float):
+    """How many out_rate frames exist once input sample `sample_index` (0-based) is in: resample_causal's
+    floor((N - 1) * out / in) + 1 for N = sample_index + 1. Works on ints and integer arrays."""
+    n = np.floor(np.asarray(sample_index) * out_rate / in_rate + 1e-9).astype(np.int64) + 1
+    return int(n) if n.ndim == 0 else n
+
+
+def window_indices(current: int, offsets: np.ndarray, length: int) -> np.ndarray:
+    """current + offsets, clamped to [0, length): the start repeats the first frame, the end the last."""
+    return np.clip(current + np.asarray(offsets), 0, length - 1)
+
+
+def chunk_indices(t: int, horizon: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+    """Steps t .. t + H - 1 clamped to the episode, and a mask that is True on steps that exist."""
+    steps = t + np.arange(horizon)
+    return np.minimum(steps, length - 1), steps < length
+
+
+def future_sample_indices(obs_index: np.ndarray, t: int, horizon: int, num_samples: int,
+                          samples_per_step: int) -> np.ndarray:
+    """Newest wrench sample at obs t + h + 1 (after action t + h acted), h = 0..H-1.
+
+    Past the last obs the step grid is extended (the stream holds the samples after the final action),
+    then clamped to the last sample: the episode end repeats the final wrench."""
+    steps = t + 1 + np.arange(horizon)
+    last = len(obs_index) - 1
+    extended = obs_index[last] + (steps - last) * samples_per_step
+    idx = np.where(steps <= last, obs_index[np.minimum(steps, last)], extended)
+    return np.minimum(idx, num_samples - 1)
+
+
+def process_stream(x: np.ndarray, in_rate: float, out_rate: float = 30.0, alpha: float = 0.3) -> np.ndarray:
+    """(N, C) raw -> processed frames at out_rate (causal resample, causal EMA); Stage 1's processing."""
+    return ema(resample_causal(x, in_rate, out_rate), alpha)
+
+
+def hold_action(last_action: np.ndarray) -> np.ndarray:
+    """The chunk pad past the episode end: zero OSC motion, the last gripper command of each arm."""
+    hold = np.zeros_like(last_action)
+    hold[list(GRIPPER_DIMS)] = last_action[list(GRIPPER_DIMS)]
+    return hold
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+@dataclass
+class _Demo:
+    path: str
+    name: str
+    task: str
+    instruction: str
+    target: int
+    control_rate: float
+    wrench_rate: float
+    actions: np.ndarray  # (T, 14)
+    joint_state: np.ndarray  # (T, 16)
+    obs_index: np.ndarray  # (T,) newest wrench sample at each obs
+    num_wrench: int  # N raw samples
+    events: dict[str, np.ndarray]  # (T,) cumulative counts
+    object_state: np.ndarray | None = None  # (T, D)
+    wrench: np.ndarray | None = None  # (M, C) processed 30 Hz frames of cfg.arms
+    joint_history: np.ndarray | None = None  # (M', 16) processed 30 Hz joint_state
+    hold: np.ndarray | None = None  # (14,) normalised hold action, set by _normalise
+
+    @property
+    def T(self) -> int:
+        return len(self.actions)
+
+
+def _check_cameras(path: str, summary: dict, demo: str, cams: Sequence[str]) -> None:
+    have = summary["cameras"]
+    missing = [c for c in cams if c not in have]
+    if missing:
+        raise store.DatasetError(
+            f"{path}: {demo} has no 'obs/{missing[0]}_rgb' (obs=rgb needs cameras {list(cams)}, the file has "
+            f"{have or 'none'}): it was generated with render=false; `fmvla rerender {path} --out <new.hdf5>` "
+            f"adds the images, or use obs=lowdim")
+
+
+def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
+    g = f["data"][demo]
+    if "obs/object_state" not in g:
+        raise store.DatasetError(f"{path}: {demo} has no 'obs/object_state' (needed by obs=lowdim)")
+    x = g["obs/object_state"][()].astype(np.float64)
+    store._check_finite(Path(path), demo, "obs/object_state", x)  # the store's message: key + sample index
+    return x.reshape(len(x), -1)
+
+
+def _wrench_frames(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.ndarray:
+    streams = [process_stream(*_stream(f, path, demo, "wrench", arm), cfg.history_rate, cfg.ema_alpha)
+               for arm in cfg.arms]
+    return np.concatenate(streams, axis=1)
+
+
+def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench: bool, joint_history: bool,
+               object_state: bool) -> _Demo:
+    g, attrs = f["data"][demo], f["data"].attrs
+    actions = g["actions"][()].astype(np.float64)
+    if actions.shape[1] != ACTION_DIM:
+        raise store.DatasetError(f"{path}: {demo} 'actions' has shape {actions.shape}, expected (T, {ACTION_DIM})")
+    joint_state, control_rate = _stream(f, path, demo, "joint_state", "right")  # checks NaN/inf per sample
+    d = _Demo(path=path, name=demo, task=str(attrs["task"]), instruction=str(g.attrs["instruction"]),
+              target=int(g.attrs["target"]), control_rate=control_rate, wrench_rate=float(attrs["wrench_freq"]),
+              actions=actions, joint_state=joint_state, obs_index=g["wrench/obs_index"][()].astype(np.int64),
+              num_wrench=int(g["wrench/right"].shape[0]),
+              events={k: g["events"][k][()].astype(np.int64) for k in g.get("events", {})})
+    if wrench:
+        d.wrench = _wrench_frames(f, path, demo, cfg)
+    if joint_history:
+        d.joint_history = process_stream(joint_state, control_rate, cfg.history_rate, cfg.ema_alpha)
+    if object_state:
+        d.object_state = _object_state(f, path, demo)
+    return d
+
+
+def _load_file(path, split: str, cfg: WindowConfig, *, check_cams: bool, **needs) -> tuple[list[_Demo], dict]:
+    path = str(path)
+    summary = store.validate_dataset(path)  # missing keys, shapes, non-finite wrench/actions, bad indices
+    with h5py.File(path, "r") as f:
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f[f"mask/{split}"][()]]
+        if check_cams and names:
+            _check_cameras(path, summary, names[0], cfg.cams)  # the store checked all demos share obs keys
+        return [_load_demo(f, path, name, cfg, **needs) for name in names], summary
+
+
+def _check_same_shapes(summaries: dict[str, dict], cfg: WindowConfig) -> None:
+    # Items of different files are stacked in one batch: per-step shapes must agree across files.
+    keys = [f"{c}_rgb" for c in cfg.cams] if cfg.obs == "rgb" else ["object_state"]
+    first_path, first = next(iter(summaries.items()))
+    for path, summary in summaries.items():
+        for key in keys:
+            if summary["obs"].get(key) != first["obs"].get(key):
+                raise store.DatasetError(f"{path}: 'obs/{key}' has per-step shape {summary['obs'].get(key)}, "
+                                         f"but {first_path} has {first['obs'].get(key)}: they cannot share a batch")
+
+
+def _load(paths, split: str, cfg: WindowConfig, *, everything: bool) -> list[_Demo]:
+    """Demos of `split` of every file; everything=True loads every stream (to fit normalisers)."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    if not paths:
+        raise ValueError("no dataset files given")
+    needs = {"wrench": everything or cfg.needs_wrench, "joint_history": everything or cfg.needs_joint_history,
+             "object_state": cfg.obs == "lowdim"}
+    demos, summaries = [], {}
+    for path in paths:
+        file_demos, summaries[str(path)] = _load_file(path, split, cfg, check_cams=not everything and cfg.obs == "rgb",
+                                                      **needs)
+        demos += file_demos
+    if not demos:
+        raise ValueError(f"no '{split}' demos in {[str(p) for p in paths]}")
+    _check_same_shapes(summaries, cfg)
+    return demos
+
+
+# ----------------------------------------------------------------------------- normalisers
+
+
+def _fit(demos: list[_Demo], keys: Sequence[str]) -> dict[str, QuantileNormalizer]:
+    return {k: QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos])) for k in keys}
+
+
+def fit_vla_normalizers(paths, cfg: WindowConfig | None = None) -> dict[str, QuantileNormalizer]:
+    """Quantile stats of the training split: state (16), action (14), wrench (6 x arms, processed 30 Hz
+    frames; equal to Stage 1's fit_normalizer for arms=[right]), joint_history (16), + object_state for
+    obs=lowdim."""
+    cfg = cfg or WindowConfig()
+    keys = ["state", "action", "wrench", "joint_history"] + ["object_state"] * (cfg.obs == "lowdim")
+    return _fit(_load(paths, "train", cfg, everything=True), keys)
+
+
+def normalizers_state_dict(normalizers: dict[str, QuantileNormalizer]) -> dict[str, dict]:
+    return {k: n.state_dict() for k, n in normalizers.items()}
+
+
+def normalizers_from_state_dict(state: dict[str, dict]) -> dict[str, QuantileNormalizer]:
+    return {k: QuantileNormalizer.from_state_dict(s) for k, s in state.items()}
+
+
+def denormalize_actions(actions, normalizers):
+    """Model-space actions (..., 14) -> env actions; numpy in, numpy out; torch in, torch out (same device)."""
+    norm = normalizers["action"] if isinstance(normalizers, dict) else normalizers
+    if isinstance(actions, torch.Tensor):
+        raw = norm.denormalize(actions.detach().cpu().double().numpy())
+        return torch.as_tensor(raw, dtype=actions.dtype, device=actions.device)
+    return norm.denormalize(actions)
+
+
+def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer]) -> _Demo:
+    """A copy of the demo with every array the model sees normalised (float32), done once at load."""
+    out = {}
+    for key, attr in NORM_SOURCES.items():
+        x = getattr(d, attr)
+        if x is None:
+            continue
+        q = np.asarray(norms[key].q01)
+        if q.shape != x.shape[1:]:
+            raise ValueError(f"normalizer '{key}' has {q.shape} channels, {d.path}: {d.name} '{attr}' has "
+                             f"{x.shape[1:]} (e.g. a 1-arm Stage-1 wrench normaliser with two arms)")
+        out[attr] = norms[key].normalize(x).astype(np.float32)
+    out["hold"] = norms["action"].normalize(hold_action(d.actions[-1])).astype(np.float32)
+    return dataclasses.replace(d, **out)
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+def _t(x, dtype=torch.float32) -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
+
+
+class VLAWindowDataset(Dataset):
+    """Every obs step of every demo of `split` of every file; items as in the module docstring."""
+
+    def __init__(self, paths, split: str = "train", cfg: WindowConfig | None = None,
+                 normalizers: dict[str, QuantileNormalizer] | None = None, train: bool | None = None, seed: int = 0):
+        self.cfg = cfg or WindowConfig()
+        self.train = split == "train" if train is None else bool(train)
+        self.seed = seed
+        raw = _load(paths, split, self.cfg, everything=False)
+        self.normalizers = self._normalizers(paths, split, raw, normalizers)
+        self.demos = [_normalise(d, self.normalizers) for d in raw]
+        self._ends = np.cumsum([d.T for d in self.demos])
+        self._handles: dict[str, h5py.File] = {}
+        self._handles_pid = os.getpid()
+        self._draws = 0
+
+    def _normalizers(self, paths, split, raw, given) -> dict[str, QuantileNormalizer]:
+        keys = self.cfg.normalizer_keys()
+        if given is None:  # the training split's stats, never the split being served
+            return _fit(raw, keys) if split == "train" else fit_vla_normalizers(paths, self.cfg)
+        missing = [k for k in keys if k not in given]
+        if missing:
+            raise ValueError(f"normalizers lack {missing}, needed by fields {sorted(self.cfg.fields)} and "
+                             f"obs={self.cfg.obs}; fit them with fit_vla_normalizers")
+        return {k: given[k] for k in keys}
+
+    def __len__(self) -> int:
+        return int(self._ends[-1])
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """Item index -> (demo index, obs step t)."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"item {i} out of range [0, {len(self)})")
+        d = int(np.searchsorted(self._ends, i, side="right"))
+        return d, int(i - (self._ends[d - 1] if d else 0))
+
+    def sampling_weights(self) -> torch.Tensor:
+        """Per-item task-balanced weights (Stage 1's inverse-frequency sampling, over items)."""
+        return task_weights([d.task for d in self.demos for _ in range(d.T)])
+
+    def sampler(self, num_samples: int, seed: int = 0) -> WeightedRandomSampler:
+        return WeightedRandomSampler(self.sampling_weights(), num_samples, replacement=True,
+                                     generator=torch.Generator().manual_seed(seed))
+
+    def __getitem__(self, i: int) -> dict:
+        d_idx, t = self.locate(i)
+        demo = self.demos[d_idx]
+        item = self._base(demo, t)
+        item.update(self._obs(demo, t))
+        rng = self._rng(i)
+        if "state_window" in self.cfg.fields:
+            item["state_window"] = self._state_window(demo, t)
+        if "force_history" in self.cfg.fields:
+            item["force_history"] = self._force_history(demo, t, rng)
+        if "state_history" in self.cfg.fields:
+            item["state_history"] = self._state_history(demo, t, rng)
+        if "ta_vla" in self.cfg.fields:
+            item.update(self._ta_vla(demo, t))
+        return item
+
+    # ------------------------------------------------------------------ parts of an item
+
+    def _rng(self, i: int) -> np.random.Generator | None:
+        if not self.train:
+            return None
+        # torch.initial_seed() differs per DataLoader worker and epoch: copies of this dataset in workers
+        # must not replay the same pre-pads. The draw counter varies repeated reads of one item.
+        self._draws += 1
+        return np.random.default_rng([self.seed, torch.initial_seed(), i, self._draws])
+
+    def _base(self, d: _Demo, t: int) -> dict:
+        idx, real = chunk_indices(t, self.cfg.action_horizon, d.T)
+        actions = np.where(real[:, None], d.actions[idx], d.hold)
+        return {
+            "actions": _t(actions),
+            "action_pad_mask": torch.from_numpy(real),
+            "state": _t(d.joint_state[t]),
+            "instruction": d.instruction,
+            "task": d.task,
+            "demo": d.name,
+            "path": d.path,
+            "target": torch.tensor(d.target),
+            "t": torch.tensor(t),
+            "events_so_far": {k: torch.tensor(int(v[t])) for k, v in d.events.items()},
+        }
+
+    def _obs(self, d: _Demo, t: int) -> dict:
+        history = "visual_history" in self.cfg.fields
+        offsets = stride_offsets(self.cfg.visual_history_frames, self.cfg.visual_stride_s, d.control_rate)
+        idx = window_indices(t, offsets, d.T) if history else np.array([t])
+        if self.cfg.obs == "lowdim":
+            x = d.object_state[idx]
+            return {"object_state": _t(x if history else x[0])}
+        images = self._images(d, idx)
+        return {"images": images if history else images[0]}
+
+    def _state_window(self, d: _Demo, t: int) -> torch.Tensor:
+        offsets = tap_offsets(self.cfg.state_window_s, self.cfg.state_taps, d.control_rate)
+        return _t(d.joint_state[window_indices(t, offsets, d.T)])
+
+    def _prepad(self, x: np.ndarray, rng: np.random.Generator | None) -> torch.Tensor:
+        if rng is not None and self.cfg.prepad_max_frames > 0:  # training only: the paper disables it at eval
+            x = noise_prepad(x, rng, self.cfg.prepad_max_frames, self.cfg.prepad_sigma)
+        return _t(x)
+
+    def _force_history(self, d: _Demo, t: int, rng) -> torch.Tensor:
+        return self._prepad(d.wrench[: frames_at(d.obs_index[t], d.wrench_rate, self.cfg.history_rate)], rng)
+
+    def _state_history(self, d: _Demo, t: int, rng) -> torch.Tensor:
+        # joint_state sample t is the newest at obs t
+        return self._prepad(d.joint_history[: frames_at(t, d.control_rate, self.cfg.history_rate)], rng)
+
+    def _ta_vla(self, d: _Demo, t: int) -> dict:
+        rate = self.cfg.history_rate
+        current = frames_at(d.obs_index[t], d.wrench_rate, rate) - 1
+        window = window_indices(current, tap_offsets(self.cfg.wrench_window_s, self.cfg.wrench_taps, rate),
+                                len(d.wrench))
+        per_step = int(round(d.wrench_rate / d.control_rate))
+        future = future_sample_indices(d.obs_index, t, self.cfg.action_horizon, d.num_wrench, per_step)
+        return {"wrench_window": _t(d.wrench[window]),
+                "future_wrench": _t(d.wrench[frames_at(future, d.wrench_rate, rate) - 1])}
+
+    # ------------------------------------------------------------------ images (read lazily, never cached)
+
+    def _file(self, path: str) -> h5py.File:
+        if os.getpid() != self._handles_pid:  # a forked DataLoader worker must open its own handles
+            self._handles, self._handles_pid = {}, os.getpid()
+        if path not in self._handles:
+            self._handles[path] = h5py.File(path, "r")
+        return self._handles[path]
+
+    def _images(self, d: _Demo, idx: np.ndarray) -> torch.Tensor:
+        """(K, V, 3, h, w) float in [-1, 1] of cams at steps idx."""
+        obs = self._file(d.path)["data"][d.name]["obs"]
+        uniq, inverse = np.unique(idx, return_inverse=True)  # clamped steps repeat: read each frame once
+        # one frame = one chunk: plain per-frame reads are ~100x faster than h5py's fancy indexing
+        views = [np.stack([ds[j] for j in uniq])[inverse] for ds in (obs[f"{c}_rgb"] for c in self.cfg.cams)]
+        x = torch.from_numpy(np.stack(views, axis=1)).permute(0, 1, 4, 2, 3)
+        return x.float().div_(127.5).sub_(1.0)
+
+    def close(self) -> None:
+        for f in self._handles.values():
+            f.close()
+        self._handles = {}
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_handles"] = {}  # open HDF5 handles do not pickle (spawned workers)
+        return state
+
+
+# ----------------------------------------------------------------------------- collate
+
+
+def _collate_events(values: list[dict]) -> dict[str, torch.Tensor]:
+    # Tasks count different events: the union of names, -1 where an item's task has no such event.
+    names = sorted({k for v in values for k in v})
+    return {k: torch.stack([v.get(k, torch.tensor(-1)) for v in values]) for k in names}
+
+
+def vla_collate(items: list[dict]) -> dict:
+    """Stack tensors, right-pad the variable-length histories (+ <key>_mask, True = valid), list strings."""
+    out = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        if key in VARIABLE_KEYS:
+            out[key], out[f"{key}_mask"] = pad_collate(values)
+        elif isinstance(values[0], torch.Tensor):
+            out[key] = torch.stack(values)
+        elif isinstance(values[0], dict):
+            out[key] = _collate_events(values)
+        else:
+            out[key] = values
+    return out

@@ -1,0 +1,116 @@
+"""Stage 1 LightningModule: trains the Perceiver-IO Force-VAE (or the State-VAE) on long histories.
+
+Thin over `fmvla.modules.force_vae`: the loss, the optimiser recipe of the paper (AdamW (0.9, 0.95),
+warm-up then constant LR; grad-clip lives in the trainer config), logging of reconstruction, KL per
+dimension and active dimensions, reconstruction plots, and a checkpoint that carries everything
+`load_history_encoder` needs (network config + data pipeline + normalisation stats).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+
+from fmvla.lit.schedules import adamw_with_warmup
+from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig, vae_loss
+from fmvla.modules.history_encoder import CHECKPOINT_KEY
+from fmvla.utils import dataclass_from_dict
+
+
+def random_query_index(mask: torch.Tensor, num_queries: int, generator=None) -> torch.Tensor:
+    """(B, num_queries) frame indices drawn uniformly from each item's valid (left-aligned) frames.
+
+    Perceiver IO decodes any set of time queries, so reconstructing a random subset per step gives an
+    unbiased estimate of the full masked MSE at a fraction of the decoder's per-frame cost."""
+    lengths = mask.sum(dim=1, keepdim=True).clamp_min(1)
+    u = torch.rand(mask.shape[0], num_queries, generator=generator, device=mask.device)
+    return (u * lengths).long().clamp_max(lengths - 1)
+
+
+class HistoryVAEModule(L.LightningModule):
+    def __init__(self, *, net: dict | None = None, beta: float = 1e-3, free_bits: float = 0.5,
+                 lr: float = 3e-4, betas=(0.9, 0.95), weight_decay: float = 0.0, warmup_steps: int = 1000,
+                 decode_frames: int | None = None, pipeline: dict | None = None, plot_every_n_epochs: int = 1,
+                 kind: str = "force_vae", run_config: dict | None = None):
+        super().__init__()
+        self.save_hyperparameters()
+        self.net_config = dataclass_from_dict(ForceVAEConfig, net, "model.net")
+        self.vae = ForceVAE(self.net_config)
+        self.pipeline = pipeline or {}
+        channels = self.pipeline.get("channels")
+        if channels is not None and channels != self.net_config.in_dim:
+            raise ValueError(f"model.net.in_dim = {self.net_config.in_dim} but the data stream "
+                             f"'{self.pipeline.get('stream')}' has {channels} channels")
+
+    # ----------------------------------------------------------------- steps
+    def _step(self, batch, stage: str, query_frames: int | None):
+        frames, mask = batch
+        mu, logvar = self.vae.encode(frames, mask)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
+        if query_frames:
+            index = random_query_index(mask, query_frames)
+            target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
+            q_mask = torch.ones_like(index, dtype=torch.bool)
+        else:
+            index = torch.arange(frames.shape[1], device=frames.device).expand(frames.shape[0], -1)
+            target, q_mask = frames, mask
+        recon = self.vae.decode(z, index)
+        loss, parts = vae_loss(recon, target, q_mask, mu, logvar, self.hparams.beta, self.hparams.free_bits)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{stage} loss is {loss.item()} at step {self.global_step} "
+                                     f"(recon {parts['recon'].item()}, kl {parts['kl'].item()})")
+        bs = frames.shape[0]
+        self.log(f"{stage}/loss", loss, prog_bar=stage == "train", batch_size=bs)
+        self.log(f"{stage}/recon", parts["recon"], prog_bar=True, batch_size=bs)
+        self.log(f"{stage}/kl_per_dim", parts["kl"], batch_size=bs)
+        self.log(f"{stage}/active_dims", parts["active_dims"].float(), batch_size=bs)
+        self.log(f"{stage}/frames", float(mask.sum(dim=1).float().mean()), batch_size=bs)
+        return loss
+
+    def training_step(self, batch, batch_idx):
+        return self._step(batch, "train", self.hparams.decode_frames)
+
+    def validation_step(self, batch, batch_idx):
+        return self._step(batch, "valid", None)  # validation reconstructs every valid frame
+
+    def configure_optimizers(self):
+        h = self.hparams
+        return adamw_with_warmup(self.parameters(), lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
+                                 warmup_steps=h.warmup_steps)
+
+    # ----------------------------------------------------------------- plots
+    @torch.no_grad()
+    def reconstruct(self, frames: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(frames, dtype=torch.float32, device=self.device)[None]
+        mu, _ = self.vae.encode(x)
+        return self.vae.decode(mu, torch.arange(x.shape[1], device=self.device)[None])[0].cpu().numpy()
+
+    def on_validation_epoch_end(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        every = max(int(self.hparams.plot_every_n_epochs or 0), 0)
+        if (dm is None or not hasattr(dm, "plot_examples") or not every or self.trainer.sanity_checking
+                or not self.trainer.is_global_zero or self.current_epoch % every):
+            return
+        from fmvla.viz.recon_plot import plot_reconstructions
+
+        examples = dm.plot_examples()
+        was_training = self.vae.training
+        self.vae.eval()
+        recons = [self.reconstruct(ex.frames) for ex in examples]
+        self.vae.train(was_training)
+        out = Path(self.trainer.default_root_dir) / "plots" / f"recon_step{self.global_step:07d}.png"
+        plot_reconstructions(examples, recons, out, rate=float(self.pipeline.get("rate", 30.0)),
+                             title=f"{self.hparams.kind} step {self.global_step}")
+        for logger in self.loggers:
+            if hasattr(logger, "log_image"):  # WandbLogger
+                logger.log_image(key="valid/reconstruction", images=[str(out)], step=self.global_step)
+
+    # ----------------------------------------------------------------- checkpoint
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[CHECKPOINT_KEY] = {"kind": self.hparams.kind, "net": asdict(self.net_config),
+                                      "pipeline": self.pipeline, "run_config": self.hparams.run_config}
+

@@ -1,0 +1,88 @@
+"""Stage 2 LightningModule: flow-matching fine-tuning of the pi0.5-style policy with a memory variant.
+
+Thin over `fmvla.policy.model.VLAPolicy`. The checkpoint carries everything `load_policy` needs: the
+policy and backbone configs, the data normalisers and window settings, the task, and (inside the
+state dict) the frozen VAE's weights with its pipeline, so a policy runs from its checkpoint alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import lightning as L
+import torch
+
+from fmvla.lit.schedules import adamw_with_warmup
+from fmvla.modules.history_encoder import load_history_encoder
+from fmvla.modules.pi05.config import backbone_config
+from fmvla.policy.config import PolicyConfig
+from fmvla.policy.model import VLAPolicy
+
+CHECKPOINT_KEY = "fmvla_policy"
+
+
+def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
+                 vae_net: dict | None = None) -> VLAPolicy:
+    """The policy from its configs. A VAE memory loads its checkpoint, or (from a Stage-2 checkpoint,
+    whose state dict holds the VAE weights) is rebuilt from the stored net config and pipeline."""
+    cfg = PolicyConfig.from_dict(policy)
+    vae = None
+    if cfg.memory.encoder == "vae":
+        if vae_net is not None:
+            from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
+            from fmvla.modules.history_encoder import FrozenHistoryEncoder
+
+            vae = FrozenHistoryEncoder(ForceVAE(ForceVAEConfig(**vae_net)), vae_pipeline)
+        else:
+            vae = load_history_encoder(cfg.memory.vae_checkpoint)
+    return VLAPolicy(cfg, backbone_config(backbone), vae)
+
+
+class VLAModule(L.LightningModule):
+    def __init__(self, *, policy: dict, backbone: dict, lr: float = 5e-5, betas=(0.9, 0.95),
+                 weight_decay: float = 1e-10, warmup_steps: int = 1000, data_meta: dict | None = None,
+                 run_config: dict | None = None, vae_net: dict | None = None, vae_pipeline: dict | None = None):
+        super().__init__()
+        self.save_hyperparameters()
+        self.data_meta = dict(data_meta or {})
+        policy = dict(policy)
+        for key in ("lowdim_dim", "action_dim", "state_dim", "control_freq"):  # facts of the data
+            if key in self.data_meta:
+                policy[key] = self.data_meta[key]
+        self.policy_dict = policy
+        self.policy = build_policy(policy, backbone, vae_pipeline, vae_net)
+        vae = getattr(self.policy.memory, "encoder", None) if self.policy.memory is not None else None
+        if vae is not None and hasattr(vae, "pipeline"):  # stored so a checkpoint rebuilds it without the file
+            self.hparams["vae_net"] = asdict(vae.vae.cfg)
+            self.hparams["vae_pipeline"] = vae.pipeline
+
+    def training_step(self, batch, batch_idx):
+        loss, info = self.policy.loss(batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"train loss is {loss.item()} at step {self.global_step}")
+        bs = batch["state"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        for k, v in info.items():
+            self.log(f"train/{k}", v, batch_size=bs)
+        return loss
+
+    def validation_step(self, batch, batch_idx):
+        gen = torch.Generator().manual_seed(1000 + batch_idx)  # same t and noise every validation: comparable
+        loss, info = self.policy.loss(batch, generator=gen)
+        bs = batch["state"].shape[0]
+        self.log("valid/loss", loss, prog_bar=True, batch_size=bs)
+        for k, v in info.items():
+            self.log(f"valid/{k}", v, batch_size=bs)
+        return loss
+
+    def configure_optimizers(self):
+        h = self.hparams
+        params = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
+        return adamw_with_warmup(params, lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
+                                 warmup_steps=h.warmup_steps)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[CHECKPOINT_KEY] = {"policy": self.policy_dict, "backbone": self.hparams.backbone,
+                                      "data_meta": self.data_meta, "vae_net": self.hparams.get("vae_net"),
+                                      "vae_pipeline": self.hparams.get("vae_pipeline"),
+                                      "run_config": self.hparams.run_config}

@@ -1,0 +1,117 @@
+"""The frozen Stage-1 encoder that Stage 2 uses: a trained history VAE loaded from its checkpoint alone.
+
+`load_history_encoder(path)` needs nothing but the checkpoint: the network config, the data pipeline
+(stream, arm, rates, EMA alpha) and the training split's quantile statistics are stored in it by
+`fmvla.lit.vae_module`. The encoder is always in eval mode with frozen weights and returns the
+posterior MEAN (no sampling), as the paper's Stage 2 does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, resample_causal
+from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
+from fmvla.utils import dataclass_from_dict
+
+CHECKPOINT_KEY = "fmvla_history_vae"  # written by fmvla.lit.vae_module.HistoryVAEModule
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable or not what the caller needs; the message names the file."""
+
+
+def check_history(x: np.ndarray, channels: int, what: str = "history") -> np.ndarray:
+    """A finite, non-empty (T, channels) array, or a ValueError that names the first bad sample."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != channels:
+        raise ValueError(f"{what}: expected shape (T, {channels}), got {x.shape}")
+    if x.shape[0] == 0:
+        raise ValueError(f"{what}: empty history (T = 0); the encoder needs at least one sample")
+    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    if bad.size:
+        raise ValueError(f"{what}: NaN/inf at sample {int(bad[0])} (of {x.shape[0]})")
+    return x
+
+
+class FrozenHistoryEncoder(nn.Module):
+    def __init__(self, vae: ForceVAE, pipeline: dict, kind: str = "force_vae"):
+        super().__init__()
+        self.vae, self.pipeline, self.kind = vae, dict(pipeline), kind
+        self.normalizer = QuantileNormalizer.from_state_dict(pipeline["normalizer"])
+        self.requires_grad_(False)
+        self.eval()
+
+    def train(self, mode: bool = True):  # frozen: stays in eval mode inside a training policy
+        return super().train(False)
+
+    @property
+    def num_latents(self) -> int:
+        return self.vae.cfg.num_latents
+
+    @property
+    def latent_dim(self) -> int:
+        return self.vae.cfg.latent_dim
+
+    @property
+    def channels(self) -> int:
+        return self.vae.cfg.in_dim
+
+    def process(self, raw: np.ndarray) -> np.ndarray:
+        """Raw stream at the recording rate (N, C) -> normalised encoder frames (T, C), causally."""
+        p = self.pipeline
+        raw = check_history(raw, self.channels, f"{p['stream']} history")
+        return self.normalizer.normalize(ema(resample_causal(raw, p["in_rate"], p["rate"]), p["ema_alpha"]))
+
+    @torch.no_grad()
+    def encode_frames(self, frames: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised frames (B, T, C) (+ mask True = valid) -> posterior means (B, K, d_z)."""
+        if frames.ndim != 3 or frames.shape[-1] != self.channels:
+            raise ValueError(f"encode_frames: expected (B, T, {self.channels}), got {tuple(frames.shape)}")
+        if frames.shape[1] == 0:
+            raise ValueError("encode_frames: empty history (T = 0)")
+        param = next(self.vae.parameters())
+        mu, _ = self.vae.encode(frames.to(param), None if mask is None else mask.to(param.device))
+        return mu
+
+    def streaming(self, batch_size: int | None = None):
+        """An online encoder over this VAE that caches past frames (equal to `encode_frames` to 1e-5)."""
+        from fmvla.modules.force_vae_streaming import StreamingForceEncoder
+
+        return StreamingForceEncoder(self.vae, batch_size)
+
+    def encode(self, raw_history: np.ndarray) -> torch.Tensor:
+        """The whole raw stream of one episode so far -> posterior mean (K, d_z)."""
+        frames = torch.from_numpy(self.process(raw_history)).float()
+        return self.encode_frames(frames[None])[0]
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated / not a torch file
+        raise CheckpointError(f"checkpoint {path} is unreadable: {type(e).__name__}: {e}") from e
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise CheckpointError(f"checkpoint {path} has no 'state_dict' (not a Lightning checkpoint)")
+    return ckpt
+
+
+def load_history_encoder(path: str | Path) -> FrozenHistoryEncoder:
+    ckpt = read_checkpoint(path)
+    meta = ckpt.get(CHECKPOINT_KEY)
+    if meta is None:
+        raise CheckpointError(f"checkpoint {path} is not a Stage-1 history VAE (no '{CHECKPOINT_KEY}' entry)")
+    vae = ForceVAE(dataclass_from_dict(ForceVAEConfig, meta["net"], f"{path}: net"))
+    state = {k[len("vae."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("vae.")}
+    missing, unexpected = vae.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint {path}: weights do not match its config "
+                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+    return FrozenHistoryEncoder(vae, meta["pipeline"], meta.get("kind", "force_vae"))

@@ -1,0 +1,66 @@
+"""Trainable long-history encoders of the paper's architecture ablations, and the zero-init projector.
+
+Both read the same EMA-smoothed, normalised, (in training) noise-pre-padded wrench history as the
+Force-VAE, right-padded with a mask (True = valid frame), and are trained end to end with the policy.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn.utils.rnn import pack_padded_sequence
+
+from fmvla.modules.force_vae import Block, fourier_features
+
+
+def zero_linear(in_dim: int, out_dim: int) -> nn.Linear:
+    """A projector that outputs exactly zero at init, so a new memory branch starts switched off."""
+    layer = nn.Linear(in_dim, out_dim)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class GRUHistoryEncoder(nn.Module):
+    """Single-layer GRU over the whole history; its final hidden state is the summary: (B, 1, hidden)."""
+
+    num_tokens = 1
+
+    def __init__(self, in_dim: int = 6, hidden: int = 256):
+        super().__init__()
+        self.gru = nn.GRU(in_dim, hidden, num_layers=1, batch_first=True)
+        self.out_dim = hidden
+
+    def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
+        lengths = mask.sum(dim=1).clamp_min(1).cpu()
+        packed = pack_padded_sequence(frames, lengths, batch_first=True, enforce_sorted=False)
+        _, h = self.gru(packed)  # h: (1, B, hidden), the state after each item's last valid frame
+        return h.transpose(0, 1)
+
+
+class QFormerHistoryEncoder(nn.Module):
+    """Q learnable queries cross-attending to the frame tokens in `layers` blocks: (B, Q, width).
+
+    Frame tokens are Linear(frame) + Linear(Fourier(absolute index)), like the Force-VAE's input, so the
+    two encoders see the history the same way and differ in objective (end-to-end vs. frozen VAE)."""
+
+    def __init__(self, in_dim: int = 6, queries: int = 8, layers: int = 8, heads: int = 8, width: int = 256,
+                 max_frames: int = 20000, fourier_bands: int = 32, fourier_max_freq: float = 1500.0):
+        super().__init__()
+        self.num_tokens, self.out_dim = queries, width
+        self.max_frames, self.bands, self.max_freq = max_frames, fourier_bands, fourier_max_freq
+        self.frame_proj = nn.Linear(in_dim, width)
+        self.pos_proj = nn.Linear(2 * fourier_bands + 1, width)
+        self.queries = nn.Parameter(torch.randn(queries, width) * 0.02)
+        self.blocks = nn.ModuleList(Block(width, width, heads, width // heads, 4, 0.0) for _ in range(layers))
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
+        B, T, _ = frames.shape
+        index = torch.arange(T, device=frames.device).expand(B, T)
+        pos = fourier_features(index, self.max_frames, self.bands, self.max_freq)
+        tokens = self.frame_proj(frames) + self.pos_proj(pos)
+        x = self.queries.expand(B, -1, -1)
+        for block in self.blocks:
+            x = block(x, tokens, mask)
+        return self.norm(x)

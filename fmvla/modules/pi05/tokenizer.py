@@ -1,0 +1,86 @@
+"""Prompt tokenizers with one API: `encode(text, max_len) -> (ids, mask)`, padded to max_len.
+
+`ByteTokenizer` is built in (the sim preset, vocab_size 259 = 3 specials + 256 bytes); `SentencePieceTokenizer`
+wraps PaliGemma's local `tokenizer.model` (the pi05 preset). Both prepend BOS, as PaliGemma/openpi do, and
+truncate text longer than max_len (openpi truncates too). A list of texts gives (B, max_len) tensors.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+
+class _PaddedEncoder:
+    pad_id: int
+    bos_id: int
+    eos_id: int
+    vocab_size: int
+
+    def _ids(self, text: str) -> list[int]:
+        raise NotImplementedError
+
+    def encode(self, text: str | list[str], max_len: int) -> tuple[Tensor, Tensor]:
+        """ids (max_len,) long and mask (max_len,) bool (True = real token); (B, max_len) for a list."""
+        if not isinstance(max_len, int) or max_len < 1:
+            raise ValueError(f"max_len must be a positive int, got {max_len!r}")
+        if isinstance(text, (list, tuple)):
+            pairs = [self.encode(t, max_len) for t in text]
+            return torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+        if not isinstance(text, str):
+            raise TypeError(f"text must be a str or a list of str, got {type(text).__name__}")
+        tokens = ([self.bos_id] + self._ids(text))[:max_len]
+        ids = torch.full((max_len,), self.pad_id, dtype=torch.long)
+        ids[: len(tokens)] = torch.tensor(tokens, dtype=torch.long)
+        mask = torch.zeros(max_len, dtype=torch.bool)
+        mask[: len(tokens)] = True
+        return ids, mask
+
+
+class ByteTokenizer(_PaddedEncoder):
+    """UTF-8 bytes shifted by 3: pad = 0, bos = 1, eos = 2, byte b -> b + 3. vocab_size = 259."""
+
+    pad_id, bos_id, eos_id = 0, 1, 2
+    num_special = 3
+    vocab_size = num_special + 256
+
+    def _ids(self, text: str) -> list[int]:
+        return [b + self.num_special for b in text.encode("utf-8")]
+
+    def decode(self, ids) -> str:
+        """Drops specials (and padding); invalid UTF-8 from truncation is replaced, not raised."""
+        ids = ids.tolist() if isinstance(ids, Tensor) else list(ids)
+        for i in ids:
+            if not 0 <= i < self.vocab_size:
+                raise ValueError(f"token id {i} outside ByteTokenizer's vocabulary [0, {self.vocab_size})")
+        data = bytes(i - self.num_special for i in ids if i >= self.num_special)
+        return data.decode("utf-8", errors="replace")
+
+
+class SentencePieceTokenizer(_PaddedEncoder):
+    """A local SentencePiece model (PaliGemma's `tokenizer.model`: pad 0, eos 1, bos 2, 257152 pieces)."""
+
+    def __init__(self, path: str | Path):
+        import sentencepiece
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"SentencePiece model not found: {path}")
+        self.path = path
+        self.sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
+        self.vocab_size = self.sp.get_piece_size()
+        self.bos_id = self.sp.bos_id()
+        self.eos_id = self.sp.eos_id()
+        if self.bos_id < 0:
+            raise ValueError(f"{path} defines no BOS piece; PaliGemma prompts start with BOS")
+        self.pad_id = self.sp.pad_id() if self.sp.pad_id() >= 0 else 0  # PaliGemma's pad is 0
+
+    def _ids(self, text: str) -> list[int]:
+        return self.sp.encode(text)
+
+    def decode(self, ids) -> str:
+        ids = ids.tolist() if isinstance(ids, Tensor) else list(ids)
+        specials = {self.pad_id, self.bos_id, self.eos_id}
+        return self.sp.decode([i for i in ids if i not in specials])

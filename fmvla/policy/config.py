@@ -1,0 +1,97 @@
+"""Configuration of the Stage-2 policy: one model, every row of the paper's Table 1 a `memory` setting.
+
+`MemoryConfig` is what the `conf/memory/*.yaml` files set:
+  long_history      none | force | joint_state   which long stream the memory encoder reads
+  encoder           none | vae | gru | qformer   how that stream becomes suffix tokens
+  vae_checkpoint    the frozen Stage-1 VAE (encoder = vae): its K sets the number of tokens
+  state_window      one token of short-window joint-state taps after the memory tokens
+  force_window      TA-VLA: one token of recent wrench taps BEFORE the noisy actions, and a
+                    future-force chunk appended to the flow target
+  visual_frames     pi-MEM: frames per camera (1 = current only); stride in seconds
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from fmvla.utils import dataclass_from_dict
+
+LONG_HISTORIES = ("none", "force", "joint_state")
+ENCODERS = ("none", "vae", "gru", "qformer")
+
+
+@dataclass
+class MemoryConfig:
+    name: str = "none"
+    long_history: str = "none"
+    encoder: str = "none"
+    vae_checkpoint: str | None = None
+    state_window: bool = False
+    state_window_s: float = 0.9
+    state_taps: int = 10
+    gru_hidden: int = 256
+    qformer_queries: int = 8
+    qformer_layers: int = 8
+    qformer_heads: int = 8
+    qformer_width: int = 256
+    force_window: bool = False
+    force_window_s: float = 0.9
+    force_taps: int = 10
+    force_loss_weight: float = 0.1
+    visual_frames: int = 1
+    visual_stride_s: float = 1.5
+
+    def __post_init__(self):
+        if self.long_history not in LONG_HISTORIES:
+            raise ValueError(f"memory.long_history: {self.long_history!r} not in {LONG_HISTORIES}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"memory.encoder: {self.encoder!r} not in {ENCODERS}")
+        if (self.long_history == "none") != (self.encoder == "none"):
+            raise ValueError(f"memory ({self.name}): long_history={self.long_history!r} needs an encoder and "
+                             f"encoder={self.encoder!r} needs a long history")
+        if self.encoder == "vae" and not self.vae_checkpoint:
+            raise ValueError(f"memory ({self.name}): encoder=vae needs memory.vae_checkpoint (a Stage-1 "
+                             "checkpoint: python train.py +experiment=vae_stage1_cpu)")
+        if self.long_history == "joint_state" and self.encoder != "vae":
+            raise ValueError(f"memory ({self.name}): a joint_state long history is read by the State-VAE only")
+        if self.visual_frames < 1:
+            raise ValueError(f"memory.visual_frames must be >= 1, got {self.visual_frames}")
+
+
+@dataclass
+class PolicyConfig:
+    obs: str = "rgb"  # rgb: head + wrist cameras through the vision tower; lowdim: visible object state
+    cameras: tuple = ("head", "right_wrist", "left_wrist")
+    image_dropout: float = 0.4  # per view, training only
+    lowdim_dim: int = 0  # object_state width (set from the data)
+    state_dim: int = 16
+    state_bins: int = 256
+    state_tokens: str = "embedding"  # embedding: one token per discretised dim; text: "State: 12 200 ..." in the prompt
+    action_dim: int = 14  # the env's real action dims; the loss covers only these
+    action_pad_dim: int = 32  # pi0.5's action width
+    horizon: int = 30
+    max_text_tokens: int = 48
+    flow_steps: int = 10
+    time_beta: tuple = (1.5, 1.0)
+    time_min: float = 0.001
+    control_freq: float = 20.0
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+
+    def __post_init__(self):
+        if self.obs not in ("rgb", "lowdim"):
+            raise ValueError(f"obs: {self.obs!r} must be 'rgb' or 'lowdim'")
+        if self.state_tokens not in ("embedding", "text"):
+            raise ValueError(f"state_tokens: {self.state_tokens!r} must be 'embedding' or 'text'")
+        if self.action_dim > self.action_pad_dim:
+            raise ValueError(f"action_dim {self.action_dim} > action_pad_dim {self.action_pad_dim}")
+        if self.memory.visual_frames > 1 and self.obs != "rgb":
+            raise ValueError("pi-MEM (memory.visual_frames > 1) needs obs=rgb")
+
+    @classmethod
+    def from_dict(cls, d: dict, where: str = "policy") -> PolicyConfig:
+        d = dict(d)
+        d["memory"] = dataclass_from_dict(MemoryConfig, d.get("memory"), f"{where}.memory")
+        return dataclass_from_dict(cls, d, where)
+
+    def steps(self, seconds: float) -> int:
+        return int(round(seconds * self.control_freq))

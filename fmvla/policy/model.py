@@ -1,0 +1,252 @@
+"""The Stage-2 policy: pi0.5 (vision tower + Gemma prefix, adaRMS action expert suffix, flow matching)
+with every memory variant of the paper as configuration of this one class.
+
+Prefix (bidirectional):  [view tokens | language tokens | state tokens]
+Suffix (bidirectional, attends to the prefix):
+    [TA-VLA force-window token]? [H noisy-action tokens] [memory tokens]* [state-window token]?
+Actions are read from the H action outputs, which come FIRST (after the optional TA-VLA token);
+memory tokens take positions after the actions, so the action tokens keep the RoPE positions they
+have without memory. New projectors are zero-initialised.
+
+Batch keys (fmvla.data.vla_dataset.vla_collate): state (B,16), instruction [str], images (B,V,3,H,W) or
+the pi-MEM history (B,F,V,3,H,W) | object_state (B,D), actions (B,H,A) + action_pad_mask (B,H) for
+training, force_history(+_mask), state_history(+_mask), state_window (B,taps,16), wrench_window (B,taps,6),
+future_wrench (B,H,6).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from fmvla.modules.flow_matching import euler_sample, interpolate, masked_mse, sample_time, sinusoidal_time_embedding
+from fmvla.modules.history_encoder import FrozenHistoryEncoder
+from fmvla.modules.memory_encoders import GRUHistoryEncoder, QFormerHistoryEncoder, zero_linear
+from fmvla.modules.pi05.config import BackboneConfig
+from fmvla.modules.pi05.gemma import JointTransformer
+from fmvla.modules.pi05.siglip import VisionTower
+from fmvla.modules.pi05.tokenizer import ByteTokenizer
+from fmvla.policy.config import PolicyConfig
+
+FORCE_DIM = 6
+
+
+class MemoryBranch(nn.Module):
+    """Long history -> memory tokens in the expert width (fm_vae, force_only, state_only, gru, qformer)."""
+
+    def __init__(self, cfg: PolicyConfig, width: int, vae: FrozenHistoryEncoder | None):
+        super().__init__()
+        m = cfg.memory
+        self.key = "force_history" if m.long_history == "force" else "state_history"
+        if m.encoder == "vae":
+            expect = FORCE_DIM if m.long_history == "force" else cfg.state_dim
+            if vae is None:
+                raise ValueError(f"memory ({m.name}): the VAE encoder was not loaded")
+            if vae.channels != expect:
+                raise ValueError(f"memory.vae_checkpoint {m.vae_checkpoint}: a {vae.channels}-channel "
+                                 f"{vae.pipeline.get('stream')} VAE, but memory.long_history={m.long_history} "
+                                 f"needs {expect} channels")
+            self.encoder, out_dim, self.num_tokens = vae, vae.latent_dim, vae.num_latents
+        elif m.encoder == "gru":
+            self.encoder = GRUHistoryEncoder(FORCE_DIM, m.gru_hidden)
+            out_dim, self.num_tokens = m.gru_hidden, 1
+        else:
+            self.encoder = QFormerHistoryEncoder(FORCE_DIM, m.qformer_queries, m.qformer_layers, m.qformer_heads,
+                                                 m.qformer_width)
+            out_dim, self.num_tokens = m.qformer_width, m.qformer_queries
+        self.proj = zero_linear(out_dim, width)
+
+    def forward(self, batch: dict) -> Tensor:
+        frames, mask = batch[self.key], batch[f"{self.key}_mask"]
+        if isinstance(self.encoder, FrozenHistoryEncoder):
+            feats = self.encoder.encode_frames(frames, mask)  # frozen, eval, posterior mean
+        else:
+            feats = self.encoder(frames, mask)
+        return self.proj(feats.to(self.proj.weight.dtype))
+
+
+class VLAPolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig, backbone: BackboneConfig, vae: FrozenHistoryEncoder | None = None,
+                 tokenizer=None):
+        super().__init__()
+        self.cfg, self.backbone_cfg = cfg, backbone
+        self.tokenizer = tokenizer or ByteTokenizer()
+        lm_w, exp_w = backbone.lm.width, backbone.expert.width
+        if self.tokenizer.vocab_size > backbone.lm.vocab_size:
+            raise ValueError(f"tokenizer vocabulary {self.tokenizer.vocab_size} > backbone.lm.vocab_size "
+                             f"{backbone.lm.vocab_size}")
+        self.joint = JointTransformer(backbone.lm, backbone.expert, cond_dim=exp_w)
+        if cfg.obs == "rgb":
+            self.vision = VisionTower(backbone.vision, lm_w)
+        else:
+            self.vision = None
+            self.lowdim_proj = nn.Linear(cfg.lowdim_dim, lm_w)
+        if cfg.state_tokens == "embedding":
+            self.state_embed = nn.Embedding(cfg.state_bins, lm_w)
+            self.state_dim_embed = nn.Parameter(torch.randn(cfg.state_dim, lm_w) * 0.02)
+        # flow-matching heads (pi0.5: action_in_proj, time_mlp_in/out -> adaRMS condition, action_out_proj)
+        m = cfg.memory
+        self.target_dim = cfg.action_pad_dim + (FORCE_DIM if m.force_window else 0)
+        self.action_in_proj = nn.Linear(self.target_dim, exp_w)
+        self.time_mlp_in, self.time_mlp_out = nn.Linear(exp_w, exp_w), nn.Linear(exp_w, exp_w)
+        self.action_out_proj = nn.Linear(exp_w, self.target_dim)
+        self.memory = MemoryBranch(cfg, exp_w, vae) if m.encoder != "none" else None
+        self.state_window_proj = zero_linear(m.state_taps * cfg.state_dim, exp_w) if m.state_window else None
+        self.force_window_proj = zero_linear(m.force_taps * FORCE_DIM, exp_w) if m.force_window else None
+
+    # ----------------------------------------------------------------- prefix
+    def _prompts(self, batch: dict) -> list[str]:
+        texts = list(batch["instruction"])
+        if self.cfg.state_tokens == "text":  # pi0.5's prompt: the discretised state spelled out
+            bins = self.discretize_state(batch["state"]).tolist()
+            texts = [f"Task: {t}, State: {' '.join(map(str, b))};\nAction: " for t, b in zip(texts, bins)]
+        return texts
+
+    def discretize_state(self, state: Tensor) -> Tensor:
+        """Normalised state in [-1, 1] -> integer bins 0..state_bins-1 (values outside are clipped)."""
+        n = self.cfg.state_bins
+        return ((state.clamp(-1, 1) + 1) / 2 * n).long().clamp(0, n - 1)
+
+    def embed_prefix(self, batch: dict, train: bool) -> tuple[Tensor, Tensor]:
+        """-> prefix tokens (B, Lp, W_lm), valid mask (B, Lp)."""
+        state = batch["state"]
+        B, device = state.shape[0], state.device
+        tokens, masks = [], []
+        if self.vision is not None:
+            images = batch["images"]  # (B, V, 3, H, W) or pi-MEM (B, F, V, 3, H, W)
+            for v in range(images.shape[-4]):
+                view = images[..., v, :, :, :]
+                tok = self.vision(view)
+                keep = torch.ones(B, dtype=torch.bool, device=device)
+                if train and self.cfg.image_dropout > 0:
+                    keep = torch.rand(B, device=device) >= self.cfg.image_dropout
+                tokens.append(tok)
+                masks.append(keep[:, None].expand(-1, tok.shape[1]))
+        else:
+            tokens.append(self.lowdim_proj(batch["object_state"].to(self.lowdim_proj.weight.dtype))[:, None])
+            masks.append(torch.ones(B, 1, dtype=torch.bool, device=device))
+        ids, text_mask = self.tokenizer.encode(self._prompts(batch), self.cfg.max_text_tokens)
+        tokens.append(self.joint.embed_tokens(ids.to(device)))
+        masks.append(text_mask.to(device))
+        if self.cfg.state_tokens == "embedding":
+            st = self.state_embed(self.discretize_state(state)) + self.state_dim_embed
+            tokens.append(st * self.backbone_cfg.lm.width ** 0.5)
+            masks.append(torch.ones(B, st.shape[1], dtype=torch.bool, device=device))
+        dtype = self.joint.lm_embed.weight.dtype
+        return torch.cat([t.to(dtype) for t in tokens], dim=1), torch.cat(masks, dim=1)
+
+    # ----------------------------------------------------------------- suffix
+    def context_tokens(self, batch: dict) -> tuple[Tensor | None, Tensor | None]:
+        """Tokens that do not depend on the noisy actions: (front (B, 1, W) | None, back (B, n, W) | None)."""
+        front = back = None
+        if self.force_window_proj is not None:
+            front = self.force_window_proj(batch["wrench_window"].flatten(1))[:, None]
+        parts = []
+        if self.memory is not None:
+            parts.append(self.memory(batch))
+        if self.state_window_proj is not None:
+            parts.append(self.state_window_proj(batch["state_window"].flatten(1))[:, None])
+        if parts:
+            back = torch.cat(parts, dim=1)
+        return front, back
+
+    def time_condition(self, t: Tensor) -> Tensor:
+        emb = sinusoidal_time_embedding(t, self.backbone_cfg.expert.width).to(self.time_mlp_in.weight.dtype)
+        return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))
+
+    def suffix_layout(self, front, back, prefix_mask: Tensor):
+        """Suffix positions (B, Ls): actions keep prefix_len + 0..H-1; the TA-VLA token sits just before them
+        (it takes the position the first action would have, which shifts the actions by one); memory tokens
+        follow the actions."""
+        B, H = prefix_mask.shape[0], self.cfg.horizon
+        n_front = 0 if front is None else front.shape[1]
+        n_back = 0 if back is None else back.shape[1]
+        start = prefix_mask.sum(dim=1, keepdim=True)
+        offsets = torch.arange(n_front + H + n_back, device=prefix_mask.device)
+        return start + offsets[None].expand(B, -1), n_front
+
+    def velocity(self, x_t: Tensor, t: Tensor, front, back, prefix_mask: Tensor, *, prefix: Tensor | None = None,
+                 kv_cache=None) -> Tensor:
+        """Predicted velocity (B, H, target_dim) of the noisy chunk x_t at time t."""
+        B, H = x_t.shape[0], self.cfg.horizon
+        tokens = [self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))]
+        if front is not None:
+            tokens.insert(0, front.to(tokens[0].dtype))
+        if back is not None:
+            tokens.append(back.to(tokens[0].dtype))
+        suffix = torch.cat(tokens, dim=1)
+        Ls, Lp = suffix.shape[1], prefix_mask.shape[1]
+        suffix_pos, n_front = self.suffix_layout(front, back, prefix_mask)
+        # suffix attends to the valid prefix and to the whole suffix; prefix attends only to the prefix
+        s_mask = torch.cat([prefix_mask[:, None, :].expand(B, Ls, Lp),
+                            torch.ones(B, Ls, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
+        cond = self.time_condition(t)
+        if kv_cache is not None:
+            _, out, _ = self.joint(None, suffix, s_mask, suffix_pos, cond=cond, kv_cache=kv_cache)
+        else:
+            p_mask = torch.cat([prefix_mask[:, None, :] & prefix_mask[:, :, None],
+                                torch.zeros(B, Lp, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
+            # a padded prefix query row must still see something: let it see itself (its output is unused)
+            p_mask[:, torch.arange(Lp), torch.arange(Lp)] = True
+            mask = torch.cat([p_mask, s_mask], dim=1)
+            positions = torch.cat([(prefix_mask.long().cumsum(1) - 1).clamp_min(0), suffix_pos], dim=1)
+            _, out, _ = self.joint(prefix, suffix, mask, positions, cond=cond)
+        return self.action_out_proj(out[:, n_front: n_front + H]).float()
+
+    # ----------------------------------------------------------------- training / inference
+    def pad_actions(self, actions: Tensor) -> Tensor:
+        return F.pad(actions, (0, self.cfg.action_pad_dim - actions.shape[-1]))
+
+    def flow_target(self, batch: dict) -> tuple[Tensor, Tensor]:
+        """(B, H, target_dim) clean target and its loss weights (real action dims and steps; TA-VLA force)."""
+        actions, step_mask = batch["actions"], batch["action_pad_mask"]
+        A, P = actions.shape[-1], self.cfg.action_pad_dim
+        target = self.pad_actions(actions)
+        weight = torch.zeros(self.target_dim, device=actions.device)
+        weight[:A] = 1.0  # padded action dims carry no loss (they stay pure noise, and are dropped at the end)
+        if self.cfg.memory.force_window:
+            target = torch.cat([target, batch["future_wrench"].to(target.dtype)], dim=-1)
+            weight[P:] = self.cfg.memory.force_loss_weight
+        return target, step_mask[..., None].to(target.dtype) * weight
+
+    def loss(self, batch: dict, generator: torch.Generator | None = None) -> tuple[Tensor, dict]:
+        target, weight = self.flow_target(batch)
+        B = target.shape[0]
+        a, b = self.cfg.time_beta
+        t = sample_time(B, alpha=a, beta=b, t_min=self.cfg.time_min, device=target.device, generator=generator)
+        noise = torch.randn(target.shape, generator=generator, device=target.device, dtype=target.dtype)
+        x_t, u = interpolate(target, noise, t)
+        prefix, prefix_mask = self.embed_prefix(batch, train=self.training)
+        front, back = self.context_tokens(batch)
+        v = self.velocity(x_t, t, front, back, prefix_mask, prefix=prefix)
+        err = (v - u).pow(2) * weight
+        A, P = self.cfg.action_dim, self.cfg.action_pad_dim
+        action_loss = err[..., :A].sum() / weight[..., :A].sum().clamp_min(1.0)
+        info = {"action_mse": action_loss.detach()}
+        loss = action_loss
+        if self.cfg.memory.force_window:  # weighted sum: action 1.0, force force_loss_weight
+            w = self.cfg.memory.force_loss_weight
+            force_loss = masked_mse(v[..., P:], u[..., P:], weight[..., P:] > 0)
+            loss = action_loss + w * force_loss
+            info["force_mse"] = force_loss.detach()
+        return loss, info
+
+    @torch.no_grad()
+    def sample_actions(self, batch: dict, noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        """Normalised action chunk (B, H, action_dim): the prefix runs once into a KV cache, then Euler steps."""
+        prefix, prefix_mask = self.embed_prefix(batch, train=False)
+        B, Lp = prefix_mask.shape
+        p_mask = prefix_mask[:, None, :] & prefix_mask[:, :, None]
+        p_mask[:, torch.arange(Lp), torch.arange(Lp)] = True
+        positions = (prefix_mask.long().cumsum(1) - 1).clamp_min(0)
+        _, _, cache = self.joint(prefix, None, p_mask, positions, use_cache=True)
+        front, back = self.context_tokens(batch)
+        if noise is None:
+            noise = torch.randn(B, self.cfg.horizon, self.target_dim, device=prefix.device)
+
+        def velocity(x, t):
+            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache)
+
+        x0 = euler_sample(velocity, noise, num_steps or self.cfg.flow_steps)
+        return x0[..., : self.cfg.action_dim]

@@ -1,0 +1,89 @@
+"""What `train.py` does with a composed config: build data, model, loggers, callbacks, trainer; fit.
+
+The datamodule is set up first and hands the model what it must carry in its checkpoint
+(`model_kwargs()`: normalisation statistics, data pipeline, shapes), so a checkpoint is
+self-contained. The final metrics are written to <run>/metrics.json before returning.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import lightning as L
+from hydra.errors import InstantiationException
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+
+def build(node, **kwargs):
+    """hydra `instantiate`, but our own config/data errors surface as themselves (they name the
+    file, key or field) instead of wrapped in Hydra's InstantiationException."""
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as e:
+        if isinstance(e.__cause__, (ValueError, FileNotFoundError, KeyError)):
+            raise e.__cause__ from e
+        raise
+
+
+def instantiate_group(cfg: DictConfig | None) -> list:
+    """A group like `logger:` or `callbacks:` is a mapping name -> {_target_: ...}; null entries are off."""
+    if not cfg:
+        return []
+    return [build(node) for node in cfg.values() if node is not None and "_target_" in node]
+
+
+def _as_float(value) -> float | None:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return out if math.isfinite(out) else None
+
+
+def run_training(cfg: DictConfig) -> dict:
+    """Fit `cfg.model` on `cfg.data`; returns {metrics, best_checkpoint, last_checkpoint, output_dir}."""
+    L.seed_everything(int(cfg.seed), workers=True)
+    out_dir = Path(cfg.paths.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    datamodule = build(cfg.data)
+    datamodule.setup("fit")
+    run_config = OmegaConf.to_container(cfg, resolve=True)
+    # partial: kwargs given to instantiate() itself would be instantiated too (run_config holds _target_s)
+    model = build(cfg.model, _partial_=True, _convert_="all")(run_config=run_config,
+                                                                      **datamodule.model_kwargs())
+    trainer = build(cfg.trainer, logger=instantiate_group(cfg.get("logger")) or False,
+                          callbacks=instantiate_group(cfg.get("callbacks")), default_root_dir=str(out_dir))
+    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+
+    ckpt_cb = trainer.checkpoint_callback
+    result = {
+        "output_dir": str(out_dir),
+        "metrics": {k: v for k, v in ((k, _as_float(v)) for k, v in trainer.callback_metrics.items()) if v is not None},
+        "best_checkpoint": (ckpt_cb.best_model_path or None) if ckpt_cb else None,
+        "last_checkpoint": (ckpt_cb.last_model_path or None) if ckpt_cb else None,
+        "global_step": int(trainer.global_step),
+    }
+    if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run"):
+        result["published"] = publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"],
+                                                 cfg.publish_to)
+    (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def publish_checkpoint(src: str | None, dest: str | Path) -> str:
+    """Copy a run's checkpoint to a fixed path (e.g. checkpoints/force_vae.ckpt) via a temp file + rename,
+    so a reader never sees half a file."""
+    if not src:
+        raise FileNotFoundError("publish_to: the run wrote no checkpoint to publish (fast_dev_run?)")
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dest)
+    return str(dest)

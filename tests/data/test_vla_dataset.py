@@ -1,0 +1,280 @@
+"""Stage-2 windows on a real generated dataset: shapes per field, alignment of every window, errors."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from fmvla.data import store
+from fmvla.data.history_dataset import fit_normalizer, load_histories
+from fmvla.data.vla_dataset import (
+    FIELDS,
+    VLAWindowDataset,
+    WindowConfig,
+    denormalize_actions,
+    fit_vla_normalizers,
+    frames_at,
+    normalizers_from_state_dict,
+    normalizers_state_dict,
+    process_stream,
+    stride_offsets,
+    tap_offsets,
+    vla_collate,
+)
+from fmvla.data.wrench_pipeline import ema, resample_causal
+
+BASE_KEYS = {"actions", "action_pad_mask", "state", "instruction", "task", "demo", "path", "target", "t",
+             "events_so_far", "object_state"}
+
+
+@pytest.fixture(scope="module")
+def norms(tiny_dataset):
+    return fit_vla_normalizers([tiny_dataset[0]], WindowConfig(obs="lowdim"))
+
+
+@pytest.fixture(scope="module")
+def episode(tiny_dataset):
+    """The first training demo, raw, as the store reads it (item index t of a train dataset = its step t)."""
+    path = tiny_dataset[0]
+    with h5py.File(path, "r") as f:
+        name = f["mask/train"][0].decode()
+    return store.read_episode(path, name, load_images=False)
+
+
+def make(path, norms, fields, train=False, **kw):
+    cfg = WindowConfig(fields=fields, obs=kw.pop("obs", "lowdim"), **kw)
+    return VLAWindowDataset([path], "train", cfg, norms, train=train, seed=0)
+
+
+def copy_of(path, tmp_path, name="copy.hdf5"):
+    out = tmp_path / name
+    shutil.copyfile(path, out)
+    return out
+
+
+def test_offsets_match_the_paper_at_our_rates():
+    np.testing.assert_array_equal(tap_offsets(0.9, 10, 20.0), np.arange(-18, 1, 2))  # state window at 20 Hz
+    np.testing.assert_array_equal(tap_offsets(0.9, 10, 30.0), np.arange(-27, 1, 3))  # TA-VLA at 30 Hz
+    np.testing.assert_array_equal(tap_offsets(0.9, 1, 20.0), [0])
+    np.testing.assert_array_equal(stride_offsets(5, 1.5, 20.0), [-120, -90, -60, -30, 0])
+    np.testing.assert_array_equal(stride_offsets(1, 1.5, 20.0), [0])
+    assert frames_at(0, 100.0, 30.0) == 1 and frames_at(10, 100.0, 30.0) == 4
+    np.testing.assert_array_equal(frames_at(np.array([0, 5, 10]), 20.0, 30.0), [1, 8, 16])
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_item_shapes_per_field(tiny_dataset, norms, episode, field):
+    ds = make(tiny_dataset[0], norms, {field}, visual_history_frames=3)
+    T, t = episode.num_steps, 40
+    item = ds[t]
+    extra = {
+        "force_history": {"force_history": (frames_at(episode.obs_wrench_index[t], 100.0, 30.0), 6)},
+        "state_history": {"state_history": (frames_at(t, 20.0, 30.0), 16)},
+        "state_window": {"state_window": (10, 16)},
+        "ta_vla": {"wrench_window": (10, 6), "future_wrench": (30, 6)},
+        "visual_history": {},
+    }[field]
+    assert set(item) == BASE_KEYS | set(extra)
+    D = episode.obs["object_state"].shape[1]
+    assert item["object_state"].shape == ((3, D) if field == "visual_history" else (D,))
+    assert item["actions"].shape == (30, 14) and item["state"].shape == (16,) and item["action_pad_mask"].all()
+    assert item["instruction"] == episode.instruction and int(item["target"]) == episode.target
+    assert int(item["t"]) == t and len(ds) >= T
+    for key, shape in extra.items():
+        assert tuple(item[key].shape) == shape and item[key].dtype == torch.float32, key
+    expect_events = {k: int(v[t]) for k, v in episode.events.items()}
+    assert {k: int(v) for k, v in item["events_so_far"].items()} == expect_events
+
+
+def test_state_window_taps_clamp_at_the_episode_start(tiny_dataset, norms, episode):
+    ds = make(tiny_dataset[0], norms, {"state_window"})
+    js = norms["state"].normalize(episode.obs["joint_state"])
+    first = ds[0]["state_window"].numpy()
+    np.testing.assert_allclose(first, np.repeat(js[:1], 10, axis=0), atol=1e-6)  # t=0: the first state x10
+    idx = np.clip(7 + np.arange(-18, 1, 2), 0, None)  # partly before the start
+    np.testing.assert_allclose(ds[7]["state_window"].numpy(), js[idx], atol=1e-6)
+    np.testing.assert_allclose(ds[7]["state"].numpy(), js[7], atol=1e-6)
+    assert idx[0] == 0 and idx[-1] == 7
+
+
+def test_force_history_grows_and_equals_processing_the_raw_prefix(tiny_dataset, norms, episode):
+    ds = make(tiny_dataset[0], norms, {"force_history", "state_history"})
+    raw, oi, T = episode.wrench["right"].astype(np.float64), episode.obs_wrench_index, episode.num_steps
+    full = process_stream(raw, 100.0)
+    lengths = []
+    for t in (0, 1, 2, 7, T // 2, T - 1):
+        prefix = ema(resample_causal(raw[: oi[t] + 1], 100.0, 30.0), 0.3)  # what existed at obs t
+        assert len(prefix) == frames_at(oi[t], 100.0, 30.0)
+        np.testing.assert_allclose(full[: len(prefix)], prefix, rtol=0, atol=1e-9)  # causal: slice == prefix
+        item = ds[t]
+        np.testing.assert_allclose(item["force_history"].numpy(), norms["wrench"].normalize(prefix),
+                                   rtol=1e-6, atol=1e-6)
+        js_prefix = process_stream(episode.obs["joint_state"][: t + 1].astype(np.float64), 20.0)
+        np.testing.assert_allclose(item["state_history"].numpy(), norms["joint_history"].normalize(js_prefix),
+                                   rtol=1e-6, atol=1e-6)
+        lengths.append(len(item["force_history"]))
+    assert lengths[0] == 1 and all(b > a for a, b in zip(lengths, lengths[1:]))
+    assert lengths[-1] < len(full)  # the samples after the last action are still future at obs T-1
+
+
+def test_noise_prepad_only_in_training(tiny_dataset, norms):
+    path = tiny_dataset[0]
+    ev = make(path, norms, {"force_history", "state_history"}, prepad_max_frames=50)
+    tr = make(path, norms, {"force_history", "state_history"}, train=True, prepad_max_frames=50)
+    for key in ("force_history", "state_history"):
+        clean = ev[60][key]
+        assert torch.equal(ev[60][key], clean)  # evaluation is deterministic, never padded
+        padded = [tr[60][key] for _ in range(12)]
+        lengths = {len(x) for x in padded}
+        assert min(lengths) >= len(clean) and max(lengths) > len(clean) and len(lengths) > 1
+        for x in padded:  # the noise is a prefix: the real history sits unchanged at the end
+            assert torch.equal(x[len(x) - len(clean):], clean)
+        noise = torch.cat([x[: len(x) - len(clean)] for x in padded])
+        assert 0.02 < noise.std() < 0.08  # sigma 0.05
+
+
+def test_ta_vla_window_and_future_wrench_chunk_alignment(tiny_dataset, norms, episode):
+    ds = make(tiny_dataset[0], norms, {"ta_vla"})
+    T = episode.num_steps
+    assert np.array_equal(episode.obs_wrench_index, 5 * np.arange(T))  # 100 Hz samples, 20 Hz obs
+    frames = norms["wrench"].normalize(process_stream(episode.wrench["right"].astype(np.float64), 100.0))
+    M = len(frames)
+    for t in (3, 100, T - 5, T - 1):
+        item = ds[t]
+        # frame at obs time s / 20 s is floor(s / 20 * 30); the future one is after action t+h acted
+        window = np.clip(int(np.floor(1.5 * t)) + np.arange(-27, 1, 3), 0, None)
+        np.testing.assert_allclose(item["wrench_window"].numpy(), frames[window], atol=1e-6)
+        future = np.minimum(np.floor(1.5 * (t + 1 + np.arange(30))).astype(int), M - 1)
+        np.testing.assert_allclose(item["future_wrench"].numpy(), frames[future], atol=1e-6)
+    # the first future frame is the next obs's current frame
+    assert torch.equal(ds[100]["future_wrench"][0], ds[101]["wrench_window"][-1])
+    assert torch.equal(ds[T - 1]["future_wrench"][0], torch.from_numpy(frames[M - 1].astype(np.float32)))
+
+
+def test_action_chunk_pads_with_hold_at_the_episode_end(tiny_dataset, norms, episode):
+    ds = make(tiny_dataset[0], norms, {"state_window"})
+    T, raw = episode.num_steps, episode.actions.astype(np.float64)
+    item = ds[T - 10]
+    np.testing.assert_array_equal(item["action_pad_mask"].numpy(), np.arange(30) < 10)
+    np.testing.assert_allclose(item["actions"][:10].numpy(), norms["action"].normalize(raw[T - 10:]), atol=1e-6)
+    back = denormalize_actions(item["actions"], norms)
+    assert isinstance(back, torch.Tensor) and back.dtype == torch.float32
+    hold = np.zeros(14)
+    hold[[6, 13]] = raw[-1, [6, 13]]
+    np.testing.assert_allclose(back[10:].numpy(), np.repeat(hold[None], 20, axis=0), atol=1e-5)
+    np.testing.assert_allclose(back[:10].numpy(), raw[T - 10:], atol=1e-5)
+    np.testing.assert_allclose(denormalize_actions(item["actions"].numpy(), norms)[:10], raw[T - 10:], atol=1e-5)
+    assert ds[T - 30]["action_pad_mask"].all() and not ds[T - 29]["action_pad_mask"][-1]
+
+
+def test_normalisers_round_trip_and_match_stage1(tiny_dataset, norms):
+    path = tiny_dataset[0]
+    assert set(norms) == {"state", "action", "wrench", "joint_history", "object_state"}
+    restored = normalizers_from_state_dict(json.loads(json.dumps(normalizers_state_dict(norms))))
+    for k, n in norms.items():
+        np.testing.assert_array_equal(restored[k].q01, n.q01)
+        np.testing.assert_array_equal(restored[k].q99, n.q99)
+    stage1 = fit_normalizer(load_histories([path]))  # the frozen VAE was trained on these stats
+    np.testing.assert_array_equal(norms["wrench"].q01, stage1.q01)
+    np.testing.assert_array_equal(norms["wrench"].q99, stage1.q99)
+    stage1_js = fit_normalizer(load_histories([path], stream="joint_state"))
+    np.testing.assert_array_equal(norms["joint_history"].q99, stage1_js.q99)
+    a = make(path, restored, {"ta_vla", "state_window"})[50]
+    b = VLAWindowDataset([path], "train", WindowConfig(fields={"ta_vla", "state_window"}, obs="lowdim"),
+                         None, train=False)[50]  # fitted on its own training split
+    for key in ("actions", "state", "wrench_window", "future_wrench", "state_window"):
+        assert torch.equal(a[key], b[key]), key
+    valid = VLAWindowDataset([path], "valid", WindowConfig(fields={"state_window"}, obs="lowdim"))
+    assert not valid.train  # evaluation by default on the valid split, with the TRAINING stats
+    np.testing.assert_array_equal(valid.normalizers["action"].q99, norms["action"].q99)
+
+
+def test_collate_pads_histories_and_sampler_balances_tasks(tiny_dataset, norms, tmp_path):
+    path = tiny_dataset[0]
+    other = copy_of(path, tmp_path, "other.hdf5")
+    with h5py.File(other, "r+") as f:
+        f["data"].attrs["task"] = "other"
+    ds = VLAWindowDataset([path, other], "train", WindowConfig(fields={"force_history"}, obs="lowdim"), norms,
+                          train=True)
+    items = [ds[i] for i in (0, 50, len(ds) - 1)]
+    batch = vla_collate(items)
+    lengths = [len(x["force_history"]) for x in items]
+    assert batch["force_history"].shape == (3, max(lengths), 6)
+    assert batch["force_history_mask"].sum(1).tolist() == lengths
+    assert (batch["force_history"][~batch["force_history_mask"]] == 0).all()
+    assert batch["actions"].shape == (3, 30, 14) and batch["task"] == ["buttons", "buttons", "other"]
+    assert batch["events_so_far"]["click"].shape == (3,)
+    w = ds.sampling_weights()
+    tasks = np.array([d.task for d in ds.demos for _ in range(d.T)])
+    assert len(w) == len(ds) and w[tasks == "buttons"].sum() == pytest.approx(w[tasks == "other"].sum())
+
+
+def _pattern(t: int, v: int, h: int = 4, w: int = 6) -> np.ndarray:
+    # distinct per step, camera, row, column and channel, so any mix-up of axes shows
+    y, x, c = np.meshgrid(np.arange(h), np.arange(w), np.arange(3), indexing="ij")
+    return ((t + 40 * v + 7 * y + 3 * x + c) % 256).astype(np.uint8)
+
+
+def test_rgb_images_and_visual_history(tiny_dataset, norms, tmp_path):
+    out = copy_of(tiny_dataset[0], tmp_path, "rgb.hdf5")
+    cams = ("head", "right_wrist", "left_wrist")
+    with h5py.File(out, "r+") as f:
+        for name in store.demo_names(f["data"]):
+            T = f["data"][name]["actions"].shape[0]
+            for v, cam in enumerate(cams):
+                f["data"][name]["obs"].create_dataset(f"{cam}_rgb", data=np.stack([_pattern(t, v) for t in range(T)]))
+
+    def expect(steps):
+        return np.stack([[_pattern(s, v).transpose(2, 0, 1) for v in range(3)] for s in steps]) / 127.5 - 1.0
+
+    hist = make(out, norms, {"visual_history"}, obs="rgb", visual_history_frames=3)
+    item = hist[40]
+    assert item["images"].shape == (3, 3, 3, 4, 6) and "object_state" not in item
+    np.testing.assert_allclose(item["images"].numpy(), expect([0, 10, 40]), atol=1e-6)  # -60 clamps to 0
+    assert item["images"].min() >= -1 and item["images"].max() <= 1
+    current = make(out, norms, {"state_window"}, obs="rgb")[40]["images"]
+    np.testing.assert_allclose(current.numpy(), expect([40])[0], atol=1e-6)
+    one = make(out, norms, {"visual_history"}, obs="rgb", visual_history_frames=1)[40]["images"]
+    assert torch.equal(one[0], current)  # K=1 is exactly the current frame
+    assert vla_collate([hist[0], hist[40]])["images"].shape == (2, 3, 3, 3, 4, 6)
+
+
+def test_bad_input_names_file_demo_key_and_index(tiny_dataset, norms, tmp_path):
+    path = tiny_dataset[0]
+    with h5py.File(path, "r") as f:
+        demo = f["mask/train"][0].decode()
+    with pytest.raises(store.DatasetError, match=rf"{re.escape(str(path))}: {demo} has no 'obs/head_rgb'.*fmvla rerender"):
+        make(path, norms, {"state_window"}, obs="rgb")
+
+    def broken(name, edit):
+        out = copy_of(path, tmp_path, name)
+        with h5py.File(out, "r+") as f:
+            edit(f["data"][demo])
+        return out
+
+    bad = broken("nan_js.hdf5", lambda g: g["obs/joint_state"].__setitem__((7, 3), np.nan))
+    with pytest.raises(store.DatasetError, match=re.escape(f"nan_js.hdf5: {demo} 'obs/joint_state' has NaN/inf at sample 7")):
+        make(bad, norms, {"state_window"})
+    bad = broken("inf_wrench.hdf5", lambda g: g["wrench/right"].__setitem__((100, 2), np.inf))
+    with pytest.raises(store.DatasetError, match=re.escape(f"{demo} 'wrench/right' has a non-finite value at sample 100")):
+        make(bad, norms, {"force_history"})
+    bad = broken("no_wrench.hdf5", lambda g: g["wrench"].__delitem__("right"))
+    with pytest.raises(store.DatasetError, match=re.escape(f"no_wrench.hdf5: {demo} is missing 'wrench/right'")):
+        make(bad, norms, {"force_history"})
+
+
+def test_config_and_normaliser_mismatches_are_refused(tiny_dataset, norms):
+    with pytest.raises(ValueError, match="unknown \\['force'\\]"):
+        WindowConfig(fields={"force"})
+    with pytest.raises(ValueError, match="obs must be one of"):
+        WindowConfig(obs="depth")
+    with pytest.raises(ValueError, match="normalizers lack \\['joint_history'\\]"):
+        make(tiny_dataset[0], {k: v for k, v in norms.items() if k != "joint_history"}, {"state_history"})
+    with pytest.raises(ValueError, match="normalizer 'wrench' has \\(6,\\) channels"):
+        make(tiny_dataset[0], norms, {"force_history"}, arms=("right", "left"))

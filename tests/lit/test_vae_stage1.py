@@ -1,0 +1,118 @@
+"""Stage 1 end to end on a real (tiny) dataset: Hydra experiments -> Lightning fit -> checkpoint -> encode."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from fmvla.config import compose_train_config
+from fmvla.modules.history_encoder import CheckpointError, load_history_encoder
+from fmvla.training import run_training
+
+TINY_NET = ["model.net.width=32", "model.net.self_blocks=1", "model.net.self_heads=2", "model.net.self_head_dim=16",
+            "model.net.enc_cross_head_dim=16", "model.net.dec_heads=2", "model.net.latent_dim=8"]
+
+
+def _overrides(tiny_path, *extra):
+    return [f"data.files=[{tiny_path}]", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
+            "data.prepad_max=50", "logger=csv", "publish_to=null", *extra]
+
+
+@pytest.mark.parametrize("experiment", ["vae_stage1", "state_vae_stage1"])
+def test_fast_dev_run_of_the_paper_experiments(experiment, tiny_dataset, tmp_path):
+    """The paper-size recipe (width 384, 10 self blocks, bf16) runs one train + valid batch."""
+    path, _ = tiny_dataset
+    cfg = compose_train_config([f"+experiment={experiment}", *_overrides(path), "trainer.fast_dev_run=true"],
+                               tmp_path)
+    assert cfg.model.net.width == 384 and cfg.model.net.self_blocks == 10 and cfg.data.batch_size == 2
+    assert cfg.trainer.precision == "bf16-mixed" and cfg.trainer.max_steps == 100000
+    result = run_training(cfg)
+    assert result["global_step"] == 1
+    assert np.isfinite(result["metrics"]["train/recon"]) and np.isfinite(result["metrics"]["valid/recon"])
+
+
+def test_cpu_preset_trains_checkpoints_and_encodes_from_the_checkpoint_alone(tiny_dataset, tmp_path):
+    path, _ = tiny_dataset
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *_overrides(path), *TINY_NET,
+                                "model.net.num_latents=4", "data.steps_per_epoch=3", "trainer.max_steps=6",
+                                "model.decode_frames=16"], tmp_path)
+    result = run_training(cfg)
+    assert result["global_step"] == 6
+    ckpt = result["last_checkpoint"]
+    assert ckpt and (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    assert json.loads((tmp_path / "metrics.json").read_text())["global_step"] == 6
+    assert sorted(p.name for p in (tmp_path / "plots").glob("*.png")) == ["recon_step0000003.png",
+                                                                          "recon_step0000006.png"]
+
+    enc = load_history_encoder(ckpt)
+    assert not enc.training and not any(p.requires_grad for p in enc.parameters())
+    enc.train()  # a training Stage-2 policy calls train(): the frozen encoder must stay in eval mode
+    assert not enc.vae.training
+    with h5py.File(path, "r") as f:
+        raw = f["data/demo_0/wrench/right"][()]
+    mu = enc.encode(raw)
+    assert mu.shape == (4, 8) and torch.isfinite(mu).all()
+
+    # the checkpoint's normaliser is the training split's, and encode == the module's own encoder
+    from fmvla.lit.vae_module import HistoryVAEModule
+
+    module = HistoryVAEModule.load_from_checkpoint(ckpt).eval()
+    frames = torch.from_numpy(enc.process(raw)).float()[None]
+    with torch.no_grad():
+        ref, _ = module.vae.encode(frames)
+    torch.testing.assert_close(mu, ref[0], atol=1e-6, rtol=0)
+    assert enc.pipeline["tasks"] == ["buttons"] and enc.pipeline["in_rate"] == 100.0
+    assert len(enc.pipeline["normalizer"]["q01"]) == 6
+
+    # bad input names the problem
+    bad = raw.copy()
+    bad[7, 2] = np.nan
+    with pytest.raises(ValueError, match="sample 7"):
+        enc.encode(bad)
+    with pytest.raises(ValueError, match=r"\(T, 6\)"):
+        enc.encode(raw[:, :5])
+    with pytest.raises(ValueError, match="empty"):
+        enc.encode(raw[:0])
+
+
+def test_checkpoint_errors_name_the_file(tmp_path):
+    missing = tmp_path / "nope.ckpt"
+    with pytest.raises(CheckpointError, match="nope.ckpt does not exist"):
+        load_history_encoder(missing)
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="junk.ckpt is unreadable"):
+        load_history_encoder(junk)
+    other = tmp_path / "other.ckpt"
+    torch.save({"state_dict": {}}, other)
+    with pytest.raises(CheckpointError, match="not a Stage-1 history VAE"):
+        load_history_encoder(other)
+
+
+def test_missing_dataset_file_says_how_to_make_it(tmp_path):
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", f"paths.data_dir={tmp_path}"], tmp_path)
+    with pytest.raises(FileNotFoundError, match=r"buttons.hdf5 does not exist.*generate.py task=buttons"):
+        run_training(cfg)
+
+
+def test_unknown_config_key_is_named(tmp_path, tiny_dataset):
+    path, _ = tiny_dataset
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *_overrides(path), "+model.net.widht=3"], tmp_path)
+    with pytest.raises(ValueError, match="model.net: unknown keys \\['widht'\\]"):
+        run_training(cfg)
+
+
+def test_random_query_index_stays_inside_each_items_valid_frames():
+    from fmvla.lit.vae_module import random_query_index
+
+    mask = torch.zeros(3, 50, dtype=torch.bool)
+    for b, n in enumerate([1, 17, 50]):
+        mask[b, :n] = True
+    idx = random_query_index(mask, 400, torch.Generator().manual_seed(0))
+    assert idx.shape == (3, 400)
+    assert idx[0].max() == 0 and idx[1].max() == 16 and idx[2].max() == 49 and idx.min() == 0
+    assert len(torch.unique(idx[2])) > 40  # spread over the whole valid range
