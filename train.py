@@ -1,16 +1,24 @@
-"""Train a Stage-1 VAE or a Stage-2 policy: `python train.py +experiment=vae_stage1` (see conf/experiment/)."""
+"""Train a Stage-1 VAE or a Stage-2 policy: `python train.py +experiment=vae_stage1` (see conf/experiment/).
+
+Sweeps: `python train.py -m ...`; a failing job leaves <job>/FAILED and the sweep goes on; re-running the
+command with `hydra.sweep.dir=<old sweep dir>` skips the jobs that left <job>/DONE (fmvla/sweep.py).
+"""
 
 from __future__ import annotations
 
 import hydra
 from omegaconf import DictConfig
 
+# module level on purpose: launcher workers (joblib, submitit) unpickle `main` and so import this,
+# which registers the `fmvla.job_dir` resolver the sweep folder names need
+from fmvla.sweep import run_job
+
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    from fmvla.training import run_training
-
-    result = run_training(cfg)
+    result = run_job(cfg)
+    if result is None:  # a failed job of a multirun (see <job>/FAILED)
+        return None
     print(f"run folder: {result['output_dir']}\nbest checkpoint: {result['best_checkpoint']}")
     return result["metrics"].get(cfg.optimized_metric)
 

@@ -16,6 +16,7 @@ defaults:
   - hydra: default
   - _self_
 
+row: null  # Stage-2 paper experiments set their Table-1 row id
 name: train  # run name: output folder, wandb run name and group (experiments set it)
 stage: stage1  # wandb job_type
 seed: 0

@@ -49,3 +49,41 @@ def tiny_dataset(tmp_path_factory, buttons_env_kwargs, buttons_expert_cfg):
     report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
                               expert_config=buttons_expert_cfg, workers=2, progress=False)
     return out, report
+
+
+TINY_VAE_NET = ["model.net.width=32", "model.net.self_blocks=1", "model.net.self_heads=2",
+                "model.net.self_head_dim=16", "model.net.enc_cross_head_dim=16", "model.net.dec_heads=2",
+                "model.net.latent_dim=8"]
+
+
+def tiny_stage1_overrides(data_path, *extra):
+    """A real Stage-1 run shrunk to seconds: tiny VAE, 2-item batches, short pre-pad, CSV logging only."""
+    return [f"data.files=[{data_path}]", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
+            "data.prepad_max=50", "logger=csv", "publish_to=null", *TINY_VAE_NET, *extra]
+
+
+@pytest.fixture(scope="session")
+def tiny_vae_checkpoints(tiny_dataset, tmp_path_factory):
+    """Real Force-VAE and State-VAE checkpoints (4 training steps each) on the tiny dataset: {kind: path}."""
+    from fmvla.config import compose_train_config
+    from fmvla.training import run_training
+
+    path, _ = tiny_dataset
+    out = {}
+    for kind, experiment in (("force", "vae_stage1_cpu"), ("state", "state_vae_stage1_cpu")):
+        run_dir = tmp_path_factory.mktemp(f"{kind}_vae")
+        cfg = compose_train_config([f"+experiment={experiment}", *tiny_stage1_overrides(
+            path, "data.steps_per_epoch=2", "trainer.max_steps=4", "model.decode_frames=16")], run_dir)
+        out[kind] = run_training(cfg)["last_checkpoint"]
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_rgb_dataset(tiny_dataset, tmp_path_factory):
+    """The tiny dataset with real 64x64 head + wrist images rendered from its stored states."""
+    from fmvla.data.rerender import rerender_dataset
+
+    path, _ = tiny_dataset
+    out = tmp_path_factory.mktemp("rgb") / "buttons.hdf5"
+    rerender_dataset(path, out, height=64, width=64, progress=False)
+    return out

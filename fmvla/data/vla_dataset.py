@@ -174,6 +174,12 @@ def process_stream(x: np.ndarray, in_rate: float, out_rate: float = 30.0, alpha:
     return ema(resample_causal(x, in_rate, out_rate), alpha)
 
 
+def images_to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 (..., h, w, 3) camera frames -> float (..., 3, h, w) in [-1, 1] (the vision tower's input)."""
+    x = torch.from_numpy(np.ascontiguousarray(images))
+    return x.movedim(-1, -3).float().div_(127.5).sub_(1.0)
+
+
 def hold_action(last_action: np.ndarray) -> np.ndarray:
     """The chunk pad past the episode end: zero OSC motion, the last gripper command of each arm."""
     hold = np.zeros_like(last_action)
@@ -488,8 +494,7 @@ class VLAWindowDataset(Dataset):
         uniq, inverse = np.unique(idx, return_inverse=True)  # clamped steps repeat: read each frame once
         # one frame = one chunk: plain per-frame reads are ~100x faster than h5py's fancy indexing
         views = [np.stack([ds[j] for j in uniq])[inverse] for ds in (obs[f"{c}_rgb"] for c in self.cfg.cams)]
-        x = torch.from_numpy(np.stack(views, axis=1)).permute(0, 1, 4, 2, 3)
-        return x.float().div_(127.5).sub_(1.0)
+        return images_to_tensor(np.stack(views, axis=1))
 
     def close(self) -> None:
         for f in self._handles.values():

@@ -81,6 +81,19 @@ class VLAModule(L.LightningModule):
         return adamw_with_warmup(params, lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
                                  warmup_steps=h.warmup_steps)
 
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """Resuming: the memory encoder must be the one the checkpoint was trained with."""
+        from fmvla.modules.history_encoder import CheckpointError
+
+        stored = (checkpoint.get(CHECKPOINT_KEY) or {}).get("vae_net")
+        current = self.hparams.get("vae_net")
+        if stored and current and stored != current:
+            diff = sorted(k for k in stored if stored.get(k) != current.get(k))
+            raise CheckpointError(
+                f"the checkpoint was trained with a VAE of K={stored['num_latents']} (d_z {stored['latent_dim']}), "
+                f"but memory.vae_checkpoint={self.policy.cfg.memory.vae_checkpoint} has K={current['num_latents']} "
+                f"(d_z {current['latent_dim']}); differing fields: {diff}")
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[CHECKPOINT_KEY] = {"policy": self.policy_dict, "backbone": self.hparams.backbone,
                                       "data_meta": self.data_meta, "vae_net": self.hparams.get("vae_net"),

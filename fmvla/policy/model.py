@@ -58,6 +58,8 @@ class MemoryBranch(nn.Module):
         self.proj = zero_linear(out_dim, width)
 
     def forward(self, batch: dict) -> Tensor:
+        if "memory_latent" in batch:  # the online policy's streaming VAE already encoded the history
+            return self.proj(batch["memory_latent"].to(self.proj.weight.dtype))
         frames, mask = batch[self.key], batch[f"{self.key}_mask"]
         if isinstance(self.encoder, FrozenHistoryEncoder):
             feats = self.encoder.encode_frames(frames, mask)  # frozen, eval, posterior mean

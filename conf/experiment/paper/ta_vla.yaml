@@ -4,4 +4,5 @@ defaults:
   - /experiment/stage2
   - override /memory: ta_vla
 
+row: ta_vla  # the Table-1 row (fmvla.eval.table)
 name: ta_vla_${task.name}

@@ -1,0 +1,159 @@
+"""The policy as evaluation and a real robot use it: `load_policy(ckpt)`, `reset()`, `observe(obs)`,
+`act(obs) -> action chunk`.
+
+The policy keeps its own online history: every control step's observation must reach it (`observe`
+on the steps between re-plans, `act` when a new chunk is wanted), because the wrench arrives as the
+new 100 Hz samples of that step (`obs["wrench_new"]`). Histories are processed online exactly as the
+training windows were built offline (same causal resample + EMA, same normalisers, same tap offsets,
+tested equal), and the frozen VAE runs as a streaming encoder, so a call costs the same at 10 s as at
+10 min of history.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fmvla.data.online_wrench import OnlineWrenchProcessor
+from fmvla.data.vla_dataset import (
+    denormalize_actions,
+    images_to_tensor,
+    normalizers_from_state_dict,
+    stride_offsets,
+    tap_offsets,
+    window_indices,
+)
+from fmvla.lit.vla_module import CHECKPOINT_KEY, build_policy
+from fmvla.modules.history_encoder import CheckpointError, FrozenHistoryEncoder, check_history, read_checkpoint
+from fmvla.policy.model import VLAPolicy
+
+
+class Policy:
+    def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu"):
+        self.model = model.to(device).eval()
+        self.meta, self.device = meta, torch.device(device)
+        self.cfg = model.cfg
+        self.norms = normalizers_from_state_dict(meta["data_meta"]["normalizers"])
+        self.window = meta["data_meta"]["window"]
+        self.run_config = meta.get("run_config") or {}
+        self.control_freq = float(meta["data_meta"].get("control_freq", self.cfg.control_freq))
+        self.wrench_freq = float(meta["data_meta"].get("wrench_freq", 100.0))
+        self.reset()
+
+    # ----------------------------------------------------------------- facts
+    @property
+    def task(self) -> str | None:
+        tasks = self.meta["data_meta"].get("tasks") or [None]
+        return tasks[0]
+
+    @property
+    def task_config(self) -> dict:
+        return dict(self.run_config.get("task") or {})
+
+    # ----------------------------------------------------------------- buffers
+    def reset(self) -> None:
+        m = self.cfg.memory
+        self._states: list[np.ndarray] = []
+        self._frames: list[np.ndarray] = []  # images (V, h, w, 3) uint8 or object_state per step (pi-MEM history)
+        self._force = OnlineWrenchProcessor(self.wrench_freq, self.window["history_rate"], self.window["ema_alpha"],
+                                            self.norms.get("wrench"))
+        self._force_frames: list[np.ndarray] = []
+        self._joint = OnlineWrenchProcessor(self.control_freq, self.window["history_rate"], self.window["ema_alpha"],
+                                            self.norms.get("joint_history"))
+        self._joint_frames: list[np.ndarray] = []
+        vae = self.model.memory.encoder if self.model.memory is not None else None
+        self._stream = vae.streaming() if isinstance(vae, FrozenHistoryEncoder) else None
+        self._needs_force = m.long_history == "force" or m.force_window
+        self._steps = 0
+
+    def observe(self, obs: dict) -> None:
+        """Take one control step's observation into the history buffers (call it every step)."""
+        state = check_history(np.asarray(obs["joint_state"])[None], self.cfg.state_dim, "obs['joint_state']")[0]
+        self._states.append(state)
+        if self.cfg.obs == "rgb":
+            self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
+        else:
+            self._frames.append(np.asarray(obs["object_state"], dtype=np.float64))
+        if self._needs_force:
+            arms = self.window.get("arms", ["right"])
+            raw = np.concatenate([np.asarray(obs["wrench_new"][a], dtype=np.float64).reshape(-1, 6) for a in arms], 1)
+            if len(raw):
+                frames = self._force.push(raw)
+                self._add_history(frames, self._force_frames, long=self.cfg.memory.long_history == "force")
+        if self.cfg.memory.long_history == "joint_state":
+            self._add_history(self._joint.push(state[None]), self._joint_frames, long=True)
+        self._steps += 1
+
+    def _add_history(self, frames: np.ndarray, store: list, long: bool) -> None:
+        if not len(frames):
+            return
+        store.extend(frames)
+        if long and self._stream is not None:
+            self._stream.append(torch.as_tensor(frames, dtype=torch.float32, device=self.device))
+
+    # ----------------------------------------------------------------- acting
+    def _batch(self, instruction: str) -> dict:
+        m, T = self.cfg.memory, len(self._states)
+        batch = {"instruction": [instruction],
+                 "state": self._tensor(self.norms["state"].normalize(self._states[-1]))[None]}
+        idx = window_indices(T - 1, stride_offsets(m.visual_frames, m.visual_stride_s, self.control_freq), T)
+        if self.cfg.obs == "rgb":
+            images = images_to_tensor(np.stack([self._frames[i] for i in idx]))  # (F, V, 3, h, w)
+            batch["images"] = (images if m.visual_frames > 1 else images[0])[None].to(self.device)
+        else:
+            lowdim = self.norms["object_state"].normalize(np.stack([self._frames[i] for i in idx]))
+            batch["object_state"] = self._tensor(lowdim if m.visual_frames > 1 else lowdim[0])[None]
+        if m.state_window:
+            taps = window_indices(T - 1, tap_offsets(m.state_window_s, m.state_taps, self.control_freq), T)
+            batch["state_window"] = self._tensor(self.norms["state"].normalize(np.stack([self._states[i]
+                                                                                       for i in taps])))[None]
+        if m.force_window:
+            n = len(self._force_frames)
+            if not n:
+                raise ValueError("TA-VLA needs wrench samples: obs['wrench_new'] brought none yet")
+            taps = window_indices(n - 1, tap_offsets(m.force_window_s, m.force_taps, self.window["history_rate"]), n)
+            batch["wrench_window"] = self._tensor(np.stack([self._force_frames[i] for i in taps]))[None]
+        if m.encoder != "none":
+            frames = self._force_frames if m.long_history == "force" else self._joint_frames
+            if not frames:
+                raise ValueError(f"memory {m.name}: the {m.long_history} history is still empty")
+            if self._stream is not None:
+                batch["memory_latent"] = self._stream.posterior_mean()[None]
+            else:
+                key = "force_history" if m.long_history == "force" else "state_history"
+                batch[key] = self._tensor(np.stack(frames))[None]
+                batch[f"{key}_mask"] = torch.ones(batch[key].shape[:2], dtype=torch.bool, device=self.device)
+        return batch
+
+    def _tensor(self, x) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=self.device)
+
+    @torch.no_grad()
+    def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
+        """The next chunk from the buffered history: (H, action_dim) env actions (denormalised, clipped)."""
+        if not self._states:
+            raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
+        normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
+        actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
+        return np.clip(actions, -1.0, 1.0)  # the env's action space
+
+    def act(self, obs: dict) -> np.ndarray:
+        self.observe(obs)
+        return self.predict(str(obs["instruction"]))
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
+    """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
+    ckpt = read_checkpoint(path)
+    meta = ckpt.get(CHECKPOINT_KEY)
+    if meta is None:
+        raise CheckpointError(f"checkpoint {path} is not a Stage-2 policy (no '{CHECKPOINT_KEY}' entry)")
+    model = build_policy(meta["policy"], meta["backbone"], meta.get("vae_pipeline"), meta.get("vae_net"))
+    state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint {path}: weights do not match its config "
+                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+    return Policy(model, meta, device)

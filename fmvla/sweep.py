@@ -1,0 +1,147 @@
+"""Run one Hydra job robustly: a failing job never kills a multirun, and a re-run sweep resumes.
+
+`train.py` calls `run_job(cfg)`, which wraps `fmvla.training.run_training`:
+
+* multirun (`python train.py -m ...`): an exception in a job is caught, its traceback written to
+  `<job>/FAILED` and printed, and the job returns None, so the sweep goes on with the other jobs.
+  A single run (no `-m`) lets the exception propagate: the user needs the error.
+* resume: `conf/hydra/default.yaml` names each sweep job folder after the job's overrides (the
+  `fmvla.job_dir` resolver below), not its index, so a job keeps its folder when the sweep is
+  re-run. A successful job writes `<job>/DONE` (its result as JSON). Re-running the same command
+  with `hydra.sweep.dir=<old sweep dir>` skips every job whose DONE exists and re-runs the failed
+  and unfinished ones (from scratch: a job's partial checkpoints are not resumed).
+
+Importing this module registers the resolver; it stays light (no torch) because Hydra callbacks
+and launcher workers import it before any job runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+DONE, FAILED = "DONE", "FAILED"
+MAX_DIRNAME = 128  # well under NAME_MAX (255); longer names keep a prefix plus a hash of the whole
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._=,+\-\[\]@%]")
+
+
+def job_dirname(override_dirname: str, job_num: int | str = 0) -> str:
+    """A readable, filesystem-safe folder name for a sweep job from Hydra's `override_dirname`.
+
+    `/` (paths, `+experiment=paper/fm_vla`) would nest folders and other characters trouble shells,
+    so both become `-`/`_`; a name over MAX_DIRNAME characters is cut and suffixed with a hash of the
+    full string so two jobs never share a folder. No task overrides at all: the job number."""
+    if not override_dirname:
+        return str(job_num)
+    name = _UNSAFE.sub("_", override_dirname.replace("/", "-"))
+    if len(name) > MAX_DIRNAME:
+        digest = hashlib.sha1(override_dirname.encode()).hexdigest()[:10]
+        name = f"{name[:MAX_DIRNAME - len(digest) - 1]}~{digest}"
+    return name
+
+
+OmegaConf.register_new_resolver("fmvla.job_dir", job_dirname, replace=True)
+
+
+def _hydra_job():
+    """This job's HydraConfig node, or None outside a Hydra run (e.g. configs composed by tests)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return HydraConfig.get() if HydraConfig.initialized() else None
+
+
+def is_multirun() -> bool:
+    from hydra.types import RunMode
+
+    hc = _hydra_job()
+    return hc is not None and hc.mode == RunMode.MULTIRUN
+
+
+def _job_identity() -> dict:
+    """What names this job's folder (and what DONE is checked against on a re-run)."""
+    hc = _hydra_job()
+    if hc is None:
+        return {}
+    return {"override_dirname": hc.job.override_dirname, "overrides": list(hc.overrides.task)}
+
+
+def _rank() -> int:
+    # DDP/SLURM ranks all run this wrapper (torchrun, srun with tasks_per_node = devices): one writes markers
+    for key in ("RANK", "SLURM_PROCID", "LOCAL_RANK"):
+        if key in os.environ:
+            return int(os.environ[key])
+    return 0
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def completed_result(job_dir: Path) -> dict | None:
+    """The stored result if `job_dir` holds a DONE written by this same job (same override_dirname)."""
+    done = job_dir / DONE
+    if not done.is_file():
+        return None
+    try:
+        record = json.loads(done.read_text())
+    except (OSError, json.JSONDecodeError):
+        print(f"[fmvla.sweep] {done} is unreadable: re-running the job", file=sys.stderr)
+        return None
+    identity = _job_identity()
+    if identity and record.get("override_dirname") != identity["override_dirname"]:
+        print(f"[fmvla.sweep] {done} was written by another job ({record.get('override_dirname')!r}): "
+              "re-running", file=sys.stderr)
+        return None
+    return record.get("result", {})
+
+
+def _mark_done(job_dir: Path, result: dict) -> None:
+    record = {**_job_identity(), "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "result": result}
+    _write_atomic(job_dir / DONE, json.dumps(record, indent=2, default=str))
+
+
+def _mark_failed(job_dir: Path) -> str:
+    tb = traceback.format_exc()
+    rank = _rank()
+    name = FAILED if rank == 0 else f"{FAILED}.rank{rank}"
+    header = f"{time.strftime('%Y-%m-%d %H:%M:%S')} overrides: {_job_identity().get('overrides')}\n"
+    job_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(job_dir / name, header + tb)
+    return tb
+
+
+def run_job(cfg: DictConfig, train_fn: Callable[[DictConfig], dict] | None = None) -> dict | None:
+    """`train_fn(cfg)` (default: run_training) with the multirun failure handling and resume above."""
+    if train_fn is None:
+        from fmvla.training import run_training as train_fn
+    job_dir = Path(cfg.paths.output_dir)
+    multirun = is_multirun()
+    if multirun:
+        stored = completed_result(job_dir)
+        if stored is not None:
+            print(f"[fmvla.sweep] skipping {job_dir}: DONE (delete {DONE} to re-run it)")
+            return stored
+    try:
+        result = train_fn(cfg)
+    except Exception:
+        if not multirun:
+            raise
+        tb = _mark_failed(job_dir)
+        print(f"[fmvla.sweep] job FAILED, sweep continues: {job_dir / FAILED}\n{tb}", file=sys.stderr)
+        return None
+    if _rank() == 0:
+        (job_dir / FAILED).unlink(missing_ok=True)  # an earlier failure of this job is fixed now
+        _mark_done(job_dir, result)
+    return result

@@ -1,0 +1,310 @@
+"""Stage 2: every paper row trains (fast_dev_run) from its config; the model's memory layout, zero-init,
+flow matching, and the checkpoint -> load_policy -> act round trip on the real env."""
+
+from __future__ import annotations
+
+import copy
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from fmvla.config import compose_train_config
+from fmvla.training import run_training
+
+ROWS = ["pi05", "ta_vla", "pi_mem", "force_only", "state_only", "fm_gru", "fm_qformer", "fm_vla"]
+SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
+         "data.val_items=4", "data.prepad_max_frames=30", "memory.qformer_layers=1", "memory.qformer_width=32",
+         "memory.qformer_heads=2", "memory.gru_hidden=16"]
+
+
+def stage2_config(row, data_path, vaes, tmp_path, *extra):
+    obs = "rgb" if row == "pi_mem" else "lowdim"
+    return compose_train_config([f"+experiment=paper/{row}", "task=buttons", f"obs={obs}", *SMALL,
+                                 f"data.files=[{data_path}]", f"paths.force_vae_ckpt={vaes['force']}",
+                                 f"paths.state_vae_ckpt={vaes['state']}", *extra], tmp_path)
+
+
+@pytest.mark.parametrize("row", ROWS)
+def test_fast_dev_run_of_every_paper_row(row, tiny_dataset, tiny_rgb_dataset, tiny_vae_checkpoints, tmp_path):
+    data = tiny_rgb_dataset if row == "pi_mem" else tiny_dataset[0]
+    cfg = stage2_config(row, data, tiny_vae_checkpoints, tmp_path, "trainer.fast_dev_run=true")
+    assert cfg.row == row and cfg.model.policy.memory.name == cfg.memory.name
+    result = run_training(cfg)
+    assert result["global_step"] == 1
+    assert np.isfinite(result["metrics"]["train/loss"]) and np.isfinite(result["metrics"]["valid/loss"])
+    if row == "ta_vla":
+        assert np.isfinite(result["metrics"]["train/force_mse"])
+
+
+# ----------------------------------------------------------------------------- the model itself
+def _policy(memory: dict, vae=None, obs="lowdim", seed=0):
+    from fmvla.modules.pi05.config import backbone_preset
+    from fmvla.policy.config import PolicyConfig
+    from fmvla.policy.model import VLAPolicy
+
+    torch.manual_seed(seed)
+    cfg = PolicyConfig.from_dict({"obs": obs, "lowdim_dim": 7, "memory": memory})
+    return VLAPolicy(cfg, backbone_preset("sim"), vae).eval()
+
+
+def _batch(B=2, H=30, L=40, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return {"state": torch.rand(B, 16, generator=g) * 2 - 1, "instruction": ["Press the blue button twice."] * B,
+            "object_state": torch.randn(B, 7, generator=g), "images": torch.rand(B, 3, 3, 64, 64, generator=g) * 2 - 1,
+            "actions": torch.randn(B, H, 14, generator=g), "action_pad_mask": torch.ones(B, H, dtype=torch.bool),
+            "force_history": torch.randn(B, L, 6, generator=g), "force_history_mask": torch.ones(B, L, dtype=torch.bool),
+            "state_history": torch.randn(B, L, 16, generator=g),
+            "state_history_mask": torch.ones(B, L, dtype=torch.bool),
+            "state_window": torch.randn(B, 10, 16, generator=g), "wrench_window": torch.randn(B, 10, 6, generator=g),
+            "future_wrench": torch.randn(B, H, 6, generator=g)}
+
+
+def _open_gates(model, seed=3):
+    """Make the adaRMS modulation non-zero (a trained expert), so memory tokens could matter."""
+    g = torch.Generator().manual_seed(seed)
+    for name, p in model.named_parameters():
+        if "dense" in name or "ada" in name.lower():
+            with torch.no_grad():
+                p.copy_(torch.randn(p.shape, generator=g) * 0.05)
+
+
+def _copy_shared(src, dst):
+    """Copy every parameter both models have with the same shape; return the names left at init."""
+    theirs, ours = src.state_dict(), dst.state_dict()
+    same = {k: v for k, v in theirs.items() if k in ours and ours[k].shape == v.shape}
+    dst.load_state_dict(same, strict=False)
+    return sorted(set(ours) - set(same))
+
+
+MEMORIES = {
+    "fm_vae": None,  # filled with the tiny VAE in the tests
+    "gru": {"name": "gru", "long_history": "force", "encoder": "gru", "state_window": True, "gru_hidden": 16},
+    "qformer": {"name": "qformer", "long_history": "force", "encoder": "qformer", "state_window": True,
+                "qformer_layers": 1, "qformer_width": 32, "qformer_heads": 2},
+    "ta_vla": {"name": "ta_vla", "force_window": True},
+}
+
+
+def _memories(vaes):
+    out = dict(MEMORIES)
+    out["fm_vae"] = {"name": "fm_vae", "long_history": "force", "encoder": "vae", "state_window": True,
+                     "vae_checkpoint": vaes["force"]}
+    out["state_only"] = {"name": "state_only", "long_history": "joint_state", "encoder": "vae", "state_window": True,
+                         "vae_checkpoint": vaes["state"]}
+    return out
+
+
+def _vae_for(memory):
+    from fmvla.modules.history_encoder import load_history_encoder
+
+    return load_history_encoder(memory["vae_checkpoint"]) if memory.get("encoder") == "vae" else None
+
+
+@pytest.mark.parametrize("variant", ["fm_vae", "state_only", "gru", "qformer", "ta_vla"])
+def test_zero_init_variant_equals_none_and_ignores_its_memory(variant, tiny_vae_checkpoints):
+    memory = _memories(tiny_vae_checkpoints)[variant]
+    base = _policy({})
+    model = _policy(memory, _vae_for(memory))
+    missing = _copy_shared(base, model)
+    assert missing and all(k.split(".")[0] in ("memory", "state_window_proj", "force_window_proj",
+                                              "action_in_proj", "action_out_proj") for k in missing)
+    if variant == "ta_vla":  # a 38-d flow target: the shared action dims still come out equal below
+        with torch.no_grad():
+            model.action_in_proj.weight.zero_()
+            model.action_in_proj.weight[:, :32] = base.action_in_proj.weight
+            model.action_in_proj.bias.copy_(base.action_in_proj.bias)
+            model.action_out_proj.weight[:32] = base.action_out_proj.weight
+            model.action_out_proj.bias[:32] = base.action_out_proj.bias
+    batch = _batch()
+    noise = torch.randn(2, 30, model.target_dim, generator=torch.Generator().manual_seed(5))
+    # at initialisation (fresh expert: adaRMS gates closed) the variant's actions equal pi0.5's exactly
+    torch.testing.assert_close(model.sample_actions(batch, noise=noise),
+                               base.sample_actions(batch, noise=noise[..., :32]), atol=1e-6, rtol=0)
+    # with open gates, the zero-init projectors still make the memory CONTENT irrelevant (exactly)
+    _open_gates(model)
+    other = copy.deepcopy(batch)
+    for key in ("force_history", "state_history", "state_window", "wrench_window"):
+        other[key] = torch.randn_like(other[key]) * 3
+    torch.testing.assert_close(model.sample_actions(batch, noise=noise), model.sample_actions(other, noise=noise),
+                               atol=1e-6, rtol=0)
+    # ... and once a projector is non-zero, the memory does change the actions (the test can fail)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.startswith(("memory.proj", "state_window_proj", "force_window_proj")):
+                p.normal_(0, 0.5)
+    assert not torch.allclose(model.sample_actions(batch, noise=noise), model.sample_actions(other, noise=noise))
+
+
+def test_memory_tokens_follow_the_actions_which_keep_their_positions_and_are_read_from_the_front(
+        tiny_vae_checkpoints):
+    memory = _memories(tiny_vae_checkpoints)["fm_vae"]
+    base, model = _policy({}), _policy(memory, _vae_for(memory))
+    batch = _batch()
+    _, p_mask = model.embed_prefix(batch, train=False)
+    front, back = model.context_tokens(batch)
+    assert front is None and back.shape[1] == model.memory.num_tokens + 1  # K memory + 1 state-window token
+    pos_mem, n_front = model.suffix_layout(front, back, p_mask)
+    pos_none, _ = base.suffix_layout(None, None, p_mask)
+    H = model.cfg.horizon
+    assert n_front == 0 and torch.equal(pos_mem[:, :H], pos_none)
+    assert torch.equal(pos_mem[:, H:], pos_none[:, -1:] + 1 + torch.arange(back.shape[1]))
+
+    seen = {}
+    model.joint.register_forward_hook(lambda m, i, o: seen.__setitem__("suffix", o[1]))
+    model.action_out_proj.register_forward_hook(lambda m, i, o: seen.__setitem__("read", i[0]))
+    x_t = torch.randn(2, H, 32)
+    prefix, _ = model.embed_prefix(batch, train=False)
+    model.velocity(x_t, torch.full((2,), 0.5), front, back, p_mask, prefix=prefix)
+    assert seen["suffix"].shape[1] == H + back.shape[1]
+    torch.testing.assert_close(seen["read"], seen["suffix"][:, :H], atol=0, rtol=0)
+
+    ta = _policy({"name": "ta_vla", "force_window": True})
+    front, back = ta.context_tokens(batch)
+    pos_ta, n_front = ta.suffix_layout(front, back, p_mask)
+    assert n_front == 1 and back is None and torch.equal(pos_ta[:, 1:], pos_none + 1)  # the TA token comes first
+
+
+def test_pi_mem_with_one_frame_equals_none_and_history_matters_with_five():
+    base = _policy({}, obs="rgb")
+    one = _policy({"name": "pi_mem", "visual_frames": 1}, obs="rgb")
+    five = _policy({"name": "pi_mem", "visual_frames": 5}, obs="rgb")
+    assert not _copy_shared(base, one) and not _copy_shared(base, five)  # no new parameters at all
+    _open_gates(base), _open_gates(one), _open_gates(five)
+    batch = _batch()
+    noise = torch.randn(2, 30, 32, generator=torch.Generator().manual_seed(5))
+    hist = dict(batch, images=batch["images"][:, None])  # (B, F=1, V, 3, h, w)
+    torch.testing.assert_close(one.sample_actions(hist, noise=noise), base.sample_actions(batch, noise=noise),
+                               atol=0, rtol=0)
+    g = torch.Generator().manual_seed(9)
+    past = torch.rand(2, 4, 3, 3, 64, 64, generator=g) * 2 - 1
+    five_a = dict(batch, images=torch.cat([past, batch["images"][:, None]], 1))
+    five_b = dict(batch, images=torch.cat([-past, batch["images"][:, None]], 1))
+    assert not torch.allclose(five.sample_actions(five_a, noise=noise), five.sample_actions(five_b, noise=noise))
+
+
+def test_flow_matching_learns_a_bimodal_2d_distribution():
+    from fmvla.modules.flow_matching import euler_sample, interpolate, sample_time
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 128), torch.nn.SiLU(), torch.nn.Linear(128, 128), torch.nn.SiLU(),
+                              torch.nn.Linear(128, 2))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+
+    def data(n):  # two modes at (+-1, 0.5 * sign), std 0.05
+        s = torch.randint(0, 2, (n, 1)).float() * 2 - 1
+        return torch.cat([s, 0.5 * s], 1) + 0.05 * torch.randn(n, 2)
+
+    for _ in range(1500):
+        x = data(256)
+        t = sample_time(256)
+        x_t, u = interpolate(x, torch.randn_like(x), t)
+        loss = (net(torch.cat([x_t, t[:, None]], 1)) - u).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    samples = euler_sample(lambda x, t: net(torch.cat([x, t[:, None]], 1)), torch.randn(2000, 2), 10)
+    right = samples[:, 0] > 0
+    assert 0.35 < right.float().mean() < 0.65  # both modes, balanced
+    for mask, sign in ((right, 1.0), (~right, -1.0)):  # each sample lands near its mode
+        centre = torch.tensor([sign, 0.5 * sign])
+        assert (samples[mask] - centre).norm(dim=1).median() < 0.15
+    t = sample_time(20000)
+    assert t.min() >= 0.001 and t.max() <= 1.0 and 0.55 < t.mean() < 0.65  # Beta(1.5, 1): mean 0.6
+
+
+# ----------------------------------------------------------------------------- checkpoint -> policy -> env
+@pytest.fixture(scope="module")
+def trained_fm_vla(tiny_dataset, tiny_vae_checkpoints, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fm_vla")
+    cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, out, "trainer.max_steps=3",
+                        "data.steps_per_epoch=3")
+    return run_training(cfg)["last_checkpoint"]
+
+
+def _replayed_obs(path, demo="demo_0"):
+    """The observations a policy would have received, step by step, rebuilt from a stored demo."""
+    with h5py.File(path, "r") as f:
+        g = f["data"][demo]
+        idx = g["wrench/obs_index"][()]
+        wrench = g["wrench/right"][()]
+        joint, objects = g["obs/joint_state"][()], g["obs/object_state"][()]
+        instruction = g.attrs["instruction"]
+    for t in range(len(idx)):
+        lo = idx[t - 1] + 1 if t else 0
+        yield {"joint_state": joint[t], "object_state": objects[t], "instruction": instruction,
+               "wrench_new": {"right": wrench[lo: idx[t] + 1], "left": np.zeros((idx[t] + 1 - lo, 6))}}
+
+
+def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_dataset):
+    from fmvla.data.vla_dataset import VLAWindowDataset, WindowConfig, normalizers_from_state_dict
+    from fmvla.policy.runtime import load_policy
+
+    policy = load_policy(trained_fm_vla)
+    meta = policy.meta["data_meta"]
+    w = {k: v for k, v in meta["window"].items()}
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", WindowConfig(**w), normalizers_from_state_dict(
+        meta["normalizers"]), train=False)
+    demo0 = next(i for i, d in enumerate(ds.demos) if d.name == "demo_0")
+    start = int(ds._ends[demo0 - 1]) if demo0 else 0
+    vae = policy.model.memory.encoder
+    for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
+        policy.observe(obs)
+        if t not in (0, 1, 37, 150):
+            continue
+        online, item = policy._batch(obs["instruction"]), ds[start + t]
+        torch.testing.assert_close(online["state"][0], item["state"], atol=1e-6, rtol=0)
+        torch.testing.assert_close(online["state_window"][0], item["state_window"], atol=1e-6, rtol=0)
+        torch.testing.assert_close(online["object_state"][0], item["object_state"], atol=1e-6, rtol=0)
+        offline_latent = vae.encode_frames(item["force_history"][None])[0]
+        torch.testing.assert_close(online["memory_latent"][0], offline_latent, atol=1e-5, rtol=0)
+
+
+def test_checkpoint_load_policy_act_in_the_real_env(trained_fm_vla, buttons_env_kwargs):
+    from fmvla.policy.runtime import load_policy
+    from fmvla.tasks.registry import make_env
+
+    policy = load_policy(trained_fm_vla)
+    assert policy.task == "buttons" and policy.model.memory.num_tokens == 8
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    obs = env.reset(seed=123)
+    policy.reset()
+    chunk = policy.act(obs)
+    assert chunk.shape == (30, 14) and np.isfinite(chunk).all() and np.abs(chunk).max() <= 1.0
+    for a in chunk[:5]:  # execute part of the chunk, observing every step, then re-plan
+        obs, _, done, _ = env.step(a)
+        policy.observe(obs)
+    again = policy.predict(obs["instruction"])
+    assert again.shape == (30, 14) and np.isfinite(again).all()
+    env.close()
+
+
+def test_checkpoint_and_config_mismatches_get_clear_errors(trained_fm_vla, tiny_dataset, tiny_vae_checkpoints,
+                                                           tmp_path):
+    from fmvla.data.store import DatasetError
+    from fmvla.modules.history_encoder import CheckpointError
+    from fmvla.policy.runtime import load_policy
+
+    with pytest.raises(CheckpointError, match="not a Stage-2 policy"):
+        load_policy(tiny_vae_checkpoints["force"])
+    # resuming a Stage-2 run with a VAE of another K
+    other_k = tmp_path / "k4"
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", f"data.files=[{tiny_dataset[0]}]", "logger=csv",
+                                "publish_to=null", "data.num_workers=0", "data.batch_size=2", "trainer.max_steps=1",
+                                "data.steps_per_epoch=1", "model.net.width=32", "model.net.self_blocks=1",
+                                "model.net.latent_dim=8", "model.net.num_latents=4"], other_k)
+    k4 = run_training(cfg)["last_checkpoint"]
+    cfg = stage2_config("fm_vla", tiny_dataset[0], {**tiny_vae_checkpoints, "force": k4}, tmp_path / "resume",
+                        f"ckpt_path={trained_fm_vla}", "trainer.max_steps=5")
+    with pytest.raises(CheckpointError, match="K=4.*K=8|K=8.*K=4"):
+        run_training(cfg)
+    # a force variant on data without the wrench stream
+    broken = tmp_path / "no_wrench.hdf5"
+    shutil.copy(tiny_dataset[0], broken)
+    with h5py.File(broken, "a") as f:
+        del f["data/demo_0/wrench/right"]
+    cfg = stage2_config("fm_vla", broken, tiny_vae_checkpoints, tmp_path / "nowrench")
+    with pytest.raises(DatasetError, match="demo_0.*wrench/right"):
+        run_training(cfg)
