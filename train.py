@@ -6,12 +6,17 @@ command with `hydra.sweep.dir=<old sweep dir>` skips the jobs that left <job>/DO
 
 from __future__ import annotations
 
+import warnings
+
 import hydra
 from omegaconf import DictConfig
 
 # module level on purpose: launcher workers (joblib, submitit) unpickle `main` and so import this,
 # which registers the `fmvla.job_dir` resolver the sweep folder names need
 from fmvla.sweep import run_job
+
+# conf/hydra/launcher/joblib.yaml deliberately shadows the plugin's config of the same name (and is checked against it)
+warnings.filterwarnings("ignore", message=r"\s*'hydra/launcher/joblib' is validated against ConfigStore schema")
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

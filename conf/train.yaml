@@ -25,3 +25,10 @@ ckpt_path: null  # resume a run from this Lightning checkpoint
 optimized_metric: valid/recon  # what train.py returns (sweepers minimise/maximise it)
 monitor_mode: min
 publish_to: null  # also copy the best checkpoint here (Stage 1 publishes the encoder Stage 2 reads)
+evaluation:  # after training, roll the best checkpoint out with the paper's protocol (Stage 2)
+  enabled: false
+  trials: null  # null: the task's eval.trials (18: 6 per N; cups 9 + 9)
+  execute_steps: 10
+  workers: 2
+  videos: 3
+  max_episode_s: null

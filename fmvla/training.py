@@ -18,6 +18,8 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from fmvla.eval.after_training import evaluate_run
+
 
 def build(node, **kwargs):
     """hydra `instantiate`, but our own config/data errors surface as themselves (they name the
@@ -69,11 +71,27 @@ def run_training(cfg: DictConfig) -> dict:
         "last_checkpoint": (ckpt_cb.last_model_path or None) if ckpt_cb else None,
         "global_step": int(trainer.global_step),
     }
+    _fill_from_spawned_run(result, out_dir)
+    result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
     if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run"):
         result["published"] = publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"],
                                                  cfg.publish_to)
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _fill_from_spawned_run(result: dict, out_dir: Path) -> None:
+    """Under ddp_spawn the fitting happened in child processes: this process's trainer never saw the
+    checkpoints or the step count, so read them from the run folder the children wrote."""
+    last = out_dir / "checkpoints" / "last.ckpt"
+    if result["last_checkpoint"] or not last.is_file():
+        return
+    import torch
+
+    result["last_checkpoint"] = str(last)
+    best = out_dir / "checkpoints" / "best.ckpt"
+    result["best_checkpoint"] = result["best_checkpoint"] or (str(best) if best.is_file() else None)
+    result["global_step"] = int(torch.load(last, map_location="cpu", weights_only=False).get("global_step", 0))
 
 
 def publish_checkpoint(src: str | None, dest: str | Path) -> str:

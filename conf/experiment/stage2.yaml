@@ -12,6 +12,8 @@ name: ${memory.name}_${task.name}
 stage: stage2
 optimized_metric: valid/loss
 monitor_mode: min
+evaluation:
+  enabled: true  # roll the best checkpoint out into <run>/eval/ after training (conf/train.yaml: evaluation)
 
 model:
   lr: 5.0e-5

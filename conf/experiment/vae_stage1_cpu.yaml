@@ -1,8 +1,10 @@
 # @package _global_
 # CPU preset of Stage 1 (2 cores, <= 15 min): the paper's architecture shape (Perceiver IO, K = 8
 # latents of d_z = 96, Fourier positions, free-bits KL), narrower and shallower, a smaller batch,
-# and a random subset of frames reconstructed per step (an unbiased estimate of the full masked MSE).
-# Everything else (pipeline, pre-pad, sampling, loss, optimiser) is the paper's.
+# a random subset of frames reconstructed per step (an unbiased estimate of the full masked MSE), and a
+# pre-pad of up to 300 frames (10 s at 30 Hz: the duration the paper states; its 1000 frames would be
+# 33 s and triple the per-step cost here). Per-frame work dominates on CPU (~0.1 ms per frame-token).
+# Everything else (pipeline, sampling, loss, optimiser) is the paper's.
 #   python train.py +experiment=vae_stage1_cpu            (data/<task>.hdf5 for the tasks listed)
 defaults:
   - vae_stage1
@@ -22,11 +24,12 @@ model:
   decode_frames: 256
 
 data:
-  batch_size: 32
+  batch_size: 16
   steps_per_epoch: 200
-  num_workers: 1
+  num_workers: 0  # items are cheap to build; a worker process only competes for the 2 cores
+  prepad_max: 300
 
 trainer:
-  max_steps: 1500
+  max_steps: 1200
   precision: 32-true
   accelerator: cpu

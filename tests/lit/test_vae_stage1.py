@@ -8,18 +8,15 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from conftest import tiny_stage1_overrides
 
 from fmvla.config import compose_train_config
 from fmvla.modules.history_encoder import CheckpointError, load_history_encoder
 from fmvla.training import run_training
 
-TINY_NET = ["model.net.width=32", "model.net.self_blocks=1", "model.net.self_heads=2", "model.net.self_head_dim=16",
-            "model.net.enc_cross_head_dim=16", "model.net.dec_heads=2", "model.net.latent_dim=8"]
-
 
 def _overrides(tiny_path, *extra):
-    return [f"data.files=[{tiny_path}]", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
-            "data.prepad_max=50", "logger=csv", "publish_to=null", *extra]
+    return [o for o in tiny_stage1_overrides(tiny_path, *extra) if not o.startswith("model.net.")]
 
 
 @pytest.mark.parametrize("experiment", ["vae_stage1", "state_vae_stage1"])
@@ -37,7 +34,7 @@ def test_fast_dev_run_of_the_paper_experiments(experiment, tiny_dataset, tmp_pat
 
 def test_cpu_preset_trains_checkpoints_and_encodes_from_the_checkpoint_alone(tiny_dataset, tmp_path):
     path, _ = tiny_dataset
-    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *_overrides(path), *TINY_NET,
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path),
                                 "model.net.num_latents=4", "data.steps_per_epoch=3", "trainer.max_steps=6",
                                 "model.decode_frames=16"], tmp_path)
     result = run_training(cfg)

@@ -17,7 +17,7 @@ from fmvla.training import run_training
 ROWS = ["pi05", "ta_vla", "pi_mem", "force_only", "state_only", "fm_gru", "fm_qformer", "fm_vla"]
 SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
          "data.val_items=4", "data.prepad_max_frames=30", "memory.qformer_layers=1", "memory.qformer_width=32",
-         "memory.qformer_heads=2", "memory.gru_hidden=16"]
+         "memory.qformer_heads=2", "memory.gru_hidden=16", "evaluation.enabled=false"]
 
 
 def stage2_config(row, data_path, vaes, tmp_path, *extra):

@@ -1,0 +1,21 @@
+# The default callbacks + a rollout evaluation during training; the checkpoint then keeps the best SUCCESS RATE
+# (not the lowest loss). Use:  python train.py +experiment=paper/fm_vla task=buttons +preset=sim callbacks=eval
+#   callbacks.evaluation.every_n_steps=500 callbacks.evaluation.trials="{1: 2, 2: 2, 3: 2}"
+defaults:
+  - default
+  - _self_
+
+model_checkpoint:
+  monitor: eval/success_rate
+  mode: max
+  # save where an evaluation just ran (eval/success_rate exists only from the first evaluation on)
+  every_n_train_steps: ${callbacks.evaluation.every_n_steps}
+evaluation:
+  _target_: fmvla.eval.callback.EvaluationCallback
+  every_n_steps: 1000
+  trials: null  # {target: count}; null: the task's full protocol (18 trials)
+  execute_steps: 10
+  workers: 2
+  videos: 0  # per evaluation: the first N trials get a video + wrench plot in <run>/eval_step<N>/
+  max_episode_s: null  # null: the task's horizon_s
+  device: cpu

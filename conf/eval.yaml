@@ -1,0 +1,22 @@
+# Roll a Stage-2 checkpoint out with the paper's protocol (Appendix A.2) and score it:
+#   python eval.py ckpt=outputs/fm_vla_buttons/<time>/checkpoints/best.ckpt
+#   python eval.py ckpt=... trials="{1: 2, 3: 2}" videos=0 workers=2 max_episode_s=20
+# The task (env, targets, default trials, seeds) is read from the checkpoint's training run.
+ckpt: ???  # a Stage-2 checkpoint (train.py +experiment=paper/<row>)
+trials: null  # {target: count}; null: the task's eval.trials (18 per task: 6 per N; cups 9 front + 9 back)
+seed_start: null  # null: the task's eval.seed_start (1000000, disjoint from the demo seeds 0..N)
+execute_steps: 10  # actions of each predicted chunk executed before re-planning
+workers: 2  # spawned rollout processes, each loads the policy and builds its env once
+videos: 3  # the first N trials get a head-camera MP4 and a right-wrist force PNG
+max_episode_s: null  # null: the task's horizon_s; smaller values for quick checks
+device: cpu  # where the workers run the policy (cuda: every worker holds its own copy)
+out_dir: null  # null: <the checkpoint's run folder>/eval (a loose checkpoint: this Hydra run's folder)
+name: null  # wandb group; null: the training run's name (e.g. fm_vla_buttons)
+wandb: true  # log metrics, trial table, videos and plots to wandb, offline (`wandb sync <out_dir>/wandb/offline-run-*`)
+progress: true
+
+hydra:
+  run:
+    dir: outputs/eval/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,506 @@
+"""Cost of the memory variants: training-step time of every Table-1 row and inference latency (Table 3).
+
+train    One AdamW step (forward + backward + step) per Table-1 row at the sim preset, batch 16, random
+         weights, relative to `none` with the same observations: obs lowdim for every row but pi_mem (rgb,
+         64 px, 3 views), whose reference is `none` with obs rgb. VAE rows use a random-init paper-architecture
+         Force-/State-VAE at the CPU-preset sizes of conf/experiment/vae_stage1_cpu.yaml with a unit normaliser.
+         Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
+         noise pre-pad. Median over rounds in which the rows take turns (a shared machine's load hits all).
+latency  One `sample_actions` call (batch 1, 10 Euler steps, KV-cached prefix), obs rgb, 3 views, per variant:
+           pi05                  `none`
+           fm_vla                what the robot pays: streaming-encoder update with one call's new frames
+                                 (2 control steps at 20 Hz = 3 frames at 30 Hz) + latent pass + the policy
+                                 call with `memory_latent`
+           fm_vla_full_reencode  the naive variant: the policy re-encodes a 60 s history (1800 frames)
+           pi_mem_k5 / _k16      pi-MEM with 5 / 16 frames per camera
+         The variants share one set of backbone weights (pi-MEM adds no parameters; fm_vae adds its VAE and
+         projectors), built on the meta device and materialised with random weights: sim in float32 with the
+         CPU-preset VAE, pi05 (real sizes, 224 px) in bfloat16 with the paper-size VAE. Mean +- std over rounds
+         in which the variants take turns. `--json` writes the latency rows for fmvla.eval.table.latency_table.
+
+    python experiments/bench_policy.py [--part train|latency|all] [--presets sim pi05] [--repeats N]
+                                       [--threads 1] [--device cpu|cuda] [--json out.json] [--quick]
+
+On CUDA every timed call is bracketed by torch.cuda.synchronize() and runs under bf16 autocast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
+from fmvla.modules.history_encoder import FrozenHistoryEncoder
+from fmvla.modules.pi05.config import BackboneConfig, backbone_preset
+from fmvla.modules.pi05.gemma import RMSNorm, Rotary
+from fmvla.policy.config import PolicyConfig
+from fmvla.policy.model import FORCE_DIM, VLAPolicy
+
+HISTORY_RATE = 30.0  # Hz of the processed histories (Stage 1 and Stage 2)
+CONTROL_HZ, STEPS_PER_CALL = 20.0, 2
+FRAMES_PER_CALL = round(STEPS_PER_CALL / CONTROL_HZ * HISTORY_RATE)  # new history frames per policy call
+STATE_DIM, LOWDIM_DIM = 16, 7  # joint state; buttons' object_state (button pose)
+INSTRUCTION = "Press the blue button twice."
+CPU_VAE_NET = dict(width=128, self_blocks=4, self_heads=4, self_head_dim=32, dec_heads=4, mlp_ratio=2)
+TINY_VAE_NET = dict(width=32, self_blocks=1, self_heads=2, self_head_dim=16, enc_cross_head_dim=16, dec_heads=2,
+                    latent_dim=8)
+TINY_MEMORY = dict(qformer_layers=1, qformer_width=32, qformer_heads=2, gru_hidden=16)
+
+# Table-1 rows: (memory name, paper row id of conf/experiment/paper, MemoryConfig fields)
+MEMORIES = {
+    "none": ("pi05", {}),
+    "fm_vae": ("fm_vla", dict(long_history="force", encoder="vae", state_window=True)),
+    "force_only": ("force_only", dict(long_history="force", encoder="vae")),
+    "state_only": ("state_only", dict(long_history="joint_state", encoder="vae", state_window=True)),
+    "gru": ("fm_gru", dict(long_history="force", encoder="gru", state_window=True)),
+    "qformer": ("fm_qformer", dict(long_history="force", encoder="qformer", state_window=True)),
+    "ta_vla": ("ta_vla", dict(force_window=True)),
+    "pi_mem": ("pi_mem", dict(visual_frames=5)),
+}
+TRAIN_ROWS = [(m, "lowdim") for m in MEMORIES if m != "pi_mem"] + [("none", "rgb"), ("pi_mem", "rgb")]
+PI_MEM_KS = (5, 16)
+VARIANTS = ("pi05", "fm_vla", "fm_vla_full_reencode") + tuple(f"pi_mem_k{k}" for k in PI_MEM_KS)
+DEFAULT_REPEATS = {"train": 10, "sim": 30, "pi05": 3}
+# pi05: no warm-up (a call takes seconds; first-call allocation and kernel set-up are milliseconds)
+DEFAULT_WARMUP = {"train": 2, "sim": 2, "pi05": 0}
+SLOW_CALL_S = 5.0  # a warm-up call longer than this ends the warm-up of its fn
+
+
+@dataclass
+class Sizes:
+    """What --quick shrinks; the defaults are the measurement."""
+
+    batch: int = 16  # the sim preset's Stage-2 batch
+    history_frames: int = 1100
+    reencode_frames: int = int(60 * HISTORY_RATE)  # the naive variant's 60 s history
+    vae_net: dict = field(default_factory=lambda: dict(CPU_VAE_NET))
+    memory: dict = field(default_factory=dict)
+
+    @classmethod
+    def quick(cls) -> Sizes:
+        return cls(batch=2, history_frames=64, reencode_frames=90, vae_net=dict(TINY_VAE_NET),
+                   memory=dict(TINY_MEMORY))
+
+
+@dataclass
+class TrainRow:
+    memory: str
+    obs: str
+    ms: float
+    steps: int
+    ratio: float = float("nan")
+
+    @property
+    def paper_row(self) -> str:
+        return MEMORIES[self.memory][0]
+
+
+@dataclass
+class LatencyRow:
+    variant: str  # the id fmvla.eval.table reads (pi05 is its base)
+    label: str
+    preset: str
+    device: str
+    dtype: str
+    times_ms: list[float]
+    overhead_pct: float = float("nan")
+    num_frames: int | None = None
+
+    @property
+    def mean_ms(self) -> float:
+        return statistics.fmean(self.times_ms)
+
+    @property
+    def std_ms(self) -> float:
+        return statistics.stdev(self.times_ms) if len(self.times_ms) > 1 else 0.0
+
+    def to_json(self, threads: int) -> dict:
+        d = {"variant": self.variant, "preset": self.preset, "device": self.device, "mean_ms": self.mean_ms,
+             "std_ms": self.std_ms, "overhead_pct": self.overhead_pct, "label": self.label, "dtype": self.dtype,
+             "repeats": len(self.times_ms), "threads": threads}
+        if self.num_frames is not None:
+            d["num_frames"] = self.num_frames
+        return d
+
+
+# ---------------------------------------------------------------------------------------------- building
+def policy_config(memory: str, obs: str, sizes: Sizes, visual_frames: int | None = None) -> PolicyConfig:
+    fields = dict(MEMORIES[memory][1], name=memory, **sizes.memory)
+    if fields.get("encoder") == "vae":
+        fields["vae_checkpoint"] = "random-init"  # the VAE object is passed in, nothing is loaded
+    if visual_frames is not None:
+        fields["visual_frames"] = visual_frames
+    cams = ("head", "right_wrist", "left_wrist") if obs == "rgb" else ()
+    return PolicyConfig.from_dict({"obs": obs, "cameras": cams, "lowdim_dim": LOWDIM_DIM, "state_dim": STATE_DIM,
+                                   "memory": fields})
+
+
+def random_vae(cfg: PolicyConfig, net: dict) -> FrozenHistoryEncoder | None:
+    """A random-init Force-VAE (or State-VAE) behind the frozen-encoder interface, with a unit normaliser."""
+    m = cfg.memory
+    if m.encoder != "vae":
+        return None
+    force = m.long_history == "force"
+    channels = FORCE_DIM if force else cfg.state_dim
+    pipeline = {"stream": "wrench" if force else "joint_state", "arm": "right",
+                "in_rate": 100.0 if force else cfg.control_freq, "rate": HISTORY_RATE, "ema_alpha": 0.3,
+                "channels": channels, "normalizer": {"q01": [-1.0] * channels, "q99": [1.0] * channels}}
+    return FrozenHistoryEncoder(ForceVAE(ForceVAEConfig(in_dim=channels, **net)), pipeline,
+                                "force_vae" if force else "state_vae")
+
+
+POOL_SIZE = 1_000_003  # odd, so the tiling never lines up with a row of a weight matrix
+
+
+@torch.no_grad()
+def init_random_(module: nn.Module, std: float = 0.02, seed: int = 0) -> None:
+    """Random weights in place, at the scale of the modules' own init: norms neutral, biases zero, everything
+    else N(0, std). The N(0, std) values are one random pool tiled over each tensor: a copy instead of a
+    3B-sample RNG pass (~50 s here at pi05 sizes); a call's cost does not depend on the values."""
+    pool, offset = {}, 0
+    for m in module.modules():
+        for name, p in m.named_parameters(recurse=False):
+            if isinstance(m, nn.LayerNorm) and name == "weight":
+                p.fill_(1.0)
+            elif name == "bias" or isinstance(m, RMSNorm):  # RMSNorm scales by (1 + weight)
+                p.zero_()
+            else:
+                key = (p.device, p.dtype)
+                if key not in pool:
+                    g = torch.Generator().manual_seed(seed)
+                    pool[key] = (torch.randn(2 * POOL_SIZE, generator=g) * std).to(device=p.device, dtype=p.dtype)
+                flat, src = p.view(-1), pool[key]
+                offset = (offset + 104729) % POOL_SIZE  # tensors start at different places of the pool
+                for start in range(0, flat.numel(), POOL_SIZE):
+                    n = min(POOL_SIZE, flat.numel() - start)
+                    flat[start: start + n].copy_(src[offset: offset + n])
+
+
+def _check_materialised(model: nn.Module, what: str) -> None:
+    meta = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.is_meta]
+    if meta:
+        raise RuntimeError(f"{what}: tensors left on the meta device: {meta[:5]}")
+
+
+def build_shared(base: VLAPolicy, cfg: PolicyConfig, backbone: BackboneConfig, vae_net: dict | None,
+                 device, dtype) -> VLAPolicy:
+    """A variant policy whose shared weights ARE `base`'s tensors; only its own modules get new storage."""
+    with torch.device("meta"):
+        model = VLAPolicy(cfg, backbone, random_vae(cfg, vae_net) if vae_net else None).to(dtype)
+    missing, unexpected = model.load_state_dict(base.state_dict(keep_vars=True), strict=False, assign=True)
+    if unexpected:
+        raise RuntimeError(f"{cfg.memory.name}: base weights the variant lacks: {unexpected[:5]}")
+    for name in sorted({k.split(".")[0] for k in missing}):  # the variant's own modules (memory, projectors)
+        sub = model.get_submodule(name)
+        sub.to_empty(device=device)
+        init_random_(sub)
+    for name, buf in list(model.named_buffers()):  # non-persistent buffers (RoPE frequencies) are not in state_dict
+        if buf.is_meta:
+            owner, _, leaf = name.rpartition(".")
+            model.get_submodule(owner)._buffers[leaf] = base.get_buffer(name)
+    _check_materialised(model, cfg.memory.name)
+    return model.eval()
+
+
+def build_base(cfg: PolicyConfig, backbone: BackboneConfig, device, dtype) -> VLAPolicy:
+    """`none` on the meta device, then real storage with random weights: no discarded first init (pi05: 3B)."""
+    with torch.device("meta"):
+        model = VLAPolicy(cfg, backbone).to(dtype)
+    model.to_empty(device=device)
+    init_random_(model)
+    # RoPE frequencies are a computed buffer: take them from a real module instead of the empty storage
+    lm = backbone.lm
+    model.joint.rotary = Rotary(lm.head_dim, lm.rope_theta).to(device)
+    _check_materialised(model, "none")
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int, device, dtype,
+               frames: int | None = None, seed: int = 0) -> dict:
+    """A synthetic batch with every key any variant reads (images (B, [F,] V, 3, H, W) for obs rgb)."""
+    g = torch.Generator().manual_seed(seed)
+    H, size = cfg.horizon, backbone.vision.image_size
+
+    def rand(*shape, scale=1.0, dt=torch.float32):
+        return (torch.randn(*shape, generator=g) * scale).to(device=device, dtype=dt)
+
+    batch = {"state": (torch.rand(B, STATE_DIM, generator=g) * 2 - 1).to(device),
+             "instruction": [INSTRUCTION] * B,
+             "actions": rand(B, H, cfg.action_dim),
+             "action_pad_mask": torch.ones(B, H, dtype=torch.bool, device=device),
+             # the window projectors do not cast their input: give them the model dtype
+             "state_window": rand(B, cfg.memory.state_taps, STATE_DIM, dt=dtype),
+             "wrench_window": rand(B, cfg.memory.force_taps, FORCE_DIM, dt=dtype),
+             "future_wrench": rand(B, H, FORCE_DIM)}
+    if cfg.obs == "rgb":
+        views = len(cfg.cameras)
+        shape = (B, views, 3, size, size) if frames is None else (B, frames, views, 3, size, size)
+        batch["images"] = (torch.rand(*shape, generator=g) * 2 - 1).to(device)
+    else:
+        batch["object_state"] = rand(B, cfg.lowdim_dim)
+    if cfg.memory.long_history != "none":
+        key, channels = ("force_history", FORCE_DIM) if cfg.memory.long_history == "force" else ("state_history",
+                                                                                                 STATE_DIM)
+        batch[key] = rand(B, history, channels)
+        batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
+    return batch
+
+
+# ---------------------------------------------------------------------------------------------- timing
+def autocast(device: torch.device):
+    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed_ms(fn, device: torch.device) -> float:
+    sync(device)  # nothing queued before the start
+    start = time.perf_counter()
+    fn()
+    sync(device)  # the call's kernels are done
+    return 1e3 * (time.perf_counter() - start)
+
+
+def take_turns(fns: dict, repeats: int, warmup: int, device: torch.device, budget_s: float | None = None,
+               min_calls: int = 3) -> dict[str, list[float]]:
+    """Warm each up, then up to `repeats` rounds, each timing every fn once, in turn: {name: [ms, ...]}.
+
+    A fn whose timed calls have used `budget_s` seconds sits out the remaining rounds once it has `min_calls`
+    (the packed-GRU training step takes ~40 s here: three of them say what ten would)."""
+    for fn in fns.values():
+        for _ in range(warmup):  # first-call allocations and kernel selection are not what a step costs
+            start = time.perf_counter()
+            fn()
+            if time.perf_counter() - start > SLOW_CALL_S:  # nothing left to warm up in a call of seconds
+                break
+    times = {name: [] for name in fns}
+    min_calls = min(min_calls, repeats)
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            done = times[name]
+            if budget_s is not None and len(done) >= min_calls and sum(done) >= 1e3 * budget_s:
+                continue
+            done.append(timed_ms(fn, device))
+    return times
+
+
+# ---------------------------------------------------------------------------------------------- train part
+def train_step_fn(memory: str, obs: str, sizes: Sizes, device: torch.device):
+    cfg = policy_config(memory, obs, sizes)
+    backbone = backbone_preset("sim")
+    model = VLAPolicy(cfg, backbone, random_vae(cfg, sizes.vae_net)).to(device).train()
+    params = [p for p in model.parameters() if p.requires_grad]  # the frozen VAE has none
+    opt = torch.optim.AdamW(params, lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-10)  # VLAModule's defaults
+    frames = cfg.memory.visual_frames if cfg.memory.visual_frames > 1 else None
+    batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames)
+
+    def step():
+        opt.zero_grad(set_to_none=True)
+        with autocast(device):
+            loss, _ = model.loss(batch)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def run_train(sizes: Sizes, repeats: int, warmup: int, device: torch.device,
+              budget_s: float | None = None) -> list[TrainRow]:
+    torch.manual_seed(0)
+    fns = {row: train_step_fn(*row, sizes, device) for row in TRAIN_ROWS}
+    times = take_turns(fns, repeats, warmup, device, budget_s)
+    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)])) for m, obs in TRAIN_ROWS]
+    base = {r.obs: r.ms for r in rows if r.memory == "none"}
+    for r in rows:
+        r.ratio = r.ms / base[r.obs]
+    return rows
+
+
+def format_train(rows: list[TrainRow]) -> str:
+    lines = ["| memory | paper row | obs | steps | ms/step (median) | ratio vs none (same obs) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {r.memory} | {r.paper_row} | {r.obs} | {r.steps} | {r.ms:.1f} | {r.ratio:.2f}x |" for r in rows]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- latency part
+def preset_setup(preset: str, sizes: Sizes, quick: bool) -> tuple[torch.dtype, dict]:
+    """Weights dtype and VAE size of a preset: sim as trained on CPU, pi05 as deployed (bf16, paper VAE)."""
+    if preset == "sim":
+        return torch.float32, sizes.vae_net
+    return torch.bfloat16, (sizes.vae_net if quick else {})  # {}: ForceVAEConfig() is the paper's Force-VAE
+
+
+def latency_fns(preset: str, sizes: Sizes, device: torch.device, quick: bool, variants=VARIANTS):
+    """({variant: zero-arg call, one policy call each}, {variant: (label, pi-MEM frames)}, weights dtype,
+    [ms of the streaming update inside each fm_vla call])."""
+    dtype, vae_net = preset_setup(preset, sizes, quick)
+    backbone = backbone_preset(preset)
+    none_cfg = policy_config("none", "rgb", sizes)
+    base = build_base(none_cfg, backbone, device, dtype)
+    gen = torch.Generator().manual_seed(1)
+    noise = torch.randn(1, none_cfg.horizon, base.target_dim, generator=gen).to(device)
+
+    def call(model, batch):
+        def fn():
+            with autocast(device):
+                return model.sample_actions(batch, noise=noise)
+        return fn
+
+    fns = {"pi05": call(base, make_batch(1, none_cfg, backbone, 0, device, dtype))}  # the reference, always
+    info = {"pi05": ("none", None)}
+    stream_ms: list[float] = []
+    if {"fm_vla", "fm_vla_full_reencode"} & set(variants):
+        fm_cfg = policy_config("fm_vae", "rgb", sizes)
+        fm = build_shared(base, fm_cfg, backbone, vae_net, device, dtype)
+        fm_batch = make_batch(1, fm_cfg, backbone, sizes.reencode_frames, device, dtype)
+        naive_batch = dict(fm_batch)  # the policy encodes the whole history itself
+        for key in ("force_history", "force_history_mask"):
+            fm_batch.pop(key)
+        # as the robot runs it: the history so far is already streamed in; a call brings its new frames
+        stream = fm.memory.encoder.streaming()
+        stream.append(torch.randn(sizes.reencode_frames, FORCE_DIM, generator=gen))
+        new_frames = torch.randn(FRAMES_PER_CALL, FORCE_DIM, generator=gen)  # on the host, as a robot's are
+
+        def fm_call():
+            start = time.perf_counter()
+            with autocast(device):
+                latent = stream.update(new_frames)  # append + latent pass
+                sync(device)
+                stream_ms.append(1e3 * (time.perf_counter() - start))
+                return fm.sample_actions({**fm_batch, "memory_latent": latent[None]}, noise=noise)
+
+        if "fm_vla" in variants:
+            fns["fm_vla"], info["fm_vla"] = fm_call, (f"fm_vae (stream +{FRAMES_PER_CALL} frames)", None)
+        if "fm_vla_full_reencode" in variants:
+            fns["fm_vla_full_reencode"] = call(fm, naive_batch)
+            info["fm_vla_full_reencode"] = (f"fm_vae (full re-encode {sizes.reencode_frames / HISTORY_RATE:g} s)",
+                                            None)
+    for k in PI_MEM_KS:
+        if f"pi_mem_k{k}" not in variants:
+            continue
+        cfg = policy_config("pi_mem", "rgb", sizes, visual_frames=k)
+        model = build_shared(base, cfg, backbone, None, device, dtype)  # pi-MEM adds no parameters
+        fns[f"pi_mem_k{k}"] = call(model, make_batch(1, cfg, backbone, 0, device, dtype, frames=k))
+        info[f"pi_mem_k{k}"] = (f"pi_mem K={k}", k)
+    return fns, info, dtype, stream_ms
+
+
+def device_name(device: torch.device) -> str:
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+
+
+def run_latency(preset: str, sizes: Sizes, repeats: int, warmup: int, device: torch.device, quick: bool,
+                variants=VARIANTS, budget_s: float | None = None) -> tuple[list[LatencyRow], list[float]]:
+    """The rows (pi05 = none first) and the streaming-update ms of the timed fm_vla calls."""
+    torch.manual_seed(0)
+    start = time.perf_counter()
+    fns, info, dtype, stream_ms = latency_fns(preset, sizes, device, quick, variants)
+    print(f"[{preset}] built in {time.perf_counter() - start:.1f} s")
+    times = take_turns(fns, repeats, warmup, device, budget_s)
+    stream_ms = stream_ms[-len(times["fm_vla"]):] if "fm_vla" in fns else []  # the timed calls, not the warm-up
+    dt = {torch.float32: "fp32", torch.bfloat16: "bf16"}.get(dtype, str(dtype))
+    rows = [LatencyRow(v, info[v][0], preset, device_name(device), dt, times[v], num_frames=info[v][1]) for v in fns]
+    base = rows[0].mean_ms
+    for r in rows:
+        r.overhead_pct = 100.0 * (r.mean_ms - base) / base
+    return rows, stream_ms
+
+
+def format_latency(rows: list[LatencyRow]) -> str:
+    lines = ["| preset | variant | device | dtype | calls | mean ms | std ms | median ms | overhead vs none |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        over = "—" if r.variant == "pi05" else f"{r.overhead_pct:+.1f}%"
+        lines.append(f"| {r.preset} | {r.label} | {r.device} | {r.dtype} | {len(r.times_ms)} | {r.mean_ms:.1f} | "
+                     f"{r.std_ms:.1f} | {statistics.median(r.times_ms):.1f} | {over} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- main
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--part", choices=("train", "latency", "all"), default="all")
+    p.add_argument("--presets", nargs="+", choices=("sim", "pi05"), default=["sim"], help="latency presets")
+    p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
+                   help="latency variants (pi05 = none, the reference, is always timed)")
+    p.add_argument("--repeats", type=int, default=None, help=f"timed rounds (default: {DEFAULT_REPEATS})")
+    p.add_argument("--warmup", type=int, default=None,
+                   help=f"untimed calls of each row/variant first (default: {DEFAULT_WARMUP})")
+    p.add_argument("--budget-s", type=float, default=60.0,
+                   help="timed seconds per row/variant after which it sits out further rounds (>= 3 calls)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch.set_num_threads (1: on a shared 2-core machine, 2 threads ran pi05 4x slower)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--json", type=Path, default=None, help="write the latency rows here (fmvla.eval.table)")
+    p.add_argument("--quick", action="store_true", help="tiny histories/encoders, batch 2, 2 rounds; sim only")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device visible to torch")
+    sizes = Sizes.quick() if args.quick else Sizes()
+
+    def repeats(key: str) -> int:
+        return args.repeats or (2 if args.quick else DEFAULT_REPEATS[key])
+
+    def warmup(key: str) -> int:
+        return args.warmup if args.warmup is not None else (1 if args.quick else DEFAULT_WARMUP[key])
+
+    presets = list(dict.fromkeys(args.presets))
+    if args.quick and "pi05" in presets:  # 3B parameters are not a smoke test
+        print("--quick: the pi05 preset is skipped")
+        presets.remove("pi05")
+    print(f"machine: {platform.platform()} ({platform.processor() or platform.machine()}), "
+          f"python {platform.python_version()}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
+          f"device {device_name(device)}")
+    out = {"train": [], "latency": [], "stream_ms": {}}
+    if args.part in ("train", "all"):
+        start = time.perf_counter()
+        out["train"] = run_train(sizes, repeats("train"), warmup("train"), device, args.budget_s)
+        print(f"\ntraining step (forward + backward + AdamW), sim preset, batch {sizes.batch}, "
+              f"{sizes.history_frames}-frame histories, median of up to {repeats('train')} rounds (a row sits out "
+              f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
+              f"({time.perf_counter() - start:.0f} s)")
+        print(format_train(out["train"]))
+    if args.part in ("latency", "all"):
+        for preset in presets:
+            start = time.perf_counter()
+            rows, stream_ms = run_latency(preset, sizes, repeats(preset), warmup(preset), device, args.quick,
+                                          args.variants, args.budget_s)
+            out["latency"] += rows
+            out["stream_ms"][preset] = stream_ms
+            print(f"\ninference latency, preset {preset}: batch 1, 10 Euler steps, KV-cached prefix, obs rgb "
+                  f"{backbone_preset(preset).vision.image_size} px 3 views, mean ± std of up to {repeats(preset)} "
+                  f"rounds after {warmup(preset)} warm-up call(s) ({time.perf_counter() - start:.0f} s)")
+            print(format_latency(rows))
+            if stream_ms:
+                print(f"fm_vae: of each call, the streaming update (+{FRAMES_PER_CALL} frames onto a "
+                      f"{sizes.reencode_frames}-frame stream) + latent pass took {statistics.fmean(stream_ms):.2f} "
+                      f"± {statistics.stdev(stream_ms) if len(stream_ms) > 1 else 0.0:.2f} ms")
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps([r.to_json(args.threads) for r in out["latency"]], indent=1) + "\n")
+            print(f"wrote {args.json}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""experiments/bench_policy.py --quick: every training row and latency variant is timed and printed."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+BENCH = Path(__file__).resolve().parents[1] / "experiments" / "bench_policy.py"
+
+
+def load_bench():
+    spec = importlib.util.spec_from_file_location("bench_policy", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture()
+def restore_threads():
+    # main() sets torch's thread count (--threads 1: tiny matmuls on a shared machine); put it back after
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+def _table_rows(text: str, header: str) -> list[list[str]]:
+    """The cells of the Markdown table whose header line starts with `header`."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([c.strip() for c in line.strip("|").split("|")])
+    return rows
+
+
+def test_quick_run_times_every_row_and_variant(restore_threads, tmp_path, capsys):
+    bench = load_bench()
+    out_json = tmp_path / "latency.json"
+    out = bench.main(["--quick", "--threads", "1", "--json", str(out_json), "--presets", "sim", "pi05"])
+    text = capsys.readouterr().out
+    assert "pi05 preset is skipped" in text
+
+    train = _table_rows(text, "| memory |")
+    assert [(r[0], r[2]) for r in train] == bench.TRAIN_ROWS
+    assert all(int(r[3]) >= 1 and float(r[4]) > 0 for r in train)
+    assert {r[0]: r[5] for r in train if r[0] == "none"} == {"none": "1.00x"}  # both none rows are the reference
+    assert all(r.ms > 0 and r.ratio > 0 for r in out["train"])
+
+    latency = _table_rows(text, "| preset |")
+    labels = [r[1] for r in latency]
+    assert labels[0] == "none" and len(labels) == len(bench.VARIANTS)
+    assert any(lbl.startswith("fm_vae (stream") for lbl in labels) and "pi_mem K=16" in labels
+    assert all(float(r[5]) > 0 for r in latency)
+    assert out["stream_ms"]["sim"] and all(ms > 0 for ms in out["stream_ms"]["sim"])
+
+    entries = json.loads(out_json.read_text())
+    assert [e["variant"] for e in entries] == list(bench.VARIANTS)
+    for e in entries:
+        assert {"variant", "preset", "device", "mean_ms", "std_ms", "overhead_pct"} <= set(e)
+        assert e["preset"] == "sim" and e["device"] == "cpu" and e["mean_ms"] > 0 and e["std_ms"] >= 0
+    assert entries[0]["overhead_pct"] == 0.0
+    assert [e.get("num_frames") for e in entries if e["variant"].startswith("pi_mem")] == list(bench.PI_MEM_KS)
+
+
+def test_variant_models_share_the_base_weights_and_nothing_is_left_on_meta():
+    bench = load_bench()
+    sizes = bench.Sizes.quick()
+    backbone = bench.backbone_preset("sim")
+    base = bench.build_base(bench.policy_config("none", "rgb", sizes), backbone, "cpu", torch.float32)
+    fm = bench.build_shared(base, bench.policy_config("fm_vae", "rgb", sizes), backbone, sizes.vae_net, "cpu",
+                            torch.float32)
+    assert fm.joint.lm_embed.weight is base.joint.lm_embed.weight  # the same tensor, not a copy
+    assert fm.vision.blocks[0].attn.q_proj.weight.data_ptr() == base.vision.blocks[0].attn.q_proj.weight.data_ptr()
+    for model in (base, fm):
+        tensors = list(model.parameters()) + list(model.buffers())
+        assert not any(t.is_meta for t in tensors) and all(torch.isfinite(t).all() for t in tensors)
+    torch.testing.assert_close(fm.joint.rotary.inv_freq, bench.Rotary(backbone.lm.head_dim).inv_freq)
+
+
+def test_a_row_over_its_budget_sits_out_the_remaining_rounds():
+    bench = load_bench()
+    calls = {"slow": 0, "fast": 0}
+
+    def bump(name):
+        return lambda: calls.__setitem__(name, calls[name] + 1)
+
+    times = bench.take_turns({"slow": bump("slow"), "fast": bump("fast")}, repeats=10, warmup=1,
+                             device=torch.device("cpu"), budget_s=0.0, min_calls=3)
+    assert [len(times["slow"]), len(times["fast"])] == [3, 3] and calls == {"slow": 4, "fast": 4}
+    times = bench.take_turns({"fast": bump("fast")}, repeats=5, warmup=0, device=torch.device("cpu"))
+    assert len(times["fast"]) == 5

@@ -1,0 +1,324 @@
+"""Sweeps end to end: real `train.py -m` multiruns (a failing job, resume), the paper's tables from job folders,
+the launcher/trainer configs, a submitit-local and a joblib sweep, and 2-process CPU DDP."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from fmvla.eval import table
+from fmvla.paths import CONF_DIR, REPO_ROOT
+from fmvla.sweep import MAX_DIRNAME, job_dirname
+
+PY = sys.executable
+TINY_EXPERIMENT = """\
+# @package _global_
+# the cheapest real Stage-1 job: a 32-wide VAE, 2 optimizer steps on the tiny dataset
+defaults:
+  - vae_stage1_cpu
+  - override /logger: csv
+name: tiny_sweep
+publish_to: null
+data:
+  files: [tiny.hdf5]
+  num_workers: 0
+  batch_size: 2
+  val_batch_size: 2
+  prepad_max: 20
+  steps_per_epoch: 1
+model:
+  decode_frames: 16
+  net: {width: 32, self_blocks: 1, self_heads: 2, self_head_dim: 16, enc_cross_head_dim: 16, dec_heads: 2,
+        latent_dim: 8, num_latents: 4}
+trainer:
+  max_steps: 2
+  enable_progress_bar: false
+"""
+
+
+def _env() -> dict:
+    return {**os.environ, "MUJOCO_GL": "egl", "WANDB_MODE": "offline", "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
+
+
+def _run(args, cwd, timeout=240) -> subprocess.CompletedProcess:
+    proc = subprocess.run([PY, *args], cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout)
+    proc.out = proc.stdout + proc.stderr
+    return proc
+
+
+def _metrics(job_dir: Path, row, task, successes, trials=18, **extra) -> None:
+    """An eval/metrics.json in the evaluation's documented schema."""
+    (job_dir / "eval").mkdir(parents=True, exist_ok=True)
+    m = {"task": task, "row": row, "trials": trials, "successes": successes, "success_rate": successes / trials,
+         "by_target": {"1": {"trials": trials, "successes": successes}}, "failure_reasons": {"timeout": trials - successes},
+         "checkpoint": str(job_dir / "checkpoints" / "last.ckpt"), **extra}
+    (job_dir / "eval" / "metrics.json").write_text(json.dumps(m))
+
+
+# ---------------------------------------------------------------------------------------------- a real multirun
+
+
+@pytest.fixture(scope="module")
+def sweep(tiny_dataset, tmp_path_factory):
+    """`train.py -m` over two tiny Stage-1 jobs, one of which fails at runtime (its data file is missing)."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    (tmp / "extra" / "experiment").mkdir(parents=True)
+    (tmp / "extra" / "experiment" / "tiny_sweep.yaml").write_text(TINY_EXPERIMENT)
+    shutil.copy(tiny_dataset[0], tmp / "tiny.hdf5")
+    cmd = [str(REPO_ROOT / "train.py"), "-m", "+experiment=tiny_sweep", "data.files=[tiny.hdf5],[late.hdf5]",
+           f"hydra.searchpath=[file://{tmp / 'extra'}]", f"hydra.sweep.dir={tmp / 'multirun'}"]
+    proc = _run(cmd, cwd=tmp)
+    return {"tmp": tmp, "cmd": cmd, "proc": proc, "dir": tmp / "multirun",
+            "ok": tmp / "multirun" / "+experiment=tiny_sweep,data.files=[tiny.hdf5]",
+            "bad": tmp / "multirun" / "+experiment=tiny_sweep,data.files=[late.hdf5]"}
+
+
+def test_a_failing_job_does_not_stop_the_sweep(sweep):
+    proc, ok, bad = sweep["proc"], sweep["ok"], sweep["bad"]
+    assert proc.returncode == 0, proc.out[-4000:]
+    assert sorted(p.name for p in sweep["dir"].iterdir() if p.is_dir()) == sorted([ok.name, bad.name])
+    done = json.loads((ok / "DONE").read_text())
+    assert done["result"]["global_step"] == 2 and done["override_dirname"] == ok.name
+    assert (ok / "checkpoints" / "last.ckpt").is_file() and not (ok / "FAILED").exists()
+    failed = (bad / "FAILED").read_text()
+    assert "FileNotFoundError" in failed and "late.hdf5" in failed and "Traceback" in failed
+    assert not (bad / "DONE").exists()
+    assert "job FAILED, sweep continues" in proc.out
+    # the multirun-end callback ran on the real sweep and, with no evaluated job, only left a note
+    assert "[fmvla.eval.table] no tables" in proc.out and not (sweep["dir"] / "table1.md").exists()
+
+
+def test_tables_from_the_real_sweep_job_folders(sweep):
+    ok, bad = sweep["ok"], sweep["bad"]
+    tables = sweep["tmp"] / "tables"
+    _metrics(ok, "fm_vla", None, 13)  # no "task": read from the job's .hydra/config.yaml (task.name: buttons)
+    _metrics(bad, "pi05", "cups", 13)
+    dup = sweep["dir"] / "older" / "pi05_cups"  # a second (row, task) job, older: warned about and ignored
+    _metrics(dup, "pi05", "cups", 1)
+    os.utime(dup / "eval" / "metrics.json", (time.time() - 100, time.time() - 100))
+    _metrics(sweep["dir"] / "k16", "fm_vla", "wipe", 11, num_memory_tokens=16)  # token ablation: not in Table 1
+    _metrics(sweep["dir"] / "k8", "fm_vla", "wipe", 14, num_memory_tokens=8)
+
+    with pytest.warns(UserWarning, match="Table 1 cell .*pi05.*cups.*2 jobs"):
+        report = table.write_tables(sweep["dir"], tables)
+    assert report["jobs"] == 5
+    md = (tables / "table1.md").read_text()
+    lines = md.splitlines()
+    assert lines[0] == "| Method | Task 1: Cups | Task 2: Buttons | Task 3: Wipe | Average |"
+    assert "| π0.5 (no history) | 72.2 (13/18) | – | – | 72.2* |" in lines  # a lone value is not bolded
+    assert "| **FM-VLA (VAE, ours)** | – | 72.2 (13/18) | 77.8 (14/18) | **75.0*** |" in lines
+    assert "| TA-VLA | – | – | – | – |" in lines and "averaged over the tasks present only" in md
+    order = [line.split(" | ")[0].strip("| *") for line in lines[2:] if line.startswith("| ")]
+    assert order == ["π0.5 (no history)", "TA-VLA", "π-MEM", "Modality ablation (VAE)", "Force history only",
+                     "State history only", "Architecture ablation (Force + Short State History)", "FM-VLA (GRU)",
+                     "FM-VLA (Q-Former)", "FM-VLA (VAE, ours)"]
+    tex = (tables / "table1.tex").read_text()
+    assert "\\toprule" in tex and "\\bottomrule" in tex and "\\begin{tabular}{lccc|c}" in tex
+    assert "$\\pi_{0.5}$ (no history) & 72.2 (13/18) & -- & -- & 72.2$^*$ \\\\" in tex
+    rows = list(csv.reader((tables / "table1.csv").read_text().splitlines()))
+    assert rows[0][:5] == ["row", "method", "cups_success_rate", "cups_successes", "cups_trials"]
+    assert rows[1][:5] == ["pi05", "π0.5 (no history)", "72.2222", "13", "18"] and rows[1][5] == str(bad)
+
+    ablation = (tables / "token_ablation.md").read_text()
+    assert "| 8 | 77.8 | 14/18 |" in ablation and "| 16 | 61.1 | 11/18 |" in ablation and "| 4 | – | – |" in ablation
+    assert (tables / "token_ablation.png").stat().st_size > 1000
+    assert (tables / "token_ablation.csv").read_text().splitlines()[0] == "k,success_rate,successes,trials,job"
+
+    # the CLI prints the same Markdown (and writes into SWEEP_DIR by default)
+    proc = _run(["-m", "fmvla.eval.table", str(sweep["dir"])], cwd=REPO_ROOT, timeout=60)
+    assert proc.returncode == 0, proc.out
+    assert "| π0.5 (no history) | 72.2 (13/18) |" in proc.stdout and (sweep["dir"] / "table1.tex").is_file()
+    # the Hydra callback writes the same tables and never raises, even on a missing folder
+    cb = table.WriteTablesOnMultirunEnd()
+    cb.on_multirun_end(OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep["dir"])}}}))
+    cb.on_multirun_end(OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep["tmp"] / "nowhere")}}}))
+    cb.on_multirun_end(OmegaConf.create({}))
+    for p in [ok, bad]:
+        shutil.rmtree(p / "eval")
+    for p in ["older", "k16", "k8"]:
+        shutil.rmtree(sweep["dir"] / p)
+    for name in ["table1.md", "table1.csv", "table1.tex"] + [f"token_ablation.{e}" for e in ("png", "md", "csv")]:
+        (sweep["dir"] / name).unlink()
+
+
+def test_resume_skips_done_jobs_and_reruns_the_failed_one(sweep):
+    ok, bad = sweep["ok"], sweep["bad"]
+    done_before = (ok / "DONE").stat().st_mtime_ns
+    ckpt_before = (ok / "checkpoints" / "last.ckpt").stat().st_mtime_ns
+    shutil.copy(sweep["tmp"] / "tiny.hdf5", sweep["tmp"] / "late.hdf5")  # fix the failed job's cause
+    _metrics(ok, "fm_vla", "buttons", 13)  # so the callback has something to aggregate this time
+
+    proc = _run(sweep["cmd"], cwd=sweep["tmp"])
+    assert proc.returncode == 0, proc.out[-4000:]
+    assert f"skipping {ok}: DONE" in proc.out
+    assert (ok / "DONE").stat().st_mtime_ns == done_before  # not re-run: no new marker, no new checkpoint
+    assert (ok / "checkpoints" / "last.ckpt").stat().st_mtime_ns == ckpt_before
+    assert json.loads((bad / "DONE").read_text())["result"]["global_step"] == 2 and not (bad / "FAILED").exists()
+    assert "| **FM-VLA (VAE, ours)** | – | 72.2 (13/18) | – | 72.2* |" in (sweep["dir"] / "table1.md").read_text()
+
+
+def test_single_run_errors_propagate(tmp_path):
+    from hydra.core.hydra_config import HydraConfig
+
+    from fmvla.config import compose_train_config
+    from fmvla.sweep import run_job
+
+    cfg = compose_train_config(["trainer=cpu"], tmp_path)
+    assert not HydraConfig.get().mode or HydraConfig.get().mode.name == "RUN"
+
+    def boom(_):
+        raise RuntimeError("boom")
+
+    with pytest.raises(RuntimeError, match="boom"):
+        run_job(cfg, boom)
+    assert not (tmp_path / "FAILED").exists()
+    assert run_job(cfg, lambda c: {"x": 1}) == {"x": 1} and json.loads((tmp_path / "DONE").read_text())["result"] == {
+        "x": 1}
+
+
+# ---------------------------------------------------------------------------------------------- units
+
+
+def test_job_dirname_is_readable_safe_and_unique():
+    assert job_dirname("+experiment=paper/fm_vla,task=cups", 3) == "+experiment=paper-fm_vla,task=cups"
+    assert job_dirname("", 3) == "3"
+    assert job_dirname("data.files=['a b.hdf5']") == "data.files=[_a_b.hdf5_]"
+    long_a = "model.net.width=32," * 20 + "seed=0"
+    long_b = "model.net.width=32," * 20 + "seed=1"
+    a, b = job_dirname(long_a), job_dirname(long_b)
+    assert len(a) == MAX_DIRNAME and a != b and a.startswith("model.net.width=32,")
+
+
+def test_rows_from_memory_names_and_k_from_the_job_config(tmp_path):
+    _metrics(tmp_path / "a", "none", "wipe", 0)  # the runner's fallback: the memory's name
+    _metrics(tmp_path / "b", None, None, 6)  # row, task and K from .hydra/config.yaml
+    (tmp_path / "b" / ".hydra").mkdir()
+    (tmp_path / "b" / ".hydra" / "config.yaml").write_text("row: fm_vla\nvae_k: 4\ntask: {name: wipe}\n")
+    results = table.scan(tmp_path)
+    assert [(r.row, r.task, r.k) for r in results] == [("pi05", "wipe", None), ("fm_vla", "wipe", 4)]
+    assert list(table.table1_cells(results)) == [("pi05", "wipe")]  # K=4 is an ablation job
+    points = table.token_ablation(tmp_path)
+    assert [(p["k"], p["successes"]) for p in points] == [(4, 6), (8, None), (16, None), (32, None)]
+
+
+def test_latency_table_in_the_paper_layout(tmp_path):
+    entries = [{"variant": v, "preset": "pi05", "device": "RTX 4090", "mean_ms": m, "std_ms": s}
+               for v, m, s in [("fm_vla", 64.0, 0.4), ("pi_mem_k16", 190.0, 1.0), ("pi05", 60.7, 0.3),
+                               ("pi_mem_k5", 99.8, 0.4), ("fm_vla_full_reencode", 130.0, 2.0)]]
+    entries.append({"variant": "pi05", "preset": "sim", "device": "cpu", "mean_ms": 12.0, "std_ms": 1.0})
+    path = tmp_path / "latency.json"
+    path.write_text(json.dumps(entries))
+    md, tex = table.latency_table(path, tmp_path / "out")
+    block = md.split("\n\n")[1].splitlines()
+    assert block == ["| Method | Latency (ms) | Δ vs. base (ms) |", "|---|---:|---:|", "| π0.5 (base) | 60.7 ± 0.3 | — |",
+                     "| π-MEM (K=5) | 99.8 ± 0.4 | +39.1 |", "| π-MEM (K=16) | 190.0 ± 1.0 | +129.3 |",
+                     "| **FM-VLA (ours)** | 64.0 ± 0.4 | +3.3 |", "| FM-VLA (full re-encode) | 130.0 ± 2.0 | +69.3 |"]
+    assert "preset `sim`, device cpu" in md
+    assert "$\\pi$-MEM ($K{=}5$) & 99.8 $\\pm$ 0.4 & +39.1 \\\\" in tex and "---" in tex
+    assert (tmp_path / "out" / "latency.tex").read_text() == tex
+    path.write_text(json.dumps([{"variant": "pi05"}]))
+    with pytest.raises(ValueError, match="entry 0 lacks"):
+        table.latency_table(path)
+
+
+# ---------------------------------------------------------------------------------------------- configs, launchers
+
+
+def _compose_with_hydra(overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=overrides, return_hydra_config=True)
+
+
+@pytest.mark.filterwarnings(r"ignore:\s*'hydra/launcher/joblib' is validated")
+def test_launcher_and_trainer_configs_compose():
+    from hydra.utils import instantiate
+
+    cfg = _compose_with_hydra(["hydra/launcher=slurm", "trainer=ddp", "trainer.devices=4", "hydra.launcher.partition=gpu"])
+    launcher = OmegaConf.to_container(cfg.hydra.launcher, resolve=True)
+    assert launcher["_target_"].endswith("SlurmLauncher") and launcher["partition"] == "gpu"
+    assert launcher["tasks_per_node"] == launcher["gpus_per_node"] == 4 and launcher["nodes"] == 1
+    assert cfg.trainer.strategy == "ddp" and cfg.trainer.sync_batchnorm is False and cfg.trainer.max_steps == 100000
+
+    cfg = _compose_with_hydra(["hydra/launcher=joblib", "hydra.launcher.n_jobs=3", "trainer=ddp_spawn"])
+    assert cfg.hydra.launcher._target_.endswith("JoblibLauncher") and cfg.hydra.launcher.n_jobs == 3
+    assert cfg.trainer.strategy == "ddp_spawn" and cfg.trainer.devices == 2
+
+    cfg = _compose_with_hydra(["+experiment=paper/fm_vla", "trainer=fsdp"])
+    assert cfg.row == "fm_vla" and cfg.backbone.lm.width == 2048 and cfg.trainer.precision == "bf16-mixed"
+    strategy = instantiate(cfg.trainer.strategy)  # builds on CPU; FSDP itself needs GPUs to run
+    from fmvla.modules.pi05.siglip import SiglipBlock
+
+    assert type(strategy).__name__ == "FSDPStrategy" and strategy.kwargs["auto_wrap_policy"]._module_classes == {
+        SiglipBlock}
+    assert _compose_with_hydra([]).row is None
+
+
+TRIVIAL_APP = """\
+import hydra
+from fmvla.sweep import run_job  # module level, as train.py (workers unpickle `main`, importing it)
+
+
+def fake_training(cfg):
+    return {{"output_dir": cfg.paths.output_dir, "metrics": {{}}, "seed": int(cfg.seed)}}
+
+
+@hydra.main(version_base="1.3", config_path="{conf}", config_name="train")
+def main(cfg):
+    result = run_job(cfg, fake_training)
+    print("RESULT", result["seed"])
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+@pytest.mark.parametrize("launcher", ["submitit_local", "joblib"])
+def test_trivial_sweep_through_a_launcher(launcher, tmp_path):
+    """Jobs in other processes (submitit's local executor, the same code path as SLURM; joblib's loky workers):
+    the folder-name resolver, DONE markers and the tables callback work there too."""
+    (tmp_path / "app.py").write_text(TRIVIAL_APP.format(conf=CONF_DIR))
+    cmd = ["app.py", "-m", f"hydra/launcher={launcher}", "seed=0,1", f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    if launcher == "submitit_local":
+        cmd.append("hydra.launcher.timeout_min=2")
+    proc = _run(cmd, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 0, proc.out[-4000:]
+    for seed in (0, 1):
+        assert json.loads((tmp_path / "sweep" / f"seed={seed}" / "DONE").read_text())["result"]["seed"] == seed
+    assert "[fmvla.eval.table] no tables" in proc.out
+    if launcher == "submitit_local":
+        assert any((tmp_path / "sweep" / ".submitit").rglob("*_result.pkl"))
+
+
+# ---------------------------------------------------------------------------------------------- DDP
+
+
+def test_two_process_cpu_ddp_spawn_trains_and_checkpoints(sweep):
+    """trainer=ddp_spawn with 2 gloo ranks on CPU: the tiny Stage-1 job trains 2 steps and checkpoints."""
+    run_dir = sweep["tmp"] / "ddp_run"
+    proc = _run([str(REPO_ROOT / "train.py"), "+experiment=tiny_sweep", "trainer=ddp_spawn", "trainer.devices=2",
+                 "trainer.accelerator=cpu", f"hydra.searchpath=[file://{sweep['tmp'] / 'extra'}]",
+                 f"hydra.run.dir={run_dir}"], cwd=sweep["tmp"])
+    assert proc.returncode == 0, proc.out[-4000:]
+    import torch
+
+    result = json.loads((run_dir / "metrics.json").read_text())
+    assert result["best_checkpoint"] == str(run_dir / "checkpoints" / "best.ckpt") and (run_dir / "DONE").is_file()
+    assert "valid/recon" in result["metrics"]
+    # the spawned ranks trained: the checkpoint says 2 steps, and metrics.json reads it back from there
+    # (the main process's own trainer never sees the children's steps under ddp_spawn)
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 2 == result["global_step"]
+    assert result["last_checkpoint"] == str(run_dir / "checkpoints" / "last.ckpt")
+    assert "distributed_backend=gloo" in proc.out and "All distributed processes registered" in proc.out
