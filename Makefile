@@ -39,9 +39,8 @@ test-fast: install ## the tests not marked slow
 lint: install ## ruff over the code
 	$(VENV)/bin/ruff check fmvla tests experiments generate.py
 
-run: install ## quickstart: generate a small buttons dataset, validate it and plot one demo's wrench
-	$(PY) generate.py task=buttons num_demos=6 out=data/quickstart/buttons.hdf5 overwrite=true plot_first=true
-	$(PY) -m fmvla.cli inspect data/quickstart/buttons.hdf5
+run: install ## quickstart (~30 min, 2 cores): buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> evaluation table
+	$(PY) -m fmvla.quickstart
 
 bench: install ## benchmarks: env steps/s and demos/min per task; streaming vs full Force-VAE encode per call
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups

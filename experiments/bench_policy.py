@@ -5,7 +5,8 @@ train    One AdamW step (forward + backward + step) per Table-1 row at the sim p
          64 px, 3 views), whose reference is `none` with obs rgb. VAE rows use a random-init paper-architecture
          Force-/State-VAE at the CPU-preset sizes of conf/experiment/vae_stage1_cpu.yaml with a unit normaliser.
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
-         noise pre-pad. Median over rounds in which the rows take turns (a shared machine's load hits all).
+         noise pre-pad. Median over rounds in which the rows take turns (a shared machine's load hits all);
+         a row whose steps used --budget-s sits out the rest once it has 3 (the packed GRU: ~40 s a step).
 latency  One `sample_actions` call (batch 1, 10 Euler steps, KV-cached prefix), obs rgb, 3 views, per variant:
            pi05                  `none`
            fm_vla                what the robot pays: streaming-encoder update with one call's new frames
@@ -15,13 +16,18 @@ latency  One `sample_actions` call (batch 1, 10 Euler steps, KV-cached prefix), 
            pi_mem_k5 / _k16      pi-MEM with 5 / 16 frames per camera
          The variants share one set of backbone weights (pi-MEM adds no parameters; fm_vae adds its VAE and
          projectors), built on the meta device and materialised with random weights: sim in float32 with the
-         CPU-preset VAE, pi05 (real sizes, 224 px) in bfloat16 with the paper-size VAE. Mean +- std over rounds
-         in which the variants take turns. `--json` writes the latency rows for fmvla.eval.table.latency_table.
+         CPU-preset VAE, pi05 (real sizes, 224 px) in bfloat16 with the paper-size VAE (kept fp32, see below).
+         Mean +- std over rounds in which the variants take turns. `--json` writes the latency rows (variant ids
+         as above, plus label, dtype, repeats, threads, num_frames) for fmvla.eval.table.latency_table.
 
     python experiments/bench_policy.py [--part train|latency|all] [--presets sim pi05] [--repeats N]
-                                       [--threads 1] [--device cpu|cuda] [--json out.json] [--quick]
+                                       [--variants ...] [--threads 1] [--device cpu|cuda] [--json out.json]
+                                       [--quick] [--warmup N] [--budget-s S] [--autocast]
 
-On CUDA every timed call is bracketed by torch.cuda.synchronize() and runs under bf16 autocast.
+On CUDA every timed call is bracketed by torch.cuda.synchronize(). Inference weights are bf16 on CUDA and for
+pi05 (fp32 for sim on CPU); the frozen VAE stays fp32 (its full encode is not bf16-safe). `--autocast` runs fp32
+weights under bf16 autocast instead, once fmvla.modules.pi05.gemma.attention is autocast-safe (today its
+masked_fill of float32's min overflows the autocast-bf16 logits, on CPU and CUDA alike).
 """
 
 from __future__ import annotations
@@ -195,7 +201,11 @@ def build_shared(base: VLAPolicy, cfg: PolicyConfig, backbone: BackboneConfig, v
                  device, dtype) -> VLAPolicy:
     """A variant policy whose shared weights ARE `base`'s tensors; only its own modules get new storage."""
     with torch.device("meta"):
-        model = VLAPolicy(cfg, backbone, random_vae(cfg, vae_net) if vae_net else None).to(dtype)
+        model = VLAPolicy(cfg, backbone, random_vae(cfg, vae_net) if vae_net is not None else None).to(dtype)
+        if model.memory is not None and isinstance(model.memory.encoder, FrozenHistoryEncoder):
+            # the frozen VAE stays fp32: ForceVAE.encode concatenates its fp32 Fourier features with the MLP
+            # output, which fails in bf16 (the naive re-encode); the policy casts the latent to its dtype
+            model.memory.encoder.float()
     missing, unexpected = model.load_state_dict(base.state_dict(keep_vars=True), strict=False, assign=True)
     if unexpected:
         raise RuntimeError(f"{cfg.memory.name}: base weights the variant lacks: {unexpected[:5]}")
@@ -231,8 +241,8 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
     g = torch.Generator().manual_seed(seed)
     H, size = cfg.horizon, backbone.vision.image_size
 
-    def rand(*shape, scale=1.0, dt=torch.float32):
-        return (torch.randn(*shape, generator=g) * scale).to(device=device, dtype=dt)
+    def rand(*shape, dt=torch.float32):
+        return torch.randn(*shape, generator=g).to(device=device, dtype=dt)
 
     batch = {"state": (torch.rand(B, STATE_DIM, generator=g) * 2 - 1).to(device),
              "instruction": [INSTRUCTION] * B,
@@ -257,8 +267,33 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
 
 
 # ---------------------------------------------------------------------------------------------- timing
-def autocast(device: torch.device):
-    return torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+@dataclass
+class Setup:
+    """Where and how everything runs."""
+
+    device: torch.device
+    sizes: Sizes
+    amp: bool = False  # bf16 autocast over fp32 weights (--autocast)
+    quick: bool = False
+    budget_s: float | None = None
+
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16) if self.amp else contextlib.nullcontext()
+
+    def weights_dtype(self, preset: str) -> torch.dtype:
+        """Inference weights: bf16 as pi0.5 is deployed (GPU; pi05 on CPU, whose AMX runs bf16 ~7x faster than
+        fp32 here), fp32 for sim on CPU (as it trains); fp32 under autocast, which does the bf16."""
+        if self.amp:
+            return torch.float32
+        return torch.bfloat16 if self.device.type == "cuda" or preset == "pi05" else torch.float32
+
+    def vae_net(self, preset: str) -> dict:
+        """sim: the CPU-preset VAE it is trained with; pi05: the paper's Force-VAE ({} = ForceVAEConfig())."""
+        return self.sizes.vae_net if preset == "sim" or self.quick else {}
+
+    @property
+    def device_name(self) -> str:
+        return torch.cuda.get_device_name(self.device) if self.device.type == "cuda" else "cpu"
 
 
 def sync(device: torch.device) -> None:
@@ -298,7 +333,8 @@ def take_turns(fns: dict, repeats: int, warmup: int, device: torch.device, budge
 
 
 # ---------------------------------------------------------------------------------------------- train part
-def train_step_fn(memory: str, obs: str, sizes: Sizes, device: torch.device):
+def train_step_fn(memory: str, obs: str, setup: Setup):
+    sizes, device = setup.sizes, setup.device
     cfg = policy_config(memory, obs, sizes)
     backbone = backbone_preset("sim")
     model = VLAPolicy(cfg, backbone, random_vae(cfg, sizes.vae_net)).to(device).train()
@@ -309,7 +345,7 @@ def train_step_fn(memory: str, obs: str, sizes: Sizes, device: torch.device):
 
     def step():
         opt.zero_grad(set_to_none=True)
-        with autocast(device):
+        with setup.autocast():
             loss, _ = model.loss(batch)
         loss.backward()
         opt.step()
@@ -317,11 +353,10 @@ def train_step_fn(memory: str, obs: str, sizes: Sizes, device: torch.device):
     return step
 
 
-def run_train(sizes: Sizes, repeats: int, warmup: int, device: torch.device,
-              budget_s: float | None = None) -> list[TrainRow]:
+def run_train(setup: Setup, repeats: int, warmup: int) -> list[TrainRow]:
     torch.manual_seed(0)
-    fns = {row: train_step_fn(*row, sizes, device) for row in TRAIN_ROWS}
-    times = take_turns(fns, repeats, warmup, device, budget_s)
+    fns = {row: train_step_fn(*row, setup) for row in TRAIN_ROWS}
+    times = take_turns(fns, repeats, warmup, setup.device, setup.budget_s)
     rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)])) for m, obs in TRAIN_ROWS]
     base = {r.obs: r.ms for r in rows if r.memory == "none"}
     for r in rows:
@@ -337,17 +372,11 @@ def format_train(rows: list[TrainRow]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- latency part
-def preset_setup(preset: str, sizes: Sizes, quick: bool) -> tuple[torch.dtype, dict]:
-    """Weights dtype and VAE size of a preset: sim as trained on CPU, pi05 as deployed (bf16, paper VAE)."""
-    if preset == "sim":
-        return torch.float32, sizes.vae_net
-    return torch.bfloat16, (sizes.vae_net if quick else {})  # {}: ForceVAEConfig() is the paper's Force-VAE
-
-
-def latency_fns(preset: str, sizes: Sizes, device: torch.device, quick: bool, variants=VARIANTS):
+def latency_fns(preset: str, setup: Setup, variants=VARIANTS, calls: int | None = None):
     """({variant: zero-arg call, one policy call each}, {variant: (label, pi-MEM frames)}, weights dtype,
-    [ms of the streaming update inside each fm_vla call])."""
-    dtype, vae_net = preset_setup(preset, sizes, quick)
+    [ms of the streaming update inside each fm_vla call]). `calls`: how many fm_vla calls will be made."""
+    sizes, device = setup.sizes, setup.device
+    dtype, vae_net = setup.weights_dtype(preset), setup.vae_net(preset)
     backbone = backbone_preset(preset)
     none_cfg = policy_config("none", "rgb", sizes)
     base = build_base(none_cfg, backbone, device, dtype)
@@ -356,7 +385,7 @@ def latency_fns(preset: str, sizes: Sizes, device: torch.device, quick: bool, va
 
     def call(model, batch):
         def fn():
-            with autocast(device):
+            with setup.autocast():
                 return model.sample_actions(batch, noise=noise)
         return fn
 
@@ -374,10 +403,14 @@ def latency_fns(preset: str, sizes: Sizes, device: torch.device, quick: bool, va
         stream = fm.memory.encoder.streaming()
         stream.append(torch.randn(sizes.reencode_frames, FORCE_DIM, generator=gen))
         new_frames = torch.randn(FRAMES_PER_CALL, FORCE_DIM, generator=gen)  # on the host, as a robot's are
+        limit = fm.memory.encoder.vae.cfg.max_frames
+        if calls is not None and sizes.reencode_frames + calls * FRAMES_PER_CALL > limit:
+            raise ValueError(f"{calls} fm_vla calls would grow the stream past the VAE's max_frames={limit}: "
+                             f"use fewer --repeats/--warmup")
 
         def fm_call():
             start = time.perf_counter()
-            with autocast(device):
+            with setup.autocast():
                 latent = stream.update(new_frames)  # append + latent pass
                 sync(device)
                 stream_ms.append(1e3 * (time.perf_counter() - start))
@@ -399,21 +432,17 @@ def latency_fns(preset: str, sizes: Sizes, device: torch.device, quick: bool, va
     return fns, info, dtype, stream_ms
 
 
-def device_name(device: torch.device) -> str:
-    return torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-
-
-def run_latency(preset: str, sizes: Sizes, repeats: int, warmup: int, device: torch.device, quick: bool,
-                variants=VARIANTS, budget_s: float | None = None) -> tuple[list[LatencyRow], list[float]]:
+def run_latency(preset: str, setup: Setup, repeats: int, warmup: int,
+                variants=VARIANTS) -> tuple[list[LatencyRow], list[float]]:
     """The rows (pi05 = none first) and the streaming-update ms of the timed fm_vla calls."""
     torch.manual_seed(0)
     start = time.perf_counter()
-    fns, info, dtype, stream_ms = latency_fns(preset, sizes, device, quick, variants)
+    fns, info, dtype, stream_ms = latency_fns(preset, setup, variants, calls=warmup + repeats)
     print(f"[{preset}] built in {time.perf_counter() - start:.1f} s")
-    times = take_turns(fns, repeats, warmup, device, budget_s)
+    times = take_turns(fns, repeats, warmup, setup.device, setup.budget_s)
     stream_ms = stream_ms[-len(times["fm_vla"]):] if "fm_vla" in fns else []  # the timed calls, not the warm-up
-    dt = {torch.float32: "fp32", torch.bfloat16: "bf16"}.get(dtype, str(dtype))
-    rows = [LatencyRow(v, info[v][0], preset, device_name(device), dt, times[v], num_frames=info[v][1]) for v in fns]
+    dt = {torch.float32: "fp32", torch.bfloat16: "bf16"}.get(dtype, str(dtype)) + " + autocast" * setup.amp
+    rows = [LatencyRow(v, info[v][0], preset, setup.device_name, dt, times[v], num_frames=info[v][1]) for v in fns]
     base = rows[0].mean_ms
     for r in rows:
         r.overhead_pct = 100.0 * (r.mean_ms - base) / base
@@ -445,6 +474,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1,
                    help="torch.set_num_threads (1: on a shared 2-core machine, 2 threads ran pi05 4x slower)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--autocast", action="store_true",
+                   help="fp32 weights under bf16 autocast (default: bf16 weights on CUDA and for pi05, else fp32). "
+                        "Fails today: gemma.attention fills autocast-bf16 logits with float32's min")
     p.add_argument("--json", type=Path, default=None, help="write the latency rows here (fmvla.eval.table)")
     p.add_argument("--quick", action="store_true", help="tiny histories/encoders, batch 2, 2 rounds; sim only")
     return p.parse_args(argv)
@@ -457,6 +489,7 @@ def main(argv=None) -> dict:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device visible to torch")
     sizes = Sizes.quick() if args.quick else Sizes()
+    setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
         return args.repeats or (2 if args.quick else DEFAULT_REPEATS[key])
@@ -470,12 +503,13 @@ def main(argv=None) -> dict:
         presets.remove("pi05")
     print(f"machine: {platform.platform()} ({platform.processor() or platform.machine()}), "
           f"python {platform.python_version()}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
-          f"device {device_name(device)}")
+          f"device {setup.device_name}")
     out = {"train": [], "latency": [], "stream_ms": {}}
     if args.part in ("train", "all"):
         start = time.perf_counter()
-        out["train"] = run_train(sizes, repeats("train"), warmup("train"), device, args.budget_s)
-        print(f"\ntraining step (forward + backward + AdamW), sim preset, batch {sizes.batch}, "
+        out["train"] = run_train(setup, repeats("train"), warmup("train"))
+        print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
+              f"batch {sizes.batch}, "
               f"{sizes.history_frames}-frame histories, median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
               f"({time.perf_counter() - start:.0f} s)")
@@ -483,8 +517,7 @@ def main(argv=None) -> dict:
     if args.part in ("latency", "all"):
         for preset in presets:
             start = time.perf_counter()
-            rows, stream_ms = run_latency(preset, sizes, repeats(preset), warmup(preset), device, args.quick,
-                                          args.variants, args.budget_s)
+            rows, stream_ms = run_latency(preset, setup, repeats(preset), warmup(preset), args.variants)
             out["latency"] += rows
             out["stream_ms"][preset] = stream_ms
             print(f"\ninference latency, preset {preset}: batch 1, 10 Euler steps, KV-cached prefix, obs rgb "

@@ -89,7 +89,8 @@ def main(argv=None) -> list[Row]:
     frames_per_call = max(1, round(args.steps_per_call / args.control_hz * FRAME_RATE))
     histories = HISTORIES[:2] if args.quick else HISTORIES
     repeats = min(args.repeats, 3) if args.quick else args.repeats
-    vae = ForceVAE(ForceVAEConfig()).eval()
+    # 10-min histories need a position scale beyond the default 3000 frames (100 s): widen it for the bench
+    vae = ForceVAE(ForceVAEConfig(max_frames=20000)).eval()
     print(f"machine: {platform.platform()} ({platform.processor() or platform.machine()}), "
           f"python {platform.python_version()}, torch {torch.__version__}, threads {torch.get_num_threads()}")
     print(f"Force-VAE {sum(p.numel() for p in vae.parameters()) / 1e6:.1f} M params; {frames_per_call} frames "

@@ -6,6 +6,7 @@ multinomial logistic-regression probe that predicts the number of memory events 
 buttons, rounds for wipe, cup lifts for cups). Accuracy is 2-fold cross-validated over EPISODES (no
 episode is in both the probe's train and test half). Baselines, same probe and folds:
   length   the history length alone (frames, and its log): what a length-leaking encoder could use
+  vae+len  the Force-VAE latent plus the length: does the latent add anything beyond elapsed time?
   random   a randomly initialised encoder of the same architecture and normaliser
   majority always the most frequent count
 
@@ -124,6 +125,7 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
     feats = {"force_vae": encode_all(enc, prefixes), "random_encoder": encode_all(random_encoder_like(enc, seed),
                                                                                 prefixes),
              "length": length_features(prefixes)}
+    feats["force_vae+length"] = np.concatenate([feats["force_vae"], feats["length"]], axis=1)
     results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "tasks": {}}
     for task in sorted(set(tasks)):
         sel = tasks == task
@@ -137,11 +139,12 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
 
 
 def format_table(results: dict) -> str:
-    lines = ["| task | episodes | cuts | Force-VAE probe | history length | random encoder | majority |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| task | episodes | cuts | Force-VAE probe | history length | Force-VAE + length | random encoder "
+             "| majority |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task, r in results["tasks"].items():
         lines.append(f"| {task} | {r['episodes']} | {r['samples']} | {100 * r['force_vae']:.1f}% | "
-                     f"{100 * r['length']:.1f}% | {100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% |")
+                     f"{100 * r['length']:.1f}% | {100 * r['force_vae+length']:.1f}% | "
+                     f"{100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% |")
     return "\n".join(lines)
 
 

@@ -6,8 +6,9 @@
   4. evaluate both with the paper's protocol (6 trials per N in {1, 2, 3}) and print the table
 
 Every step is the same command a user would type (printed before it runs), so the quickstart is also
-the tutorial. Outputs go under outputs/quickstart/ (runs, evaluations, videos, table) and
-checkpoints/quickstart/ (the published VAE).
+the tutorial. Everything goes under outputs/quickstart/: data/, checkpoints/ (the published VAE),
+vae_stage1/, table/<row>/ (training runs with their eval/ folders: metrics, trials, videos) and
+table/table1.md.
 
   python -m fmvla.quickstart            # ~30 min on 2 cores
   python -m fmvla.quickstart --tiny     # seconds-scale smoke version (what the tests run)
@@ -84,8 +85,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     budget = TINY if args.tiny else Budget()
     out = Path(args.out)
-    ckpts = Path("checkpoints") / out.name
-    data = Path("data") / out.name / "buttons.hdf5"
+    ckpts = out / "checkpoints"
+    data = out / "data" / "buttons.hdf5"
     steps = commands(out, ckpts, data, budget)
     start = time.monotonic()
     for i, (title, cmd) in enumerate(steps, 1):

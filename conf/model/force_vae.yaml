@@ -8,7 +8,11 @@ net:
   latent_dim: 96  # d_z
   fourier_bands: 32
   fourier_max_freq: 1500.0
-  max_frames: 20000  # fixed position scale (11 min at 30 Hz): a frame's encoding never changes as history grows
+  # fixed position scale: a frame's encoding never changes as the history grows. The finest Fourier band has a
+  # period of 2 * max_frames / fourier_max_freq frames: 3000 -> 8 frames (0.27 s), sharp enough for a press
+  # spike; 3000 frames = 100 s at 30 Hz (the longest episode + the 1000-frame pre-pad). At 20000 frames the
+  # finest band would be 1.8 s and the decoder could not draw a contact. Longer horizons: raise both.
+  max_frames: 3000
   enc_cross_blocks: 2
   enc_cross_head_dim: 64
   self_blocks: 10

@@ -28,7 +28,7 @@ class ForceVAEConfig:
     latent_dim: int = 96  # d_z
     fourier_bands: int = 32
     fourier_max_freq: float = 1500.0
-    max_frames: int = 20000  # positions are index / max_frames: fixed, so past encodings never move
+    max_frames: int = 3000  # positions are index / max_frames: fixed, so past encodings never move (see conf)
     enc_cross_blocks: int = 2
     enc_cross_head_dim: int = 64
     self_blocks: int = 10
@@ -118,7 +118,8 @@ class ForceVAE(nn.Module):
 
     def embed_frames(self, frames: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """Per-frame tokens (B, T, width); depend only on each frame and its absolute index."""
-        return self.input_proj(torch.cat([self.input_mlp(frames), self.fourier(index)], dim=-1))
+        h = self.input_mlp(frames)
+        return self.input_proj(torch.cat([h, self.fourier(index).to(h.dtype)], dim=-1))
 
     def encode(self, frames: torch.Tensor, mask: torch.Tensor | None = None, index: torch.Tensor | None = None):
         """frames (B, T, in_dim), mask (B, T) True = valid -> (mu, logvar), each (B, K, d_z)."""

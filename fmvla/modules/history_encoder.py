@@ -74,6 +74,9 @@ class FrozenHistoryEncoder(nn.Module):
             raise ValueError(f"encode_frames: expected (B, T, {self.channels}), got {tuple(frames.shape)}")
         if frames.shape[1] == 0:
             raise ValueError("encode_frames: empty history (T = 0)")
+        if frames.shape[1] > self.vae.cfg.max_frames:
+            raise ValueError(f"encode_frames: {frames.shape[1]} frames exceed the VAE's position scale "
+                             f"max_frames={self.vae.cfg.max_frames} (train a VAE with a larger model.net.max_frames)")
         param = next(self.vae.parameters())
         mu, _ = self.vae.encode(frames.to(param), None if mask is None else mask.to(param.device))
         return mu

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torch.nn.utils.rnn import pack_padded_sequence
 
 from fmvla.modules.force_vae import Block, fourier_features
 
@@ -32,10 +31,12 @@ class GRUHistoryEncoder(nn.Module):
         self.out_dim = hidden
 
     def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
-        lengths = mask.sum(dim=1).clamp_min(1).cpu()
-        packed = pack_padded_sequence(frames, lengths, batch_first=True, enforce_sorted=False)
-        _, h = self.gru(packed)  # h: (1, B, hidden), the state after each item's last valid frame
-        return h.transpose(0, 1)
+        # Run over the right-padded batch and take each item's output at its last valid frame: for
+        # right padding that IS its final hidden state (padding comes after it), and on CPU the
+        # unpacked backward is ~20x faster than through pack_padded_sequence.
+        out, _ = self.gru(frames)
+        last = (mask.sum(dim=1) - 1).clamp_min(0)
+        return out[torch.arange(out.shape[0], device=out.device), last][:, None]
 
 
 class QFormerHistoryEncoder(nn.Module):
@@ -45,7 +46,7 @@ class QFormerHistoryEncoder(nn.Module):
     two encoders see the history the same way and differ in objective (end-to-end vs. frozen VAE)."""
 
     def __init__(self, in_dim: int = 6, queries: int = 8, layers: int = 8, heads: int = 8, width: int = 256,
-                 max_frames: int = 20000, fourier_bands: int = 32, fourier_max_freq: float = 1500.0):
+                 max_frames: int = 3000, fourier_bands: int = 32, fourier_max_freq: float = 1500.0):
         super().__init__()
         self.num_tokens, self.out_dim = queries, width
         self.max_frames, self.bands, self.max_freq = max_frames, fourier_bands, fourier_max_freq

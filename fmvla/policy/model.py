@@ -64,7 +64,7 @@ class MemoryBranch(nn.Module):
         if isinstance(self.encoder, FrozenHistoryEncoder):
             feats = self.encoder.encode_frames(frames, mask)  # frozen, eval, posterior mean
         else:
-            feats = self.encoder(frames, mask)
+            feats = self.encoder(frames.to(self.proj.weight.dtype), mask)
         return self.proj(feats.to(self.proj.weight.dtype))
 
 
@@ -143,15 +143,19 @@ class VLAPolicy(nn.Module):
         """Tokens that do not depend on the noisy actions: (front (B, 1, W) | None, back (B, n, W) | None)."""
         front = back = None
         if self.force_window_proj is not None:
-            front = self.force_window_proj(batch["wrench_window"].flatten(1))[:, None]
+            front = self._project(self.force_window_proj, batch["wrench_window"].flatten(1))[:, None]
         parts = []
         if self.memory is not None:
             parts.append(self.memory(batch))
         if self.state_window_proj is not None:
-            parts.append(self.state_window_proj(batch["state_window"].flatten(1))[:, None])
+            parts.append(self._project(self.state_window_proj, batch["state_window"].flatten(1))[:, None])
         if parts:
             back = torch.cat(parts, dim=1)
         return front, back
+
+    @staticmethod
+    def _project(layer: nn.Linear, x: Tensor) -> Tensor:
+        return layer(x.to(layer.weight.dtype))
 
     def time_condition(self, t: Tensor) -> Tensor:
         emb = sinusoidal_time_embedding(t, self.backbone_cfg.expert.width).to(self.time_mlp_in.weight.dtype)

@@ -125,7 +125,8 @@ def attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
     k = k.repeat_interleave(groups, dim=1)
     v = v.repeat_interleave(groups, dim=1)
     logits = torch.matmul(q.float(), k.float().transpose(-1, -2)) * D**-0.5
-    logits = logits.masked_fill(~mask[:, None], torch.finfo(torch.float32).min)
+    # under autocast the matmul may come back in bf16: fill with that dtype's minimum, not float32's
+    logits = logits.masked_fill(~mask[:, None], torch.finfo(logits.dtype).min)
     probs = torch.softmax(logits, dim=-1).to(v.dtype)
     return torch.matmul(probs, v).transpose(1, 2).reshape(B, Lq, H * D)
 

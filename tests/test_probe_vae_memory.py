@@ -1,0 +1,23 @@
+"""The memory probe of experiments/probe_vae_memory.py runs on a real checkpoint and real episodes."""
+
+from __future__ import annotations
+
+import sys
+
+from fmvla.paths import REPO_ROOT
+
+sys.path.insert(0, str(REPO_ROOT / "experiments"))
+
+import probe_vae_memory  # noqa: E402
+
+
+def test_probe_reports_every_baseline_per_task(tiny_vae_checkpoints, tiny_dataset):
+    results = probe_vae_memory.run(tiny_vae_checkpoints["force"], files=[str(tiny_dataset[0])], split="train",
+                                   stride_s=1.0)
+    row = results["tasks"]["buttons"]
+    assert row["episodes"] >= 2  # the train split of the 3-demo file
+    assert row["samples"] > 20
+    for key in ("force_vae", "length", "force_vae+length", "random_encoder", "majority"):
+        assert 0.0 <= row[key] <= 1.0
+    table = probe_vae_memory.format_table(results)
+    assert table.count("\n") == 2 and "| buttons |" in table
