@@ -50,6 +50,10 @@ def _as_float(value) -> float | None:
 def run_training(cfg: DictConfig) -> dict:
     """Fit `cfg.model` on `cfg.data`; returns {metrics, best_checkpoint, last_checkpoint, output_dir}."""
     L.seed_everything(int(cfg.seed), workers=True)
+    if cfg.get("torch_threads"):  # small CPU models train fastest on one thread (no sync between 2 cores)
+        import torch
+
+        torch.set_num_threads(int(cfg.torch_threads))
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 

@@ -4,6 +4,8 @@
 defaults:
   - override /backbone: sim  # a small pi0.5 (conf/backbone/sim.yaml) trained from scratch
 
+torch_threads: 1  # measured: a sim-size step runs ~1.6x faster on one thread than on two (less sync)
+
 model:
   lr: 3.0e-4  # from scratch, not fine-tuning a pretrained pi0.5
   warmup_steps: 100
