@@ -17,6 +17,6 @@ def test_quickstart_runs_every_step_at_tiny_scale(tmp_path):
         assert metrics["row"] == row and metrics["trials"] == 3 and set(metrics["by_target"]) == {"1", "2", "3"}
     table = (out / "table" / "table1.md").read_text()
     rows = {line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("|")}
-    fm = next(v for k, v in rows.items() if "FM-VLA" in k)
-    pi = next(v for k, v in rows.items() if "0.5" in k)
+    fm = next(v for k, v in rows.items() if "FM-VLA (VAE, ours)" in k)
+    pi = next(v for k, v in rows.items() if "0.5 (no history)" in k)
     assert "/3)" in fm and "/3)" in pi  # evaluated cells, e.g. "33.3 (1/3)", not "–"
