@@ -27,14 +27,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from fmvla.data.history_dataset import pad_collate  # noqa: E402
+from fmvla.data.vla_dataset import frames_at  # noqa: E402
 from fmvla.modules.force_vae import ForceVAE  # noqa: E402
 from fmvla.modules.history_encoder import FrozenHistoryEncoder, load_history_encoder  # noqa: E402
 from fmvla.tasks.registry import MEMORY_EVENT  # noqa: E402
-
-
-def frames_at(obs_wrench_index: np.ndarray, in_rate: float, rate: float) -> np.ndarray:
-    """Number of processed frames that exist at each obs (same count rule as resample_causal)."""
-    return np.floor(obs_wrench_index * rate / in_rate + 1e-9).astype(int) + 1
 
 
 def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float):

@@ -64,6 +64,7 @@ class HistoryDataModule(L.LightningDataModule):
         self.normalizer: QuantileNormalizer | None = None
         self.train_histories: list[History] = []
         self.valid_histories: list[History] = []
+        self._plot_examples: list[PlotExample] | None = None
 
     # ----------------------------------------------------------------- setup
     def setup(self, stage: str | None = None) -> None:
@@ -108,20 +109,21 @@ class HistoryDataModule(L.LightningDataModule):
 
     # ----------------------------------------------------------------- plots
     def plot_examples(self, per_task: int = 1) -> list[PlotExample]:
-        """The first `per_task` held-out episodes of each task, whole, with their memory events."""
+        """The first `per_task` held-out episodes of each task, whole, with their memory events
+        (read once; every validation epoch plots the same episodes)."""
         self.setup()
-        out, seen = [], {}
-        by_file = {}
-        for h in self.valid_histories:
-            if seen.get(h.task, 0) >= per_task:
-                continue
-            seen[h.task] = seen.get(h.task, 0) + 1
-            by_file.setdefault(h.task, []).append(h)
-        for path in self.paths:
-            with h5py.File(path, "r") as f:
-                task = str(f["data"].attrs["task"])
-                for h in by_file.get(task, []):
-                    times = f["data"][h.demo].get(f"event_times/{MEMORY_EVENT.get(task, '')}")
-                    frames = np.round(np.asarray(times[()] if times is not None else []) * self.rate).astype(int)
-                    out.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames), frames))
-        return out
+        if self._plot_examples is None:
+            chosen: dict[str, list[History]] = {}
+            for h in self.valid_histories:
+                if len(chosen.setdefault(h.task, [])) < per_task:
+                    chosen[h.task].append(h)
+            self._plot_examples = []
+            for path in self.paths:
+                with h5py.File(path, "r") as f:
+                    task = str(f["data"].attrs["task"])
+                    for h in chosen.get(task, []):
+                        times = f["data"][h.demo].get(f"event_times/{MEMORY_EVENT.get(task, '')}")
+                        frames = np.round(np.asarray(times[()] if times is not None else []) * self.rate).astype(int)
+                        self._plot_examples.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames),
+                                                               frames))
+        return self._plot_examples

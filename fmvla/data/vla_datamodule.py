@@ -9,7 +9,7 @@ VAE was trained; every other statistic is fitted on this data's training split.
 from __future__ import annotations
 
 import lightning as L
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 
 from fmvla.data.history_datamodule import dataset_files
 from fmvla.data.vla_dataset import (
@@ -106,8 +106,6 @@ class VLADataModule(L.LightningDataModule):
         # a fixed, evenly spread subset of validation windows keeps validation cheap and comparable
         n = len(self.valid_set)
         step = max(n // max(self.val_items, 1), 1)
-        from torch.utils.data import Subset
-
         subset = Subset(self.valid_set, list(range(0, n, step))[: self.val_items])
         return DataLoader(subset, batch_size=self.val_batch_size, shuffle=False, collate_fn=vla_collate,
                           num_workers=self.num_workers)

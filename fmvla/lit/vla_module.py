@@ -13,7 +13,7 @@ import lightning as L
 import torch
 
 from fmvla.lit.schedules import adamw_with_warmup
-from fmvla.modules.history_encoder import load_history_encoder
+from fmvla.modules.history_encoder import FrozenHistoryEncoder, encoder_from_config, load_history_encoder
 from fmvla.modules.pi05.config import backbone_config
 from fmvla.policy.config import PolicyConfig
 from fmvla.policy.model import VLAPolicy
@@ -28,11 +28,8 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
     cfg = PolicyConfig.from_dict(policy)
     vae = None
     if cfg.memory.encoder == "vae":
-        if vae_net is not None:
-            from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
-            from fmvla.modules.history_encoder import FrozenHistoryEncoder
-
-            vae = FrozenHistoryEncoder(ForceVAE(ForceVAEConfig(**vae_net)), vae_pipeline)
+        if vae_net is not None:  # its weights come with the Stage-2 state dict
+            vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
         else:
             vae = load_history_encoder(cfg.memory.vae_checkpoint)
     return VLAPolicy(cfg, backbone_config(backbone), vae)
@@ -51,8 +48,8 @@ class VLAModule(L.LightningModule):
                 policy[key] = self.data_meta[key]
         self.policy_dict = policy
         self.policy = build_policy(policy, backbone, vae_pipeline, vae_net)
-        vae = getattr(self.policy.memory, "encoder", None) if self.policy.memory is not None else None
-        if vae is not None and hasattr(vae, "pipeline"):  # stored so a checkpoint rebuilds it without the file
+        vae = self.policy.memory.encoder if self.policy.memory is not None else None
+        if isinstance(vae, FrozenHistoryEncoder):  # stored so a checkpoint rebuilds it without the file
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
             self.hparams["vae_pipeline"] = vae.pipeline
 

@@ -106,15 +106,21 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
+def encoder_from_config(net: dict, pipeline: dict, kind: str = "force_vae", where: str = "net") -> FrozenHistoryEncoder:
+    """A frozen encoder (random weights until a state dict is loaded) from a stored net config + pipeline."""
+    return FrozenHistoryEncoder(ForceVAE(dataclass_from_dict(ForceVAEConfig, net, where)), pipeline, kind)
+
+
 def load_history_encoder(path: str | Path) -> FrozenHistoryEncoder:
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
     if meta is None:
         raise CheckpointError(f"checkpoint {path} is not a Stage-1 history VAE (no '{CHECKPOINT_KEY}' entry)")
-    vae = ForceVAE(dataclass_from_dict(ForceVAEConfig, meta["net"], f"{path}: net"))
+    encoder = encoder_from_config(meta["net"], meta["pipeline"], meta.get("kind", "force_vae"), f"{path}: net")
+    vae = encoder.vae
     state = {k[len("vae."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("vae.")}
     missing, unexpected = vae.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return FrozenHistoryEncoder(vae, meta["pipeline"], meta.get("kind", "force_vae"))
+    return encoder
