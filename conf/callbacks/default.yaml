@@ -10,3 +10,4 @@ model_checkpoint:
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
+weight_ema: null  # an EMA of the weights (validated, checkpointed and evaluated in place of the raw ones): preset/sim

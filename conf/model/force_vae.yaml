@@ -8,6 +8,10 @@ net:
   latent_dim: 96  # d_z
   fourier_bands: 32
   fourier_max_freq: 1500.0
+  # geometric bands from 1 to f_max/2. Perceiver's linear spacing repeats itself every ~250 frames here
+  # (cos-similarity 0.989 between the codes of frames 180 and 428): the decoder, whose queries are
+  # positions only, could then not tell 6 s from 14 s and never drew a contact peak (fmvla.modules.force_vae)
+  fourier_spacing: log
   # fixed position scale: a frame's encoding never changes as the history grows. The finest Fourier band has a
   # period of 2 * max_frames / fourier_max_freq frames: 3000 -> 8 frames (0.27 s), sharp enough for a press
   # spike; 3000 frames = 100 s at 30 Hz (the longest episode + the 1000-frame pre-pad). At 20000 frames the

@@ -1,3 +1,3 @@
-kind: lowdim  # the visible-object state as one prefix token instead of images (fast CPU experiments)
+kind: lowdim  # the visible-object state + both end-effector poses as one prefix token instead of images (CPU experiments)
 cameras: []
 image_dropout: 0.0

@@ -73,7 +73,7 @@ class WindowConfig:
     """What an item holds. Times in seconds (paper values); frame counts follow from the file's rates."""
 
     fields: Sequence[str] = ("force_history", "state_window")  # FM-VLA; see the module docstring
-    obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state)
+    obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state + obs/eef_pose: lowdim_observation)
     cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
     arms: Sequence[str] = ("right",)  # wrist F/T streams, concatenated channel-wise in this order
     action_horizon: int = 30  # H
@@ -224,13 +224,28 @@ def _check_cameras(path: str, summary: dict, demo: str, cams: Sequence[str]) -> 
             f"adds the images, or use obs=lowdim")
 
 
+LOWDIM_KEYS = ("object_state", "eef_pose")
+
+
+def lowdim_observation(obs) -> np.ndarray:
+    """obs=lowdim's observation vector: the visible object state and both end-effector poses, (..., D).
+
+    The hand poses stand in for what the wrist cameras show (where the object is relative to each hand);
+    without them a policy must learn the arm's forward kinematics from joint angles first. `obs` is an
+    env observation or a demo's `obs` group (arrays with a leading time axis)."""
+    parts = [np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS]
+    return np.concatenate([p.reshape(*p.shape[:-1], -1) if p.ndim else p[None] for p in parts], axis=-1)
+
+
 def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
     g = f["data"][demo]
-    if "obs/object_state" not in g:
-        raise store.DatasetError(f"{path}: {demo} has no 'obs/object_state' (needed by obs=lowdim)")
-    x = g["obs/object_state"][()].astype(np.float64)
-    store._check_finite(Path(path), demo, "obs/object_state", x)  # the store's message: key + sample index
-    return x.reshape(len(x), -1)
+    for key in LOWDIM_KEYS:
+        if f"obs/{key}" not in g:
+            raise store.DatasetError(f"{path}: {demo} has no 'obs/{key}' (needed by obs=lowdim)")
+    arrays = {k: g[f"obs/{k}"][()].astype(np.float64).reshape(len(g[f"obs/{k}"]), -1) for k in LOWDIM_KEYS}
+    for k, x in arrays.items():
+        store._check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
+    return lowdim_observation(arrays)
 
 
 def _wrench_frames(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.ndarray:

@@ -78,14 +78,22 @@ class QuantileNormalizer:
             raise ValueError("quantile statistics: data contains NaN or inf")
         return cls(np.quantile(data, low, axis=0), np.quantile(data, high, axis=0))
 
+    # A channel whose 1%-99% range is (almost) empty, e.g. an idle arm's actions (0 up to rare 1e-6
+    # corrections), gets this range around its centre: with the bare range a 1e-6 deviation became
+    # a normalised value of 100 and dominated the Stage-2 loss.
+    MIN_RANGE = 1e-3
+
     def _scale(self) -> np.ndarray:
-        return np.maximum(self.q99 - self.q01, 1e-8)  # a constant channel maps to 0, not to inf
+        return np.maximum(self.q99 - self.q01, self.MIN_RANGE)
+
+    def _centre(self) -> np.ndarray:
+        return (np.asarray(self.q01) + np.asarray(self.q99)) / 2.0
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        return 2.0 * (np.asarray(x) - self.q01) / self._scale() - 1.0
+        return 2.0 * (np.asarray(x) - self._centre()) / self._scale()
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
-        return (np.asarray(y) + 1.0) / 2.0 * self._scale() + self.q01
+        return np.asarray(y) / 2.0 * self._scale() + self._centre()
 
     def state_dict(self) -> dict:
         return {"q01": np.asarray(self.q01).tolist(), "q99": np.asarray(self.q99).tolist()}

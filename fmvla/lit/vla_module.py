@@ -67,10 +67,21 @@ class VLAModule(L.LightningModule):
         gen = torch.Generator().manual_seed(1000 + batch_idx)  # same t and noise every validation: comparable
         loss, info = self.policy.loss(batch, generator=gen)
         bs = batch["state"].shape[0]
+        info["action_l1"] = self.open_loop_error(batch, gen)
         self.log("valid/loss", loss, prog_bar=True, batch_size=bs)
         for k, v in info.items():
             self.log(f"valid/{k}", v, batch_size=bs)
         return loss
+
+    def open_loop_error(self, batch: dict, generator: torch.Generator) -> torch.Tensor:
+        """Mean |sampled - demonstrated| normalised action over the real dims and steps: what the robot would
+        execute, where the flow loss only scores velocities (fixed noise, so validations are comparable)."""
+        p = self.policy
+        noise = torch.randn(batch["state"].shape[0], p.cfg.horizon, p.target_dim, generator=generator)
+        sampled = p.sample_actions(batch, noise=noise.to(batch["state"].device))
+        mask = batch["action_pad_mask"][..., None].to(sampled.dtype)
+        err = (sampled - batch["actions"].to(sampled.dtype)).abs() * mask
+        return err.sum() / (mask.sum() * sampled.shape[-1]).clamp_min(1.0)
 
     def configure_optimizers(self):
         h = self.hparams

@@ -19,6 +19,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+FOURIER_SPACINGS = ("log", "linear")
+
 
 @dataclass
 class ForceVAEConfig:
@@ -28,6 +30,7 @@ class ForceVAEConfig:
     latent_dim: int = 96  # d_z
     fourier_bands: int = 32
     fourier_max_freq: float = 1500.0
+    fourier_spacing: str = "log"  # log | linear: see fourier_features
     max_frames: int = 3000  # positions are index / max_frames: fixed, so past encodings never move (see conf)
     enc_cross_blocks: int = 2
     enc_cross_head_dim: int = 64
@@ -40,11 +43,27 @@ class ForceVAEConfig:
     dropout: float = 0.1
     input_dropout: float = 0.2
 
+    def __post_init__(self):
+        if self.fourier_spacing not in FOURIER_SPACINGS:
+            raise ValueError(f"net.fourier_spacing: {self.fourier_spacing!r} not in {FOURIER_SPACINGS}")
 
-def fourier_features(index: torch.Tensor, max_frames: int, bands: int, max_freq: float) -> torch.Tensor:
-    """(..., ) frame indices -> (..., 2 * bands + 1) [p, sin(pi f p), cos(pi f p)], p = index / max_frames."""
+
+def fourier_features(index: torch.Tensor, max_frames: int, bands: int, max_freq: float,
+                     spacing: str = "log") -> torch.Tensor:
+    """(..., ) frame indices -> (..., 2 * bands + 1) [p, sin(pi f p), cos(pi f p)], p = index / max_frames,
+    f from 1 to max_freq / 2.
+
+    spacing "log" (geometric bands) encodes every position uniquely. "linear" (Perceiver's linspace) has a
+    constant band gap df, so the sinusoids nearly repeat every 2 * max_frames / df frames (~250 frames =
+    8 s for 32 bands, f_max 1500, 3000 frames): a decoder query, which is position only, then sees almost
+    the same code at t and t + 8 s and cannot place one contact peak without its ghosts."""
+    if spacing not in FOURIER_SPACINGS:
+        raise ValueError(f"fourier spacing: {spacing!r} not in {FOURIER_SPACINGS}")
     p = index.float() / max_frames
-    freqs = torch.linspace(1.0, max_freq / 2.0, bands, device=index.device)
+    if spacing == "log":
+        freqs = torch.logspace(0.0, math.log10(max_freq / 2.0), bands, device=index.device)
+    else:
+        freqs = torch.linspace(1.0, max_freq / 2.0, bands, device=index.device)
     angles = math.pi * p[..., None] * freqs
     return torch.cat([p[..., None], torch.sin(angles), torch.cos(angles)], dim=-1)
 
@@ -114,7 +133,7 @@ class ForceVAE(nn.Module):
     # ------------------------------------------------------------------ pieces
     def fourier(self, index: torch.Tensor) -> torch.Tensor:
         c = self.cfg
-        return fourier_features(index, c.max_frames, c.fourier_bands, c.fourier_max_freq)
+        return fourier_features(index, c.max_frames, c.fourier_bands, c.fourier_max_freq, c.fourier_spacing)
 
     def embed_frames(self, frames: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """Per-frame tokens (B, T, width); depend only on each frame and its absolute index."""

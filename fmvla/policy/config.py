@@ -67,6 +67,8 @@ class PolicyConfig:
     state_dim: int = 16
     state_bins: int = 256
     state_tokens: str = "embedding"  # embedding: one token per discretised dim; text: "State: 12 200 ..." in the prompt
+    state_bin_embedding: str = "table"  # table: a free vector per bin (pi0.5-like); fourier: a linear map of
+    #                                    the bin centre's Fourier features, so neighbouring bins start close
     action_dim: int = 14  # the env's real action dims; the loss covers only these
     action_pad_dim: int = 32  # pi0.5's action width
     horizon: int = 30
@@ -82,6 +84,8 @@ class PolicyConfig:
             raise ValueError(f"obs: {self.obs!r} must be 'rgb' or 'lowdim'")
         if self.state_tokens not in ("embedding", "text"):
             raise ValueError(f"state_tokens: {self.state_tokens!r} must be 'embedding' or 'text'")
+        if self.state_bin_embedding not in ("table", "fourier"):
+            raise ValueError(f"state_bin_embedding: {self.state_bin_embedding!r} must be 'table' or 'fourier'")
         if self.action_dim > self.action_pad_dim:
             raise ValueError(f"action_dim {self.action_dim} > action_pad_dim {self.action_pad_dim}")
         if self.memory.visual_frames > 1 and self.obs != "rgb":

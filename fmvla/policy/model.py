@@ -32,6 +32,23 @@ from fmvla.policy.config import PolicyConfig
 FORCE_DIM = 6
 
 
+class FourierBinEmbedding(nn.Module):
+    """Embedding of a discretised value in [-1, 1] as a learned linear map of its bin centre's Fourier
+    features (the centre itself + 4 octaves from pi: the finest period is a quarter of the range).
+    A free table (nn.Embedding) must learn every bin's meaning separately, which a model trained from
+    scratch for a few thousand steps cannot; here neighbouring bins start almost equal."""
+
+    def __init__(self, num_bins: int, width: int, bands: int = 4):
+        super().__init__()
+        centres = (torch.arange(num_bins, dtype=torch.float32) + 0.5) / num_bins * 2 - 1
+        angles = centres[:, None] * torch.pi * 2.0 ** torch.arange(bands, dtype=torch.float32)
+        self.register_buffer("features", torch.cat([centres[:, None], angles.sin(), angles.cos()], 1), persistent=False)
+        self.proj = nn.Linear(self.features.shape[1], width)
+
+    def forward(self, bins: Tensor) -> Tensor:
+        return self.proj(self.features[bins].to(self.proj.weight.dtype))
+
+
 class MemoryBranch(nn.Module):
     """Long history -> memory tokens in the expert width (fm_vae, force_only, state_only, gru, qformer)."""
 
@@ -85,7 +102,8 @@ class VLAPolicy(nn.Module):
             self.vision = None
             self.lowdim_proj = nn.Linear(cfg.lowdim_dim, lm_w)
         if cfg.state_tokens == "embedding":
-            self.state_embed = nn.Embedding(cfg.state_bins, lm_w)
+            self.state_embed = (nn.Embedding(cfg.state_bins, lm_w) if cfg.state_bin_embedding == "table"
+                                else FourierBinEmbedding(cfg.state_bins, lm_w))
             self.state_dim_embed = nn.Parameter(torch.randn(cfg.state_dim, lm_w) * 0.02)
         # flow-matching heads (pi0.5: action_in_proj, time_mlp_in/out -> adaRMS condition, action_out_proj)
         m = cfg.memory

@@ -20,6 +20,7 @@ from fmvla.data.online_wrench import OnlineWrenchProcessor
 from fmvla.data.vla_dataset import (
     denormalize_actions,
     images_to_tensor,
+    lowdim_observation,
     normalizers_from_state_dict,
     stride_offsets,
     tap_offsets,
@@ -75,7 +76,7 @@ class Policy:
         if self.cfg.obs == "rgb":
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
-            self._frames.append(np.asarray(obs["object_state"], dtype=np.float64))
+            self._frames.append(lowdim_observation(obs))
         if self._needs_force:
             arms = self.window.get("arms", ["right"])
             raw = np.concatenate([np.asarray(obs["wrench_new"][a], dtype=np.float64).reshape(-1, 6) for a in arms], 1)

@@ -65,8 +65,13 @@ class ButtonsExpert(PhaseExpert):
     def _action(self, target: HandTarget, push: float = 0.0):
         return bimanual_action(self.env, target, self.left_idle(), push)
 
+    def _hand(self, pos, max_speed: float = 0.25) -> HandTarget:
+        """The right hand's target: a press only needs the fingertips down, so the hand keeps the
+        orientation it started with (no turn to a canonical pose)."""
+        return HandTarget(pos, self.start_rot["right"], self.grip, max_speed)
+
     def hold_action(self):
-        return self._action(HandTarget(self.hold_target, grip=self.grip))
+        return self._action(self._hand(self.hold_target))
 
     def _wait(self, steps: int):
         def phase(k):
@@ -95,7 +100,7 @@ class ButtonsExpert(PhaseExpert):
             pos = hand_pos(self.env, "right")
             if (np.linalg.norm(pos - goal) < tol and k > 2) or k > timeout_s * self.env.control_freq:
                 return None
-            return self._action(HandTarget(goal, grip=self.grip, max_speed=self.cfg.transit_speed))
+            return self._action(self._hand(goal, max_speed=self.cfg.transit_speed))
         return phase
 
     def _press(self, depth: float, speed: float, ramp: float, hold_steps: int):
@@ -121,5 +126,5 @@ class ButtonsExpert(PhaseExpert):
             pos = hand_pos(env, "right")
             z = state["hold_z"] if state["held"] is not None else pos[2] - state["lead"]
             goal = np.array([self.hover[0], self.hover[1], z])
-            return self._action(HandTarget(goal, grip=self.grip, max_speed=1.0))
+            return self._action(self._hand(goal, max_speed=1.0))
         return phase

@@ -69,6 +69,10 @@ class PhaseExpert:
         self.phase = 0
         self.phase_steps = 0
         self.left_home = hand_pos(env, "left")
+        # each hand's orientation at the start: an expert that keeps it sends no rotation at all (a policy
+        # then need not learn a large, clipped turn in the first second that nothing in the task asks for)
+        pose = env.eef_pose()
+        self.start_rot = {"right": T.quat2mat(pose[3:7]), "left": T.quat2mat(pose[10:14])}
         self.phase_log: list[tuple[str, float]] = []  # (phase name, episode time it started)
         self.plan = self.build_plan()
 
@@ -96,7 +100,7 @@ class PhaseExpert:
         raise NotImplementedError
 
     def left_idle(self) -> HandTarget:
-        return HandTarget(self.left_home, grip=GRIP_OPEN)
+        return HandTarget(self.left_home, self.start_rot["left"], grip=GRIP_OPEN)
 
     def seconds(self, lo: float, hi: float) -> int:
         """A random duration in control steps."""

@@ -81,7 +81,7 @@ def test_item_shapes_per_field(tiny_dataset, norms, episode, field):
         "visual_history": {},
     }[field]
     assert set(item) == BASE_KEYS | set(extra)
-    D = episode.obs["object_state"].shape[1]
+    D = episode.obs["object_state"].shape[1] + episode.obs["eef_pose"].shape[1]  # lowdim_observation
     assert item["object_state"].shape == ((3, D) if field == "visual_history" else (D,))
     assert item["actions"].shape == (30, 14) and item["state"].shape == (16,) and item["action_pad_mask"].all()
     assert item["instruction"] == episode.instruction and int(item["target"]) == episode.target

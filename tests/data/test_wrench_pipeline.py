@@ -53,6 +53,18 @@ def test_quantile_normaliser_round_trips_and_maps_quantiles_to_unit_range():
         QuantileNormalizer.fit(np.array([[np.nan] * 6]))
 
 
+def test_quantile_normaliser_keeps_a_near_constant_channel_bounded():
+    # an idle arm: actions 0 except rare 1e-6 corrections (q01 == q99 == 0)
+    data = np.zeros((10000, 2))
+    data[::50, 0] = 1e-6
+    data[:, 1] = np.random.default_rng(0).uniform(-1, 1, 10000)
+    norm = QuantileNormalizer.fit(data)
+    y = norm.normalize(data)
+    assert np.abs(y[:, 0]).max() < 0.01  # the bare range (1e-8) made this 100
+    assert y[:, 1].min() == pytest.approx(-1.0, abs=0.05) and y[:, 1].max() == pytest.approx(1.0, abs=0.05)
+    np.testing.assert_allclose(norm.denormalize(y), data, atol=1e-12)
+
+
 def test_noise_prepad_length_and_scale():
     rng = np.random.default_rng(4)
     x = np.ones((50, 6))

@@ -138,6 +138,32 @@ def test_zero_init_variant_equals_none_and_ignores_its_memory(variant, tiny_vae_
     assert not torch.allclose(model.sample_actions(batch, noise=noise), model.sample_actions(other, noise=noise))
 
 
+def test_fourier_state_bins_start_ordinal_and_the_policy_trains_with_them():
+    from fmvla.policy.model import FourierBinEmbedding
+
+    torch.manual_seed(0)
+    emb = FourierBinEmbedding(256, 64)
+    e = emb(torch.arange(256))
+    near, far = (e[100] - e[101]).norm(), (e[100] - e[228]).norm()
+    assert near < 0.2 * far  # neighbours start close; a free table would put them as far apart as any two bins
+    table = torch.nn.Embedding(256, 64)
+    assert (table.weight[100] - table.weight[101]).norm() > 0.5 * (table.weight[100] - table.weight[228]).norm()
+    policy = _policy({"name": "none"}, seed=0)
+    policy.cfg.state_bin_embedding = "fourier"
+    from fmvla.modules.pi05.config import backbone_preset
+    from fmvla.policy.model import VLAPolicy
+
+    policy = VLAPolicy(policy.cfg, backbone_preset("sim")).train()
+    assert isinstance(policy.state_embed, FourierBinEmbedding)
+    _open_gates(policy)  # at zero init the expert ignores the prefix, so no gradient would reach it
+    loss, _ = policy.loss(_batch())
+    loss.backward()
+    assert torch.isfinite(loss) and policy.state_embed.proj.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="state_bin_embedding"):
+        from fmvla.policy.config import PolicyConfig
+        PolicyConfig.from_dict({"state_bin_embedding": "onehot"})
+
+
 def test_memory_tokens_follow_the_actions_which_keep_their_positions_and_are_read_from_the_front(
         tiny_vae_checkpoints):
     memory = _memories(tiny_vae_checkpoints)["fm_vae"]
@@ -230,11 +256,11 @@ def _replayed_obs(path, demo="demo_0"):
         g = f["data"][demo]
         idx = g["wrench/obs_index"][()]
         wrench = g["wrench/right"][()]
-        joint, objects = g["obs/joint_state"][()], g["obs/object_state"][()]
+        joint, objects, eef = g["obs/joint_state"][()], g["obs/object_state"][()], g["obs/eef_pose"][()]
         instruction = g.attrs["instruction"]
     for t in range(len(idx)):
         lo = idx[t - 1] + 1 if t else 0
-        yield {"joint_state": joint[t], "object_state": objects[t], "instruction": instruction,
+        yield {"joint_state": joint[t], "object_state": objects[t], "eef_pose": eef[t], "instruction": instruction,
                "wrench_new": {"right": wrench[lo: idx[t] + 1], "left": np.zeros((idx[t] + 1 - lo, 6))}}
 
 

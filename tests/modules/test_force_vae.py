@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig, kl_per_dim, vae_loss
+from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig, fourier_features, kl_per_dim, vae_loss
 
 
 def tiny(**overrides):
@@ -59,3 +60,23 @@ def test_free_bits_floor_stops_the_kl_gradient_below_lambda():
     loss.backward()
     assert (mu.grad[:, 0] != 0).all() and (mu.grad[:, 1] == 0).all()
     assert parts["active_dims"] == 3
+
+
+def test_log_spaced_positions_are_unique_where_linear_spacing_repeats():
+    """The decoder's queries are positions only: a code that nearly repeats cannot place a contact."""
+    t = torch.arange(0, 900)  # 30 s at 30 Hz, the paper's position scale (3000 frames, 32 bands, f_max 1500)
+
+    def worst_alias(spacing):
+        f = fourier_features(t, 3000, 32, 1500.0, spacing)
+        f = f / f.norm(dim=-1, keepdim=True)
+        sim = f @ f[180]
+        sim[170:191] = -1.0  # neighbours are meant to be similar
+        return sim.max().item()
+
+    assert worst_alias("linear") > 0.95  # frame 428 (8 s later) looks like frame 180
+    assert worst_alias("log") < 0.7
+    assert ForceVAEConfig().fourier_spacing == "log"
+    with pytest.raises(ValueError, match="spacing"):
+        fourier_features(t, 3000, 32, 1500.0, "mel")
+    with pytest.raises(ValueError, match="net.fourier_spacing"):
+        ForceVAEConfig(fourier_spacing="mel")

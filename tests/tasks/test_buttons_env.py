@@ -94,6 +94,10 @@ def test_expert_presses_exactly_n_times_and_succeeds(buttons_env, buttons_env_kw
         assert np.diff(ep.event_times["click"]).min() > 0.3
     # Success needs the gripper open and the arm still at the end.
     assert ep.obs["joint_state"][-1, 14] > 0.8
+    # The hands keep their start orientation: rotation commands stay small corrections (a canonical
+    # "down" target used to turn the right hand ~90 degrees in the first second, saturating rz at -1).
+    rot = np.abs(ep.actions[:, [3, 4, 5, 10, 11, 12]])
+    assert rot.max() < 0.1, rot.max(axis=0)
 
 
 def test_soft_tap_is_not_counted(buttons_env, buttons_env_kwargs):
