@@ -13,10 +13,12 @@ import lightning as L
 import torch
 
 from fmvla.lit.schedules import adamw_with_warmup
+from fmvla.modules.force_vae import ForceVAEConfig
 from fmvla.modules.history_encoder import FrozenHistoryEncoder, encoder_from_config, load_history_encoder
 from fmvla.modules.pi05.config import backbone_config
 from fmvla.policy.config import PolicyConfig
 from fmvla.policy.model import VLAPolicy
+from fmvla.utils import dataclass_from_dict
 
 CHECKPOINT_KEY = "fmvla_policy"
 
@@ -95,12 +97,17 @@ class VLAModule(L.LightningModule):
 
         stored = (checkpoint.get(CHECKPOINT_KEY) or {}).get("vae_net")
         current = self.hparams.get("vae_net")
-        if stored and current and stored != current:
-            diff = sorted(k for k in stored if stored.get(k) != current.get(k))
+        if not (stored and current):
+            return
+        # through the dataclass: a field added since the checkpoint was written takes its default
+        stored = asdict(dataclass_from_dict(ForceVAEConfig, stored, "checkpoint vae_net"))
+        current = asdict(dataclass_from_dict(ForceVAEConfig, current, "vae_net"))
+        if stored != current:
+            diff = ", ".join(f"{k}: {stored[k]!r} -> {current[k]!r}" for k in sorted(stored) if stored[k] != current[k])
             raise CheckpointError(
                 f"the checkpoint was trained with a VAE of K={stored['num_latents']} (d_z {stored['latent_dim']}), "
                 f"but memory.vae_checkpoint={self.policy.cfg.memory.vae_checkpoint} has K={current['num_latents']} "
-                f"(d_z {current['latent_dim']}); differing fields: {diff}")
+                f"(d_z {current['latent_dim']}); differing fields (checkpoint -> now): {diff}")
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[CHECKPOINT_KEY] = {"policy": self.policy_dict, "backbone": self.hparams.backbone,

@@ -30,7 +30,9 @@ class ForceVAEConfig:
     latent_dim: int = 96  # d_z
     fourier_bands: int = 32
     fourier_max_freq: float = 1500.0
-    fourier_spacing: str = "log"  # log | linear: see fourier_features
+    # log | linear: see fourier_features. conf/model/force_vae.yaml sets log; the default stays linear because
+    # a checkpoint saved before this field existed was trained with linear bands
+    fourier_spacing: str = "linear"
     max_frames: int = 3000  # positions are index / max_frames: fixed, so past encodings never move (see conf)
     enc_cross_blocks: int = 2
     enc_cross_head_dim: int = 64
@@ -49,7 +51,7 @@ class ForceVAEConfig:
 
 
 def fourier_features(index: torch.Tensor, max_frames: int, bands: int, max_freq: float,
-                     spacing: str = "log") -> torch.Tensor:
+                     spacing: str) -> torch.Tensor:
     """(..., ) frame indices -> (..., 2 * bands + 1) [p, sin(pi f p), cos(pi f p)], p = index / max_frames,
     f from 1 to max_freq / 2.
 

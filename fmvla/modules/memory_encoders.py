@@ -59,7 +59,7 @@ class QFormerHistoryEncoder(nn.Module):
     def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
         B, T, _ = frames.shape
         index = torch.arange(T, device=frames.device).expand(B, T)
-        pos = fourier_features(index, self.max_frames, self.bands, self.max_freq)
+        pos = fourier_features(index, self.max_frames, self.bands, self.max_freq, "log")
         tokens = self.frame_proj(frames) + self.pos_proj(pos)
         x = self.queries.expand(B, -1, -1)
         for block in self.blocks:

@@ -170,7 +170,8 @@ def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, 
     assert (metrics["row"], metrics["memory"], metrics["num_memory_tokens"], metrics["trials"]) == \
         ("fm_vla", "fm_vae", 8, 1)  # the streaming VAE memory ran in the worker
     assert not list(step_dir.glob("*.ckpt"))  # the temporary checkpoint is gone
-    with open(tmp_path / "csv" / "metrics.csv") as fh:
+    (log,) = (tmp_path / "csv").glob("version_*/metrics.csv")
+    with open(log) as fh:
         rows = [r for r in csv.DictReader(fh) if r.get("eval/success_rate")]
     assert rows and float(rows[0]["eval/success_rate"]) == result["metrics"]["eval/success_rate"]
 

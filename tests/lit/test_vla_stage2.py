@@ -307,6 +307,31 @@ def test_checkpoint_load_policy_act_in_the_real_env(trained_fm_vla, buttons_env_
     env.close()
 
 
+def test_resuming_continues_keeps_the_first_log_and_reads_an_older_vae_config(trained_fm_vla, tiny_dataset,
+                                                                             tiny_vae_checkpoints, tmp_path):
+    from fmvla.modules.history_encoder import CheckpointError
+
+    run = tmp_path / "run"
+    first = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, run, "trainer.max_steps=2",
+                          "data.steps_per_epoch=2")
+    run_training(first)
+    resumed = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, run, f"ckpt_path={trained_fm_vla}",
+                            "trainer.max_steps=5", "data.steps_per_epoch=2")
+    assert run_training(resumed)["global_step"] == 5  # continued from the checkpoint's 3 steps
+    logs = sorted((run / "csv").glob("version_*/metrics.csv"))
+    assert len(logs) == 2 and all(log.stat().st_size > 0 for log in logs)  # the first run's log survives
+    # a checkpoint written before `fourier_spacing` existed reads as linear bands (the dataclass default),
+    # which this log-band VAE is not: the error names the field instead of an empty difference
+    ckpt = torch.load(trained_fm_vla, map_location="cpu", weights_only=False)
+    ckpt["fmvla_policy"]["vae_net"].pop("fourier_spacing")
+    older = tmp_path / "older.ckpt"
+    torch.save(ckpt, older)
+    cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path / "again", f"ckpt_path={older}",
+                        "trainer.max_steps=5")
+    with pytest.raises(CheckpointError, match="fourier_spacing"):
+        run_training(cfg)
+
+
 def test_checkpoint_and_config_mismatches_get_clear_errors(trained_fm_vla, tiny_dataset, tiny_vae_checkpoints,
                                                            tmp_path):
     from fmvla.data.store import DatasetError

@@ -75,7 +75,10 @@ def test_log_spaced_positions_are_unique_where_linear_spacing_repeats():
 
     assert worst_alias("linear") > 0.95  # frame 428 (8 s later) looks like frame 180
     assert worst_alias("log") < 0.7
-    assert ForceVAEConfig().fourier_spacing == "log"
+    from fmvla.config import compose_train_config
+
+    assert compose_train_config(["+experiment=vae_stage1"]).model.net.fourier_spacing == "log"
+    assert ForceVAEConfig().fourier_spacing == "linear"  # checkpoints older than the field were linear
     with pytest.raises(ValueError, match="spacing"):
         fourier_features(t, 3000, 32, 1500.0, "mel")
     with pytest.raises(ValueError, match="net.fourier_spacing"):
