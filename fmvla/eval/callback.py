@@ -44,7 +44,9 @@ class EvaluationCallback(Callback):
 
         out_dir = Path(trainer.default_root_dir) / f"eval_step{step}"
         ckpt = out_dir / ".policy.ckpt"
-        trainer.save_checkpoint(ckpt, weights_only=True)
+        # a full save, not weights_only: only then do callbacks' on_save_checkpoint hooks run, and a weight
+        # EMA (callbacks.weight_ema) puts the averaged weights, the ones best.ckpt keeps, into the file
+        trainer.save_checkpoint(ckpt, weights_only=False)
         rate = 0.0
         if trainer.is_global_zero:
             try:
