@@ -101,7 +101,9 @@ def test_expert_presses_exactly_n_times_and_succeeds(buttons_env, buttons_env_kw
 
 
 def test_soft_tap_is_not_counted(buttons_env, buttons_env_kwargs):
-    ep = run_expert(buttons_env, buttons_env_kwargs, seed=7, target=1, press_depth=0.005, hold_s=[0.2, 0.3])
+    # a slow, shallow press: the hand overshoots the commanded depth by a few mm at fast descents
+    ep = run_expert(buttons_env, buttons_env_kwargs, seed=7, target=1, press_depth=0.004, hold_s=[0.2, 0.3],
+                    descent_speed=[0.05, 0.06])
     assert buttons_env.max_depth > 0.004  # the cap really moved...
     assert len(ep.event_times["click"]) == 0  # ...but never past the click depth
     assert not ep.success and ep.failure_reason == "undercount"
