@@ -233,8 +233,7 @@ def lowdim_observation(obs) -> np.ndarray:
     The hand poses stand in for what the wrist cameras show (where the object is relative to each hand);
     without them a policy must learn the arm's forward kinematics from joint angles first. `obs` is an
     env observation or a demo's `obs` group (arrays with a leading time axis)."""
-    parts = [np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS]
-    return np.concatenate([p.reshape(*p.shape[:-1], -1) if p.ndim else p[None] for p in parts], axis=-1)
+    return np.concatenate([np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS], axis=-1)
 
 
 def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
@@ -242,9 +241,11 @@ def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
     for key in LOWDIM_KEYS:
         if f"obs/{key}" not in g:
             raise store.DatasetError(f"{path}: {demo} has no 'obs/{key}' (needed by obs=lowdim)")
-    arrays = {k: g[f"obs/{k}"][()].astype(np.float64).reshape(len(g[f"obs/{k}"]), -1) for k in LOWDIM_KEYS}
-    for k, x in arrays.items():
+    arrays = {}
+    for k in LOWDIM_KEYS:
+        x = g[f"obs/{k}"][()].astype(np.float64)
         store._check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
+        arrays[k] = x.reshape(len(x), -1)  # one flat vector per step
     return lowdim_observation(arrays)
 
 
