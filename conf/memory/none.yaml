@@ -11,6 +11,7 @@ qformer_queries: 8
 qformer_layers: 8
 qformer_heads: 8
 qformer_width: 256
+max_events: 4  # event_oracle only
 force_window: false
 force_window_s: 0.9  # TA-VLA: 10 wrench taps over 0.9 s
 force_taps: 10

@@ -39,6 +39,27 @@ class GRUHistoryEncoder(nn.Module):
         return out[torch.arange(out.shape[0], device=out.device), last][:, None]
 
 
+class EventCountOracle(nn.Module):
+    """Diagnostic upper bound, not a paper row: the ground-truth number of task events so far (summed
+    over the task's event kinds, clipped to `max_events`) as a one-hot code, (B, 1, max_events + 1).
+    A policy with this memory knows exactly what a perfect force memory could tell it, so its success
+    rate separates "the memory lacks the count" from "the policy cannot use a memory token"."""
+
+    num_tokens = 1
+
+    def __init__(self, max_events: int = 4):
+        super().__init__()
+        self.max_events = max_events
+        self.out_dim = max_events + 1
+
+    def forward(self, events: dict[str, Tensor]) -> Tensor:
+        if not events:
+            raise ValueError("memory encoder=count: the batch has no events_so_far (the task records none)")
+        # -1 marks an event kind another task in the batch has (vla_collate): it counts as none
+        total = sum(v.long().clamp_min(0) for v in events.values())
+        return nn.functional.one_hot(total.clamp_max(self.max_events), self.out_dim).float()[:, None]
+
+
 class QFormerHistoryEncoder(nn.Module):
     """Q learnable queries cross-attending to the frame tokens in `layers` blocks: (B, Q, width).
 

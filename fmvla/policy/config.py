@@ -1,8 +1,9 @@
 """Configuration of the Stage-2 policy: one model, every row of the paper's Table 1 a `memory` setting.
 
 `MemoryConfig` is what the `conf/memory/*.yaml` files set:
-  long_history      none | force | joint_state   which long stream the memory encoder reads
-  encoder           none | vae | gru | qformer   how that stream becomes suffix tokens
+  long_history      none | force | joint_state | events   which long stream the memory encoder reads
+  encoder           none | vae | gru | qformer | count   how that stream becomes suffix tokens
+                    (events + count: the diagnostic oracle, the env's true event count so far)
   vae_checkpoint    the frozen Stage-1 VAE (encoder = vae): its K sets the number of tokens
   state_window      one token of short-window joint-state taps after the memory tokens
   force_window      TA-VLA: one token of recent wrench taps BEFORE the noisy actions, and a
@@ -16,8 +17,8 @@ from dataclasses import dataclass, field
 
 from fmvla.utils import dataclass_from_dict
 
-LONG_HISTORIES = ("none", "force", "joint_state")
-ENCODERS = ("none", "vae", "gru", "qformer")
+LONG_HISTORIES = ("none", "force", "joint_state", "events")
+ENCODERS = ("none", "vae", "gru", "qformer", "count")
 
 
 @dataclass
@@ -34,6 +35,7 @@ class MemoryConfig:
     qformer_layers: int = 8
     qformer_heads: int = 8
     qformer_width: int = 256
+    max_events: int = 4  # count oracle: counts above this share one code
     force_window: bool = False
     force_window_s: float = 0.9
     force_taps: int = 10
@@ -54,6 +56,10 @@ class MemoryConfig:
                              "checkpoint: python train.py +experiment=vae_stage1_cpu)")
         if self.long_history == "joint_state" and self.encoder != "vae":
             raise ValueError(f"memory ({self.name}): a joint_state long history is read by the State-VAE only")
+        if (self.long_history == "events") != (self.encoder == "count"):
+            raise ValueError(f"memory ({self.name}): the count encoder reads the events history and nothing else")
+        if self.max_events < 1:
+            raise ValueError(f"memory.max_events must be >= 1, got {self.max_events}")
         if self.visual_frames < 1:
             raise ValueError(f"memory.visual_frames must be >= 1, got {self.visual_frames}")
 

@@ -22,7 +22,7 @@ from torch.nn import functional as F
 
 from fmvla.modules.flow_matching import euler_sample, interpolate, masked_mse, sample_time, sinusoidal_time_embedding
 from fmvla.modules.history_encoder import FrozenHistoryEncoder
-from fmvla.modules.memory_encoders import GRUHistoryEncoder, QFormerHistoryEncoder, zero_linear
+from fmvla.modules.memory_encoders import EventCountOracle, GRUHistoryEncoder, QFormerHistoryEncoder, zero_linear
 from fmvla.modules.pi05.config import BackboneConfig
 from fmvla.modules.pi05.gemma import JointTransformer
 from fmvla.modules.pi05.siglip import VisionTower
@@ -50,7 +50,8 @@ class FourierBinEmbedding(nn.Module):
 
 
 class MemoryBranch(nn.Module):
-    """Long history -> memory tokens in the expert width (fm_vae, force_only, state_only, gru, qformer)."""
+    """Long history -> memory tokens in the expert width (fm_vae, force_only, state_only, gru, qformer;
+    and the diagnostic event_oracle)."""
 
     def __init__(self, cfg: PolicyConfig, width: int, vae: FrozenHistoryEncoder | None):
         super().__init__()
@@ -65,6 +66,10 @@ class MemoryBranch(nn.Module):
                                  f"{vae.pipeline.get('stream')} VAE, but memory.long_history={m.long_history} "
                                  f"needs {expect} channels")
             self.encoder, out_dim, self.num_tokens = vae, vae.latent_dim, vae.num_latents
+        elif m.encoder == "count":
+            self.key = "events_so_far"
+            self.encoder = EventCountOracle(m.max_events)
+            out_dim, self.num_tokens = self.encoder.out_dim, 1
         elif m.encoder == "gru":
             self.encoder = GRUHistoryEncoder(FORCE_DIM, m.gru_hidden)
             out_dim, self.num_tokens = m.gru_hidden, 1
@@ -77,6 +82,8 @@ class MemoryBranch(nn.Module):
     def forward(self, batch: dict) -> Tensor:
         if "memory_latent" in batch:  # the online policy's streaming VAE already encoded the history
             return self.proj(batch["memory_latent"].to(self.proj.weight.dtype))
+        if isinstance(self.encoder, EventCountOracle):
+            return self.proj(self.encoder(batch[self.key]).to(self.proj.weight.dtype))
         frames, mask = batch[self.key], batch[f"{self.key}_mask"]
         if isinstance(self.encoder, FrozenHistoryEncoder):
             feats = self.encoder.encode_frames(frames, mask)  # frozen, eval, posterior mean

@@ -67,6 +67,7 @@ class Policy:
         vae = self.model.memory.encoder if self.model.memory is not None else None
         self._stream = vae.streaming() if isinstance(vae, FrozenHistoryEncoder) else None
         self._needs_force = m.long_history == "force" or m.force_window
+        self._events: dict[str, int] | None = None
         self._steps = 0
 
     def observe(self, obs: dict) -> None:
@@ -85,6 +86,11 @@ class Policy:
                 self._add_history(frames, self._force_frames, long=self.cfg.memory.long_history == "force")
         if self.cfg.memory.long_history == "joint_state":
             self._add_history(self._joint.push(state[None]), self._joint_frames, long=True)
+        if self.cfg.memory.long_history == "events":
+            if "events_so_far" not in obs:
+                raise ValueError(f"memory {self.cfg.memory.name}: obs has no 'events_so_far' (the simulator's "
+                                 "ground-truth event counts, which only the diagnostic oracle reads)")
+            self._events = {str(k): int(v) for k, v in obs["events_so_far"].items()}
         self._steps += 1
 
     def _add_history(self, frames: np.ndarray, store: list, long: bool) -> None:
@@ -116,7 +122,9 @@ class Policy:
                 raise ValueError("TA-VLA needs wrench samples: obs['wrench_new'] brought none yet")
             taps = window_indices(n - 1, tap_offsets(m.force_window_s, m.force_taps, self.window["history_rate"]), n)
             batch["wrench_window"] = self._tensor(np.stack([self._force_frames[i] for i in taps]))[None]
-        if m.encoder != "none":
+        if m.encoder == "count":
+            batch["events_so_far"] = {k: torch.tensor([v], device=self.device) for k, v in self._events.items()}
+        elif m.encoder != "none":
             frames = self._force_frames if m.long_history == "force" else self._joint_frames
             if not frames:
                 raise ValueError(f"memory {m.name}: the {m.long_history} history is still empty")

@@ -365,6 +365,8 @@ class BimanualWrenchEnv(TwoArmEnv):
             instruction=self.instruction,
             wrench_index=np.int64(count - 1),
             wrench_new={arm: self._wrench.history(arm)[new].copy() for arm in ARMS},
+            # ground truth, hidden from every paper policy: only the diagnostic memory=event_oracle reads it
+            events_so_far=dict(self.task_event_counts()),
         )
         for key in self.camera_keys:
             obs[f"{key}_rgb"] = self.render_view(key)

@@ -359,3 +359,55 @@ def test_checkpoint_and_config_mismatches_get_clear_errors(trained_fm_vla, tiny_
     cfg = stage2_config("fm_vla", broken, tiny_vae_checkpoints, tmp_path / "nowrench")
     with pytest.raises(DatasetError, match="demo_0.*wrench/right"):
         run_training(cfg)
+
+
+# ----------------------------------------------------------------------------- the diagnostic oracle
+def test_event_oracle_reads_the_true_count_offline_and_online(tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs,
+                                                              tmp_path):
+    from fmvla.policy.runtime import load_policy
+    from fmvla.tasks.registry import make_env
+
+    overrides = ["task=buttons", "obs=lowdim", *SMALL, f"data.files=[{tiny_dataset[0]}]"]
+    cfg = compose_train_config(["+experiment=diagnostic/event_oracle", *overrides, "trainer.max_steps=2",
+                                "data.steps_per_epoch=2"], tmp_path)
+    assert cfg.row == "event_oracle" and cfg.memory.encoder == "count"
+    result = run_training(cfg)
+    assert np.isfinite(result["metrics"]["train/loss"])
+
+    # the token is a one-hot of the clipped total count; -1 (an event kind of another task) counts as none
+    model = _policy({"name": "event_oracle", "long_history": "events", "encoder": "count", "max_events": 2})
+    _open_gates(model)
+    with torch.no_grad():
+        model.memory.proj.weight.normal_(0, 0.5)
+    noise = torch.randn(2, 30, 32, generator=torch.Generator().manual_seed(5))
+
+    def actions(counts):
+        batch = _batch()
+        batch["events_so_far"] = {"click": torch.tensor(counts)}
+        return model.sample_actions(batch, noise=noise)
+
+    torch.testing.assert_close(actions([2, 0]), actions([7, -1]), atol=0, rtol=0)
+    assert not torch.allclose(actions([0, 0])[0], actions([1, 0])[0])
+
+    # online: the env's observation carries the count, the policy reads it, and says so when it is missing
+    policy = load_policy(result["last_checkpoint"])
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    obs = env.reset(seed=123)
+    assert obs["events_so_far"] == {"click": 0}
+    policy.reset()
+    chunk = policy.act(obs)
+    assert chunk.shape == (30, 14) and np.isfinite(chunk).all()
+    assert policy._batch(obs["instruction"])["events_so_far"]["click"].tolist() == [0]
+    env.close()
+    del obs["events_so_far"]
+    with pytest.raises(ValueError, match="events_so_far"):
+        policy.act(obs)
+
+
+def test_memory_config_rejects_a_count_encoder_on_another_history():
+    from fmvla.policy.config import MemoryConfig
+
+    with pytest.raises(ValueError, match="count encoder"):
+        MemoryConfig(name="x", long_history="force", encoder="count")
+    with pytest.raises(ValueError, match="count encoder"):
+        MemoryConfig(name="x", long_history="events", encoder="gru")
