@@ -9,6 +9,8 @@ episode is in both the probe's train and test half). Baselines, same probe and f
   vae+len  the Force-VAE latent plus the length: does the latent add anything beyond elapsed time?
   random   a randomly initialised encoder of the same architecture and normaliser
   majority always the most frequent count
+It also scores whether the decoder draws the contacts (fmvla.lit.recon_metrics): the share of the
+frames around each event that the reconstruction of the whole held-out episode explains.
 
   python experiments/probe_vae_memory.py --ckpt outputs/vae_stage1_cpu/<run>/checkpoints/last.ckpt
 """
@@ -19,6 +21,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -28,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from fmvla.data.history_dataset import pad_collate  # noqa: E402
 from fmvla.data.vla_dataset import frames_at  # noqa: E402
+from fmvla.lit.recon_metrics import event_recon_scores  # noqa: E402
 from fmvla.modules.force_vae import ForceVAE  # noqa: E402
 from fmvla.modules.history_encoder import FrozenHistoryEncoder, load_history_encoder  # noqa: E402
 from fmvla.tasks.registry import MEMORY_EVENT  # noqa: E402
@@ -55,6 +59,24 @@ def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float)
                     episodes.append(f"{path}:{demo}")
                     tasks.append(task)
     return prefixes, np.array(labels), np.array(episodes), np.array(tasks)
+
+
+@torch.no_grad()
+def contact_scores(enc: FrozenHistoryEncoder, files, split: str) -> dict[str, float]:
+    """Per task: event_recon_explained of whole held-out episodes decoded from their posterior means."""
+    p, out = enc.pipeline, {}
+    for path in files:
+        with h5py.File(path, "r") as f:
+            task = str(f["data"].attrs["task"])
+            examples, recons = [], []
+            for demo in (d.decode() for d in f[f"mask/{split}"][()]):
+                g = f["data"][demo]
+                x = torch.from_numpy(enc.process(g[f"wrench/{p['arm']}"][()])).float()[None]
+                recons.append(enc.vae.decode(enc.vae.encode(x)[0], torch.arange(x.shape[1])[None])[0].numpy())
+                times = g[f"event_times/{MEMORY_EVENT[task]}"][()]
+                examples.append(SimpleNamespace(frames=x[0].numpy(), event_frames=np.round(times * p["rate"]).astype(int)))
+            out[task] = event_recon_scores(examples, recons, p["rate"]).get("event_recon_explained", float("nan"))
+    return out
 
 
 @torch.no_grad()
@@ -123,11 +145,12 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
              "length": length_features(prefixes)}
     feats["force_vae+length"] = np.concatenate([feats["force_vae"], feats["length"]], axis=1)
     results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "tasks": {}}
+    drawn = contact_scores(enc, files, split)
     for task in sorted(set(tasks)):
         sel = tasks == task
         y, ep = labels[sel], episodes[sel]
         row = {"samples": int(sel.sum()), "episodes": int(len(np.unique(ep))),
-               "majority": float(np.bincount(y).max() / len(y))}
+               "majority": float(np.bincount(y).max() / len(y)), "contacts_drawn": drawn.get(task, float("nan"))}
         for name, x in feats.items():
             row[name] = cross_validated_accuracy(x[sel], y, ep, seed=seed)
         results["tasks"][task] = row
@@ -136,11 +159,12 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
 
 def format_table(results: dict) -> str:
     lines = ["| task | episodes | cuts | Force-VAE probe | history length | Force-VAE + length | random encoder "
-             "| majority |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| majority | contacts drawn |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for task, r in results["tasks"].items():
         lines.append(f"| {task} | {r['episodes']} | {r['samples']} | {100 * r['force_vae']:.1f}% | "
                      f"{100 * r['length']:.1f}% | {100 * r['force_vae+length']:.1f}% | "
-                     f"{100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% |")
+                     f"{100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% | "
+                     f"{100 * r['contacts_drawn']:.1f}% |")
     return "\n".join(lines)
 
 

@@ -19,5 +19,6 @@ def test_probe_reports_every_baseline_per_task(tiny_vae_checkpoints, tiny_datase
     assert row["samples"] > 20
     for key in ("force_vae", "length", "force_vae+length", "random_encoder", "majority"):
         assert 0.0 <= row[key] <= 1.0
+    assert row["contacts_drawn"] <= 1.0  # an untrained decoder can explain less than nothing (negative)
     table = probe_vae_memory.format_table(results)
     assert table.count("\n") == 2 and "| buttons |" in table

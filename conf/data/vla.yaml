@@ -12,6 +12,6 @@ val_batch_size: 32
 steps_per_epoch: 1000
 val_items: 256  # fixed, evenly spread validation windows
 num_workers: 2
-prepad_max_frames: 1000
+prepad_max_frames: 1000  # training noise pre-pad of long histories (paper); a frozen VAE brings its own (its checkpoint)
 prepad_sigma: 0.05
 seed: ${seed}

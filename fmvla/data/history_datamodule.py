@@ -64,7 +64,7 @@ class HistoryDataModule(L.LightningDataModule):
         self.normalizer: QuantileNormalizer | None = None
         self.train_histories: list[History] = []
         self.valid_histories: list[History] = []
-        self._plot_examples: list[PlotExample] | None = None
+        self._event_examples: list[PlotExample] | None = None
 
     # ----------------------------------------------------------------- setup
     def setup(self, stage: str | None = None) -> None:
@@ -87,6 +87,8 @@ class HistoryDataModule(L.LightningDataModule):
             in_rate = float(f["data"].attrs["wrench_freq" if self.stream == "wrench" else "control_freq"])
         return {"stream": self.stream, "arm": self.arm, "in_rate": in_rate, "rate": self.rate,
                 "ema_alpha": self.ema_alpha,
+                # the training pre-pad: a frozen encoder's Stage-2 histories must be padded the same way
+                "prepad_max_frames": self.item_kwargs["prepad_max"], "prepad_sigma": self.item_kwargs["prepad_sigma"],
                 "channels": self.channels, "normalizer": self.normalizer.state_dict(),
                 "tasks": sorted({h.task for h in self.train_histories}),
                 "files": [str(p) for p in self.paths]}
@@ -108,22 +110,36 @@ class HistoryDataModule(L.LightningDataModule):
                           num_workers=self.num_workers)
 
     # ----------------------------------------------------------------- plots
-    def plot_examples(self, per_task: int = 1) -> list[PlotExample]:
-        """The first `per_task` held-out episodes of each task, whole, with their memory events
-        (read once; every validation epoch plots the same episodes)."""
+    def event_examples(self, limit: int = 64) -> list[PlotExample]:
+        """Up to `limit` held-out episodes, whole and normalised, with their memory-event frames (read once;
+        every validation epoch scores and plots the same episodes)."""
         self.setup()
-        if self._plot_examples is None:
-            chosen: dict[str, list[History]] = {}
-            for h in self.valid_histories:
-                if len(chosen.setdefault(h.task, [])) < per_task:
-                    chosen[h.task].append(h)
-            self._plot_examples = []
-            for path in self.paths:
+        if self._event_examples is None:
+            self._event_examples = []
+            by_path: dict[str, list[History]] = {}
+            for h in self.valid_histories[:limit]:
+                by_path.setdefault(str(h.path), []).append(h)
+            for path, histories in by_path.items():
                 with h5py.File(path, "r") as f:
                     task = str(f["data"].attrs["task"])
-                    for h in chosen.get(task, []):
+                    for h in histories:
                         times = f["data"][h.demo].get(f"event_times/{MEMORY_EVENT.get(task, '')}")
                         frames = np.round(np.asarray(times[()] if times is not None else []) * self.rate).astype(int)
-                        self._plot_examples.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames),
-                                                               frames))
-        return self._plot_examples
+                        self._event_examples.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames),
+                                                                frames))
+        return self._event_examples
+
+    def plot_examples(self, per_task: int = 3) -> list[PlotExample]:
+        """Up to `per_task` held-out episodes per task, with different numbers of events where there are
+        (one episode alone can be the one whose contacts are the hardest to draw)."""
+        chosen: dict[str, list[PlotExample]] = {}
+        counts: dict[str, set[int]] = {}
+        examples = self.event_examples()
+        for distinct in (True, False):
+            for ex in examples:
+                task, n = ex.label.split(" ")[0], len(ex.event_frames)
+                picked = chosen.setdefault(task, [])
+                if len(picked) < per_task and ex not in picked and not (distinct and n in counts.setdefault(task, set())):
+                    picked.append(ex)
+                    counts[task].add(n)
+        return [ex for picked in chosen.values() for ex in picked]

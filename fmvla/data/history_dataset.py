@@ -26,6 +26,7 @@ class History:
     task: str
     demo: str
     frames: np.ndarray  # (T, C) float64 at `rate`, resampled + EMA, not yet normalised
+    path: str = ""  # the file it came from
 
 
 def _stream(f: h5py.File, path: str, demo: str, stream: str, arm: str) -> tuple[np.ndarray, float]:
@@ -60,7 +61,7 @@ def load_histories(paths, *, stream: str = "wrench", arm: str = "right", rate: f
             demos = [d.decode() for d in f[f"mask/{split}"][()]]
             for demo in demos:
                 x, in_rate = _stream(f, str(path), demo, stream, arm)
-                out.append(History(task, demo, ema(resample_causal(x, in_rate, rate), ema_alpha)))
+                out.append(History(task, demo, ema(resample_causal(x, in_rate, rate), ema_alpha), str(path)))
     if not out:
         raise ValueError(f"no '{split}' demos in {list(map(str, paths))}")
     return out

@@ -2,11 +2,14 @@
 
 The memory variant decides what an item carries (force history, state history, state window, TA-VLA
 wrench windows, pi-MEM visual history). A frozen VAE brings its own normaliser for the stream it
-reads (the Stage-1 training split's statistics), so the policy sees its memory input exactly as the
-VAE was trained; every other statistic is fitted on this data's training split.
+reads (the Stage-1 training split's statistics) and its training pre-pad, so the policy sees its memory
+input exactly as the VAE was trained; every other statistic is fitted on this data's training split.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import logging
 
 import lightning as L
 from torch.utils.data import DataLoader, Subset
@@ -23,6 +26,8 @@ from fmvla.data.wrench_pipeline import QuantileNormalizer
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
 from fmvla.utils import dataclass_from_dict
+
+log = logging.getLogger(__name__)
 
 
 def window_fields(memory: MemoryConfig) -> set[str]:
@@ -47,6 +52,20 @@ def window_config(memory: MemoryConfig, *, obs: str, cameras, horizon: int, **ov
                         wrench_window_s=memory.force_window_s, wrench_taps=memory.force_taps,
                         visual_history_frames=memory.visual_frames, visual_stride_s=memory.visual_stride_s,
                         **overrides)
+
+
+def vae_prepad(window: WindowConfig, pipeline: dict, checkpoint) -> WindowConfig:
+    """The window config with the frozen VAE's own training pre-pad. Its latent moves with the padding
+    (positions are absolute frame indices), so Stage-2 histories padded longer than Stage 1 ever padded
+    would feed the policy latents the encoder never produced in training. Checkpoints written before the
+    pipeline recorded it keep the configured pre-pad."""
+    if "prepad_max_frames" not in pipeline:
+        return window
+    vae_max, vae_sigma = int(pipeline["prepad_max_frames"]), float(pipeline["prepad_sigma"])
+    if (vae_max, vae_sigma) != (window.prepad_max_frames, window.prepad_sigma):
+        log.info("data: pre-pad of up to %d frames (sigma %.3g) from %s, in place of the configured %d (%.3g)",
+                 vae_max, vae_sigma, checkpoint, window.prepad_max_frames, window.prepad_sigma)
+    return dataclasses.replace(window, prepad_max_frames=vae_max, prepad_sigma=vae_sigma)
 
 
 class VLADataModule(L.LightningDataModule):
@@ -74,6 +93,7 @@ class VLADataModule(L.LightningDataModule):
             vae = load_history_encoder(self.memory.vae_checkpoint)
             key = "wrench" if self.memory.long_history == "force" else "joint_history"
             norms[key] = vae.normalizer
+            self.window = vae_prepad(self.window, vae.pipeline, self.memory.vae_checkpoint)
         self.normalizers = norms
         self.train_set = VLAWindowDataset(self.paths, "train", self.window, norms, train=True, seed=self.seed)
         self.valid_set = VLAWindowDataset(self.paths, "valid", self.window, norms, train=False, seed=self.seed)

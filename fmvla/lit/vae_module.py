@@ -15,6 +15,7 @@ import lightning as L
 import numpy as np
 import torch
 
+from fmvla.lit.recon_metrics import event_recon_scores
 from fmvla.lit.schedules import adamw_with_warmup
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig, vae_loss
 from fmvla.modules.history_encoder import CHECKPOINT_KEY
@@ -91,19 +92,25 @@ class HistoryVAEModule(L.LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         dm = getattr(self.trainer, "datamodule", None)
+        if dm is None or not hasattr(dm, "event_examples") or self.trainer.sanity_checking:
+            return
+        examples = dm.event_examples()
+        was_training = self.vae.training
+        self.vae.eval()
+        recons = {id(ex): self.reconstruct(ex.frames) for ex in examples}
+        self.vae.train(was_training)
+        rate = float(self.pipeline.get("rate", 30.0))
+        scores = event_recon_scores(examples, [recons[id(ex)] for ex in examples], rate)
+        for name, value in scores.items():  # whether the contacts are drawn, which valid/recon cannot tell
+            self.log(f"valid/{name}", value, sync_dist=False)
         every = max(int(self.hparams.plot_every_n_epochs or 0), 0)
-        if (dm is None or not hasattr(dm, "plot_examples") or not every or self.trainer.sanity_checking
-                or not self.trainer.is_global_zero or self.current_epoch % every):
+        if not every or not self.trainer.is_global_zero or self.current_epoch % every:
             return
         from fmvla.viz.recon_plot import plot_reconstructions
 
-        examples = dm.plot_examples()
-        was_training = self.vae.training
-        self.vae.eval()
-        recons = [self.reconstruct(ex.frames) for ex in examples]
-        self.vae.train(was_training)
+        shown = dm.plot_examples()
         out = Path(self.trainer.default_root_dir) / "plots" / f"recon_step{self.global_step:07d}.png"
-        plot_reconstructions(examples, recons, out, rate=float(self.pipeline.get("rate", 30.0)),
+        plot_reconstructions(shown, [recons[id(ex)] for ex in shown], out, rate=rate,
                              title=f"{self.hparams.kind} step {self.global_step}")
         for logger in self.loggers:
             if hasattr(logger, "log_image"):  # WandbLogger

@@ -41,7 +41,11 @@ def test_cpu_preset_trains_checkpoints_and_encodes_from_the_checkpoint_alone(tin
     assert result["global_step"] == 6
     ckpt = result["last_checkpoint"]
     assert ckpt and (tmp_path / "checkpoints" / "last.ckpt").is_file()
-    assert json.loads((tmp_path / "metrics.json").read_text())["global_step"] == 6
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["global_step"] == 6
+    # the tiny demos click: the event-window scores are logged next to the whole-history recon
+    assert np.isfinite(metrics["metrics"]["valid/event_recon_explained"])
+    assert metrics["metrics"]["valid/event_recon_mse"] >= 0
     assert sorted(p.name for p in (tmp_path / "plots").glob("*.png")) == ["recon_step0000003.png",
                                                                           "recon_step0000006.png"]
 
@@ -113,3 +117,28 @@ def test_random_query_index_stays_inside_each_items_valid_frames():
     assert idx.shape == (3, 400)
     assert idx[0].max() == 0 and idx[1].max() == 16 and idx[2].max() == 49 and idx.min() == 0
     assert len(torch.unique(idx[2])) > 40  # spread over the whole valid range
+
+
+def test_event_window_scores_tell_a_drawn_contact_from_a_baseline():
+    from dataclasses import dataclass
+
+    from fmvla.lit.recon_metrics import event_recon_scores, event_windows
+
+    @dataclass
+    class Ex:
+        frames: np.ndarray
+        event_frames: np.ndarray
+
+    t = np.arange(300)
+    x = np.full((300, 2), -0.8)
+    x[:, 0] += 1.2 * np.exp(-0.5 * ((t - 100) / 4.0) ** 2)  # a press at frame 100
+    ex = Ex(x, np.array([95]))
+    assert event_windows(300, [95], 30.0).sum() == 6 + 24 and event_windows(300, [95], 30.0)[89:119].all()
+    exact = event_recon_scores([ex], [x], 30.0)
+    flat = event_recon_scores([ex], [np.full_like(x, -0.8)], 30.0)
+    half = x.copy()
+    half[:, 0] = -0.8 + (x[:, 0] + 0.8) / 2
+    assert exact["event_recon_explained"] == pytest.approx(1.0) and exact["event_recon_mse"] == 0
+    assert flat["event_recon_explained"] == pytest.approx(0.0, abs=1e-9)
+    assert event_recon_scores([ex], [half], 30.0)["event_recon_explained"] == pytest.approx(0.75, abs=1e-6)
+    assert event_recon_scores([Ex(x, np.array([], dtype=int))], [x], 30.0) == {}

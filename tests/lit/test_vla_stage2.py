@@ -411,3 +411,19 @@ def test_memory_config_rejects_a_count_encoder_on_another_history():
         MemoryConfig(name="x", long_history="force", encoder="count")
     with pytest.raises(ValueError, match="count encoder"):
         MemoryConfig(name="x", long_history="events", encoder="gru")
+
+
+def test_stage2_pads_histories_as_the_frozen_vae_was_trained(trained_fm_vla, tiny_vae_checkpoints):
+    from fmvla.data.vla_datamodule import vae_prepad
+    from fmvla.data.vla_dataset import WindowConfig
+    from fmvla.modules.history_encoder import load_history_encoder
+    from fmvla.policy.runtime import load_policy
+
+    vae = load_history_encoder(tiny_vae_checkpoints["force"])
+    assert vae.pipeline["prepad_max_frames"] == 50  # tiny Stage 1 (conftest: data.prepad_max=50)
+    # the run was configured with data.prepad_max_frames=30 (SMALL): the VAE's value wins and is recorded
+    assert load_policy(trained_fm_vla).window["prepad_max_frames"] == 50
+    older = {k: v for k, v in vae.pipeline.items() if not k.startswith("prepad")}  # a checkpoint from before
+    window = WindowConfig(prepad_max_frames=30)
+    assert vae_prepad(window, older, "old.ckpt").prepad_max_frames == 30
+    assert vae_prepad(window, vae.pipeline, "new.ckpt").prepad_max_frames == 50
