@@ -139,7 +139,8 @@ class HistoryDataModule(L.LightningDataModule):
             for ex in examples:
                 task, n = ex.label.split(" ")[0], len(ex.event_frames)
                 picked = chosen.setdefault(task, [])
-                if len(picked) < per_task and ex not in picked and not (distinct and n in counts.setdefault(task, set())):
+                fresh = all(ex is not other for other in picked)  # identity: examples hold arrays
+                if len(picked) < per_task and fresh and not (distinct and n in counts.setdefault(task, set())):
                     picked.append(ex)
                     counts[task].add(n)
         return [ex for picked in chosen.values() for ex in picked]
