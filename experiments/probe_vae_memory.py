@@ -29,6 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from fmvla.data.history_datamodule import memory_event_frames  # noqa: E402
 from fmvla.data.history_dataset import pad_collate  # noqa: E402
 from fmvla.data.vla_dataset import frames_at  # noqa: E402
 from fmvla.lit.recon_metrics import event_recon_scores  # noqa: E402
@@ -73,8 +74,7 @@ def contact_scores(enc: FrozenHistoryEncoder, files, split: str) -> dict[str, fl
                 g = f["data"][demo]
                 x = torch.from_numpy(enc.process(g[f"wrench/{p['arm']}"][()])).float()[None]
                 recons.append(enc.vae.decode(enc.vae.encode(x)[0], torch.arange(x.shape[1])[None])[0].numpy())
-                times = g[f"event_times/{MEMORY_EVENT[task]}"][()]
-                examples.append(SimpleNamespace(frames=x[0].numpy(), event_frames=np.round(times * p["rate"]).astype(int)))
+                examples.append(SimpleNamespace(frames=x[0].numpy(), event_frames=memory_event_frames(g, task, p["rate"])))
             out[task] = event_recon_scores(examples, recons, p["rate"]).get("event_recon_explained", float("nan"))
     return out
 

@@ -40,6 +40,12 @@ def dataset_files(data_dir: str | Path, tasks, files=None) -> list[Path]:
     return paths
 
 
+def memory_event_frames(demo: h5py.Group, task: str, rate: float) -> np.ndarray:
+    """Frame indices (at `rate`) of a stored demo's memory events (clicks, rounds, lifts); none if unrecorded."""
+    times = demo.get(f"event_times/{MEMORY_EVENT.get(task, '')}")
+    return np.round(np.asarray(times[()] if times is not None else []) * rate).astype(int)
+
+
 @dataclass
 class PlotExample:
     """A whole held-out episode for reconstruction plots: normalised frames + memory-event frames."""
@@ -123,8 +129,7 @@ class HistoryDataModule(L.LightningDataModule):
                 with h5py.File(path, "r") as f:
                     task = str(f["data"].attrs["task"])
                     for h in histories:
-                        times = f["data"][h.demo].get(f"event_times/{MEMORY_EVENT.get(task, '')}")
-                        frames = np.round(np.asarray(times[()] if times is not None else []) * self.rate).astype(int)
+                        frames = memory_event_frames(f["data"][h.demo], task, self.rate)
                         self._event_examples.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames),
                                                                 frames))
         return self._event_examples
