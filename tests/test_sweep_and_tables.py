@@ -146,7 +146,9 @@ def test_tables_from_the_real_sweep_job_folders(sweep):
         shutil.rmtree(p / "eval")
     for p in ["older", "k16", "k8"]:
         shutil.rmtree(sweep["dir"] / p)
-    for name in ["table1.md", "table1.csv", "table1.tex"] + [f"token_ablation.{e}" for e in ("png", "md", "csv")]:
+    assert "| FM-VLA (VAE, ours) | – | – | 72.2 [" in (tables / "table1_significance.md").read_text()
+    for name in ["table1.md", "table1.csv", "table1.tex", "table1_significance.md"] + [
+            f"token_ablation.{e}" for e in ("png", "md", "csv")]:
         (sweep["dir"] / name).unlink()
 
 

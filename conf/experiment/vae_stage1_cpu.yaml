@@ -28,8 +28,16 @@ data:
   steps_per_epoch: 200
   num_workers: 0  # items are cheap to build; a worker process only competes for the 2 cores
   prepad_max: 300
+  # batches of similar-length histories (pools of 8 batches sorted by length): padding 44% -> 11% of the
+  # encoder's frames, x1.29 steps/s (experiments/bench_vae_length_grouping.py); the items drawn are the same
+  length_grouping: 8
 
 trainer:
-  max_steps: 1200
+  # 3000 steps take ~15 min on one thread beside another job (3.3-3.5 steps/s measured); max_time caps a
+  # slower machine at 15 min (the run stops, checkpoints and publishes as at max_steps). Contacts drawn
+  # (valid/event_recon_explained) at this budget: ~1/3 (single presses, the first of several); ~3/4 take
+  # 8000 steps (experiments/README.md, Stage 1 on CPU)
+  max_steps: 3000
+  max_time: "00:00:15:00"
   precision: 32-true
   accelerator: cpu

@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader
 from fmvla.data.history_dataset import (
     History,
     HistoryDataset,
+    LengthGroupedBatches,
     fit_normalizer,
     load_histories,
     pad_collate,
@@ -60,12 +61,15 @@ class HistoryDataModule(L.LightningDataModule):
                  stream: str = "wrench", arm: str = "right", rate: float = 30.0, ema_alpha: float = 0.3,
                  batch_size: int = 512, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  num_workers: int = 0, whole_prob: float = 0.2, prepad_max: int = 1000,
-                 prepad_sigma: float = 0.05, seed: int = 0):
+                 prepad_sigma: float = 0.05, length_grouping: int = 0, seed: int = 0):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         self.stream, self.arm, self.rate, self.ema_alpha = stream, arm, float(rate), float(ema_alpha)
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or min(batch_size, 64))
         self.steps_per_epoch, self.num_workers, self.seed = int(steps_per_epoch), int(num_workers), int(seed)
+        self.length_grouping = int(length_grouping)  # batches per pool sorted by length; 0: off (the paper)
+        if self.length_grouping == 1 or self.length_grouping < 0:
+            raise ValueError(f"data.length_grouping: 0 (off) or >= 2 batches per pool, got {length_grouping}")
         self.item_kwargs = dict(whole_prob=whole_prob, prepad_max=int(prepad_max), prepad_sigma=float(prepad_sigma))
         self.normalizer: QuantileNormalizer | None = None
         self.train_histories: list[History] = []
@@ -107,6 +111,10 @@ class HistoryDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         ds = HistoryDataset(self.train_histories, self.normalizer, train=True, seed=self.seed, **self.item_kwargs)
         sampler = task_balanced_sampler(self.train_histories, self.steps_per_epoch * self.batch_size, self.seed)
+        if self.length_grouping:
+            batches = LengthGroupedBatches(ds, sampler, self.batch_size, self.length_grouping, self.seed)
+            return DataLoader(batches, batch_size=None, num_workers=self.num_workers,
+                              persistent_workers=self.num_workers > 0)
         return DataLoader(ds, batch_size=self.batch_size, sampler=sampler, collate_fn=pad_collate,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 

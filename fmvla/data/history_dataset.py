@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import Dataset, WeightedRandomSampler
+from torch.utils.data import Dataset, IterableDataset, WeightedRandomSampler, get_worker_info
 
 from fmvla.data import store
 from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
@@ -119,3 +119,43 @@ def pad_collate(items: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         frames[b, : len(x)] = x
         mask[b, : len(x)] = True
     return frames, mask
+
+
+class LengthGroupedBatches(IterableDataset):
+    """Training batches of similar-length histories, so less of each batch is padding.
+
+    Random cut points make item lengths spread from a few frames to a whole episode plus pre-pad; a batch
+    padded to its longest item then spends about half of the encoder's per-frame work on padding. This
+    draws `pool_batches` batches' worth of items (the sampler's indices, built as usual), sorts them by
+    length, cuts them into batches and yields those in random order. The items are exactly the ones the
+    ungrouped loader would draw; only which items share a batch changes. Use with DataLoader(batch_size=None);
+    with several loader workers each takes every n-th pool, so no item is produced twice (keep the workers
+    persistent: a fresh worker copy would restart the sampler's random stream every epoch).
+    """
+
+    def __init__(self, dataset: HistoryDataset, indices, batch_size: int, pool_batches: int, seed: int = 0):
+        if pool_batches < 2:
+            raise ValueError(f"data.length_grouping: need >= 2 batches per pool to group, got {pool_batches}")
+        self.dataset, self.indices = dataset, indices
+        self.batch_size, self.pool_batches, self.seed = int(batch_size), int(pool_batches), int(seed)
+        self._epoch = 0
+
+    def __len__(self) -> int:
+        return -(-len(self.indices) // self.batch_size)
+
+    def __iter__(self):
+        worker = get_worker_info()
+        wid, nworkers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
+        if worker is not None:  # each worker's copy of the dataset gets its own random stream
+            self.dataset._epoch_rng = np.random.default_rng([self.seed, self._epoch, wid])
+        rng = np.random.default_rng([self.seed, self._epoch, wid, 1])
+        self._epoch += 1
+        indices = list(self.indices)
+        pool = self.pool_batches * self.batch_size
+        for n, start in enumerate(range(0, len(indices), pool)):
+            if n % nworkers != wid:
+                continue
+            items = sorted((self.dataset[i] for i in indices[start:start + pool]), key=len)
+            batches = [items[j:j + self.batch_size] for j in range(0, len(items), self.batch_size)]
+            for b in rng.permutation(len(batches)):
+                yield pad_collate(batches[b])

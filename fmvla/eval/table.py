@@ -13,7 +13,8 @@ for VAE memories, "num_memory_tokens" (K). What is read, in order:
 Table 1 takes each (row, task) from one job: the newest eval/metrics.json, with a warning when several
 exist. VAE rows (fm_vla, force_only) with a K other than the paper's 8 are token-ablation jobs and stay
 out of Table 1; the ablation plots fm_vla on wipe against K. Written into --out (default SWEEP_DIR):
-table1.{md,csv,tex}, token_ablation.{png,md,csv} (when K-tagged jobs exist), latency.{md,tex} (--latency).
+table1.{md,csv,tex}, table1_significance.md (95% intervals, Fisher p vs pi0.5), token_ablation.{png,md,csv}
+(when K-tagged jobs exist), latency.{md,tex} (--latency).
 
 `WriteTablesOnMultirunEnd` (registered in conf/hydra/default.yaml) does the same at the end of every multirun.
 This module imports no torch or matplotlib at load time: Hydra imports it at every start.
@@ -36,6 +37,7 @@ from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
 import fmvla.sweep  # noqa: F401  (registers the sweep folder resolver in launcher workers that unpickle this)
+from fmvla.eval.stats import fisher_one_sided, wilson_interval
 
 DASH = "–"
 TASKS = [("cups", "Task 1: Cups"), ("buttons", "Task 2: Buttons"), ("wipe", "Task 3: Wipe")]
@@ -282,6 +284,35 @@ def _csv_rate(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
 
 
+BASELINE_ROW = "pi05"  # the memoryless policy every memory row is tested against
+
+
+def table1_significance_markdown(data) -> str:
+    """Each Table-1 cell with its 95% Wilson interval and, for rows other than pi0.5, Fisher's exact
+    one-sided p that the row beats pi0.5 on that task (table1_significance.md)."""
+    base = next((d for d in data if d["row"].id == BASELINE_ROW), None)
+    lines = ["| Method | " + " | ".join(f"{label}: rate [95% CI] | p vs π0.5" for _, label in TASKS) + " |",
+             "|---|" + "---:|---:|" * len(TASKS)]
+    for d in data:
+        if not any(d["cells"].values()):
+            continue
+        texts = []
+        for t, _ in TASKS:
+            r = d["cells"][t]
+            if r is None or r.trials <= 0:
+                texts += [DASH, DASH]
+                continue
+            low, high = wilson_interval(r.successes, r.trials)
+            texts.append(f"{r.rate:.1f} [{100 * low:.1f}, {100 * high:.1f}]")
+            b = base["cells"][t] if base is not None and d is not base else None
+            texts.append(DASH if b is None or b.trials <= 0
+                         else f"{fisher_one_sided(r.successes, r.trials, b.successes, b.trials):.3g}")
+        lines.append(f"| {d['row'].label} | " + " | ".join(texts) + " |")
+    lines += ["", "p: Fisher's exact test, one-sided (the row's successes at least as high as observed if its rate "
+              "were pi0.5's); with 18 trials a 2/18 -> 7/18 gap gives p ~ 0.06."]
+    return "\n".join(lines) + "\n"
+
+
 # ---------------------------------------------------------------------------------------------- token ablation
 
 
@@ -478,7 +509,8 @@ def write_tables(sweep_dir: str | Path, out: str | Path | None = None) -> dict:
     data = table1_data(table1_cells(results))
     md = table1_markdown(data)
     files = []
-    for name, text in (("table1.md", md), ("table1.csv", table1_csv(data)), ("table1.tex", table1_latex(data))):
+    for name, text in (("table1.md", md), ("table1.csv", table1_csv(data)), ("table1.tex", table1_latex(data)),
+                       ("table1_significance.md", table1_significance_markdown(data))):
         _write(out / name, text)
         files.append(out / name)
     if token_ablation(sweep_dir, out, results=results):

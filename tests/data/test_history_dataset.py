@@ -58,3 +58,50 @@ def test_nan_wrench_and_missing_stream_name_demo_and_index(tiny_dataset, tmp_pat
         load_histories([bad], stream="joint_state")
     with pytest.raises(ValueError, match="stream"):
         load_histories([path], stream="torque")
+
+
+def _items(batches):
+    return sorted((int(m.sum()), round(float(x[m].sum()), 4)) for frames, mask in batches for x, m in zip(frames, mask))
+
+
+def test_length_grouped_batches_regroup_the_same_items_with_less_padding(tiny_dataset):
+    from torch.utils.data import DataLoader
+
+    from fmvla.data.history_dataset import LengthGroupedBatches, task_balanced_sampler
+
+    path, _ = tiny_dataset
+    hist = load_histories([path], split="train")
+    norm = fit_normalizer(hist)
+    batch, draws = 4, 4 * 7 + 2  # a last, short batch too
+
+    def dataset():  # identical random cuts and pre-pads when the items are built in the same order
+        return HistoryDataset(hist, norm, train=True, prepad_max=200, seed=3)
+
+    sampler = list(task_balanced_sampler(hist, draws, seed=1))  # one draw of indices for both loaders
+    plain = list(DataLoader(dataset(), batch_size=batch, sampler=sampler, collate_fn=pad_collate))
+    grouped = list(LengthGroupedBatches(dataset(), sampler, batch, pool_batches=4, seed=1))
+    assert len(grouped) == len(plain) == -(-draws // batch) == len(LengthGroupedBatches(dataset(), sampler, batch, 4))
+    assert _items(grouped) == _items(plain)  # the same histories, only regrouped
+
+    def padded(batches):
+        return sum(int((~m).sum()) for _, m in batches) / sum(m.numel() for _, m in batches)
+
+    assert padded(grouped) < padded(plain)
+    for _, mask in grouped:  # within a batch the items come from one length-sorted run of the pool
+        lengths = mask.sum(dim=1)
+        assert (lengths[1:] >= lengths[:-1]).all()
+
+    # two loader workers split the pools: every draw is produced once
+    workers = DataLoader(LengthGroupedBatches(dataset(), sampler, batch, 4, seed=1), batch_size=None, num_workers=2,
+                         persistent_workers=True)
+    assert sum(len(m) for _, m in workers) == draws
+    with pytest.raises(ValueError, match="length_grouping"):
+        LengthGroupedBatches(dataset(), sampler, batch, pool_batches=1)
+
+
+def test_datamodule_rejects_a_length_grouping_of_one(tiny_dataset):
+    from fmvla.data.history_datamodule import HistoryDataModule
+
+    path, _ = tiny_dataset
+    with pytest.raises(ValueError, match="data.length_grouping"):
+        HistoryDataModule(files=[str(path)], tasks=["buttons"], length_grouping=1)

@@ -80,6 +80,24 @@ def test_cpu_preset_trains_checkpoints_and_encodes_from_the_checkpoint_alone(tin
         enc.encode(raw[:0])
 
 
+def test_cpu_preset_is_capped_at_15_minutes_and_a_time_stopped_run_still_publishes(tiny_dataset, tmp_path):
+    """The CPU preset's budget is a step count with a wall-time cap; stopping on the cap must leave a
+    published, loadable encoder exactly as stopping on max_steps does."""
+    path, _ = tiny_dataset
+    preset = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path)], tmp_path / "p")
+    assert preset.trainer.max_steps == 3000 and preset.trainer.max_time == "00:00:15:00"
+
+    published = tmp_path / "published" / "vae.ckpt"
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path),
+                                "model.net.num_latents=4", "data.steps_per_epoch=5", "model.decode_frames=16",
+                                "trainer.max_steps=1000000", "trainer.max_time=00:00:00:03",
+                                f"publish_to={published}"], tmp_path / "run")
+    result = run_training(cfg)
+    assert 0 < result["global_step"] < 1000000  # stopped by the clock, not by the step budget
+    assert result["published"] == str(published) and published.is_file()
+    assert load_history_encoder(published).encode(np.zeros((50, 6), np.float32)).shape[0] == 4
+
+
 def test_checkpoint_errors_name_the_file(tmp_path):
     missing = tmp_path / "nope.ckpt"
     with pytest.raises(CheckpointError, match="nope.ckpt does not exist"):
