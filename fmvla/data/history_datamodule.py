@@ -20,6 +20,7 @@ from fmvla.data.history_dataset import (
     History,
     HistoryDataset,
     LengthGroupedBatches,
+    check_length_grouping,
     fit_normalizer,
     load_histories,
     pad_collate,
@@ -67,9 +68,7 @@ class HistoryDataModule(L.LightningDataModule):
         self.stream, self.arm, self.rate, self.ema_alpha = stream, arm, float(rate), float(ema_alpha)
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or min(batch_size, 64))
         self.steps_per_epoch, self.num_workers, self.seed = int(steps_per_epoch), int(num_workers), int(seed)
-        self.length_grouping = int(length_grouping)  # batches per pool sorted by length; 0: off (the paper)
-        if self.length_grouping == 1 or self.length_grouping < 0:
-            raise ValueError(f"data.length_grouping: 0 (off) or >= 2 batches per pool, got {length_grouping}")
+        self.length_grouping = check_length_grouping(length_grouping)  # batches per sorted pool; 0: off (the paper)
         self.item_kwargs = dict(whole_prob=whole_prob, prepad_max=int(prepad_max), prepad_sigma=float(prepad_sigma))
         self.normalizer: QuantileNormalizer | None = None
         self.train_histories: list[History] = []

@@ -121,6 +121,15 @@ def pad_collate(items: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     return frames, mask
 
 
+def check_length_grouping(value) -> int:
+    """`data.length_grouping` as an int: 0 (off) or the batches per length-sorted pool (>= 2: a pool of one
+    batch would sort nothing)."""
+    n = int(value)
+    if n == 1 or n < 0:
+        raise ValueError(f"data.length_grouping: 0 (off) or >= 2 batches per pool, got {value}")
+    return n
+
+
 class LengthGroupedBatches(IterableDataset):
     """Training batches of similar-length histories, so less of each batch is padding.
 
@@ -134,8 +143,8 @@ class LengthGroupedBatches(IterableDataset):
     """
 
     def __init__(self, dataset: HistoryDataset, indices, batch_size: int, pool_batches: int, seed: int = 0):
-        if pool_batches < 2:
-            raise ValueError(f"data.length_grouping: need >= 2 batches per pool to group, got {pool_batches}")
+        if not check_length_grouping(pool_batches):
+            raise ValueError("data.length_grouping: 0 means no grouping; build the ordinary loader instead")
         self.dataset, self.indices = dataset, indices
         self.batch_size, self.pool_batches, self.seed = int(batch_size), int(pool_batches), int(seed)
         self._epoch = 0
