@@ -110,6 +110,16 @@ class HistoryDataset(Dataset):
         return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
 
+def reseed_history_worker(worker_id: int) -> None:
+    """DataLoader `worker_init_fn` for a training HistoryDataset: every worker process starts with a copy
+    of the same random stream, so without this the workers would draw identical cut points and pre-pads
+    for the items they are handed. torch gives each worker (and each epoch's fresh workers) its own seed."""
+    info = get_worker_info()
+    dataset = info.dataset
+    if isinstance(dataset, HistoryDataset):
+        dataset._epoch_rng = np.random.default_rng([dataset.seed, info.seed])
+
+
 def pad_collate(items: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """Right-pad to the longest item: frames (B, L, C) and mask (B, L), True on real frames."""
     longest = max(len(x) for x in items)
