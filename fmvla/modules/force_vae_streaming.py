@@ -223,6 +223,11 @@ class StreamingForceEncoder:
     def posterior_mean(self) -> torch.Tensor:
         return self.posterior()[0]
 
+    def features(self) -> torch.Tensor:
+        """What the memory tokens are built from (the posterior mean): the name every streaming memory
+        encoder shares (see fmvla.policy.runtime)."""
+        return self.posterior_mean()
+
     def update(self, frames: torch.Tensor) -> torch.Tensor:
         """append(frames), then posterior_mean()."""
         self.append(frames)

@@ -38,6 +38,32 @@ class GRUHistoryEncoder(nn.Module):
         last = (mask.sum(dim=1) - 1).clamp_min(0)
         return out[torch.arange(out.shape[0], device=out.device), last][:, None]
 
+    def streaming(self) -> StreamingGRU:
+        return StreamingGRU(self)
+
+
+class StreamingGRU:
+    """The GRU summary of one growing history, for the online policy: it carries the hidden state, so a
+    call costs only the frames that arrived since the last one (a full re-run costs the whole history).
+    `append((n, C))`, `features() -> (1, hidden)`, equal to the encoder on all frames so far."""
+
+    def __init__(self, encoder: GRUHistoryEncoder):
+        self.encoder = encoder
+        self.hidden: Tensor | None = None  # (1, 1, hidden) after the first frame
+
+    @torch.no_grad()
+    def append(self, frames: Tensor) -> None:
+        if frames.ndim != 2 or frames.shape[1] != self.encoder.gru.input_size:
+            raise ValueError(f"StreamingGRU.append: frames (n, {self.encoder.gru.input_size}), got {tuple(frames.shape)}")
+        if len(frames):
+            weight = self.encoder.gru.weight_ih_l0
+            _, self.hidden = self.encoder.gru(frames.to(weight.dtype)[None], self.hidden)
+
+    def features(self) -> Tensor:
+        if self.hidden is None:
+            raise ValueError("StreamingGRU.features: no frames appended yet")
+        return self.hidden[0]
+
 
 class EventCountOracle(nn.Module):
     """Diagnostic upper bound, not a paper row: the ground-truth number of task events so far (summed

@@ -80,7 +80,7 @@ class MemoryBranch(nn.Module):
         self.proj = zero_linear(out_dim, width)
 
     def forward(self, batch: dict) -> Tensor:
-        if "memory_latent" in batch:  # the online policy's streaming VAE already encoded the history
+        if "memory_latent" in batch:  # the online policy's streaming encoder (VAE, GRU) already summarised the history
             return self.proj(batch["memory_latent"].to(self.proj.weight.dtype))
         if isinstance(self.encoder, EventCountOracle):
             return self.proj(self.encoder(batch[self.key]).to(self.proj.weight.dtype))

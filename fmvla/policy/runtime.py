@@ -5,8 +5,8 @@ The policy keeps its own online history: every control step's observation must r
 on the steps between re-plans, `act` when a new chunk is wanted), because the wrench arrives as the
 new 100 Hz samples of that step (`obs["wrench_new"]`). Histories are processed online exactly as the
 training windows were built offline (same causal resample + EMA, same normalisers, same tap offsets,
-tested equal), and the frozen VAE runs as a streaming encoder, so a call costs the same at 10 s as at
-10 min of history.
+tested equal), and the frozen VAE and the GRU run as streaming encoders, so a call costs the same at
+10 s as at 10 min of history.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from fmvla.data.vla_dataset import (
 )
 from fmvla.lit.vla_module import CHECKPOINT_KEY, build_policy
 from fmvla.modules.history_encoder import CheckpointError, FrozenHistoryEncoder, check_history, read_checkpoint
+from fmvla.modules.memory_encoders import GRUHistoryEncoder
 from fmvla.policy.model import VLAPolicy
 
 
@@ -64,8 +65,9 @@ class Policy:
         self._joint = OnlineWrenchProcessor(self.control_freq, self.window["history_rate"], self.window["ema_alpha"],
                                             self.norms.get("joint_history"))
         self._joint_frames: list[np.ndarray] = []
-        vae = self.model.memory.encoder if self.model.memory is not None else None
-        self._stream = vae.streaming() if isinstance(vae, FrozenHistoryEncoder) else None
+        encoder = self.model.memory.encoder if self.model.memory is not None else None
+        # encoders whose summary can be advanced frame by frame (the frozen VAE, the GRU) keep one online
+        self._stream = encoder.streaming() if isinstance(encoder, (FrozenHistoryEncoder, GRUHistoryEncoder)) else None
         self._needs_force = m.long_history == "force" or m.force_window
         self._events: dict[str, int] | None = None
         self._steps = 0
@@ -129,7 +131,7 @@ class Policy:
             if not frames:
                 raise ValueError(f"memory {m.name}: the {m.long_history} history is still empty")
             if self._stream is not None:
-                batch["memory_latent"] = self._stream.posterior_mean()[None]
+                batch["memory_latent"] = self._stream.features()[None]
             else:
                 key = "force_history" if m.long_history == "force" else "state_history"
                 batch[key] = self._tensor(np.stack(frames))[None]

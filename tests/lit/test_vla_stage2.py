@@ -288,6 +288,31 @@ def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_da
         torch.testing.assert_close(online["memory_latent"][0], offline_latent, atol=1e-5, rtol=0)
 
 
+def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_dataset, tiny_vae_checkpoints,
+                                                                       tmp_path):
+    from fmvla.data.vla_dataset import VLAWindowDataset, WindowConfig, normalizers_from_state_dict
+    from fmvla.modules.memory_encoders import StreamingGRU
+    from fmvla.policy.runtime import load_policy
+
+    cfg = stage2_config("fm_gru", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=2",
+                        "data.steps_per_epoch=2")
+    policy = load_policy(run_training(cfg)["last_checkpoint"])
+    assert isinstance(policy._stream, StreamingGRU)  # the GRU is advanced per step, not re-run over the history
+    meta = policy.meta["data_meta"]
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", WindowConfig(**meta["window"]),
+                          normalizers_from_state_dict(meta["normalizers"]), train=False)
+    demo0 = next(i for i, d in enumerate(ds.demos) if d.name == "demo_0")
+    start = int(ds._ends[demo0 - 1]) if demo0 else 0
+    gru = policy.model.memory.encoder
+    for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
+        policy.observe(obs)
+        if t in (0, 37, 150):
+            history = ds[start + t]["force_history"][None]
+            offline = gru(history, torch.ones(history.shape[:2], dtype=torch.bool))[0]
+            torch.testing.assert_close(policy._batch(obs["instruction"])["memory_latent"][0], offline,
+                                       atol=1e-5, rtol=0)
+
+
 def test_checkpoint_load_policy_act_in_the_real_env(trained_fm_vla, buttons_env_kwargs):
     from fmvla.policy.runtime import load_policy
     from fmvla.tasks.registry import make_env

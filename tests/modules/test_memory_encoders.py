@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from torch.nn.utils.rnn import pack_padded_sequence
 
@@ -27,6 +28,24 @@ def test_gru_summary_is_the_final_hidden_state_of_each_items_valid_frames():
     x2 = x.clone()
     x2[1, 7:] = 100.0  # padding content must not matter
     torch.testing.assert_close(enc(x2, mask), enc(x, mask), atol=0, rtol=0)
+
+
+def test_streaming_gru_equals_the_encoder_on_the_whole_history_after_every_chunk():
+    torch.manual_seed(0)
+    enc = GRUHistoryEncoder(6, 16).eval()
+    frames = torch.randn(60, 6)
+    stream, done = enc.streaming(), 0
+    for n in (1, 0, 4, 17, 3, 35):  # chunk sizes as the online policy sees them, an empty one included
+        stream.append(frames[done:done + n])
+        done += n
+        if done:
+            full = enc(frames[None, :done], torch.ones(1, done, dtype=torch.bool))[0]
+            torch.testing.assert_close(stream.features(), full, atol=1e-5, rtol=0)
+    assert stream.features().shape == (1, 16)
+    with pytest.raises(ValueError, match=r"frames \(n, 6\)"):
+        stream.append(torch.randn(3, 5))
+    with pytest.raises(ValueError, match="no frames"):
+        enc.streaming().features()
 
 
 def test_qformer_shapes_and_padding_is_ignored():
