@@ -264,23 +264,30 @@ def _replayed_obs(path, demo="demo_0"):
                "wrench_new": {"right": wrench[lo: idx[t] + 1], "left": np.zeros((idx[t] + 1 - lo, 6))}}
 
 
-def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_dataset):
+def _training_items(policy, path, demo="demo_0"):
+    """Step t of `demo` -> the training item (no augmentation) built with the policy's own windows and
+    normalisers: what the online policy must reproduce at that step."""
     from fmvla.data.vla_dataset import VLAWindowDataset, WindowConfig, normalizers_from_state_dict
+
+    meta = policy.meta["data_meta"]
+    ds = VLAWindowDataset([path], "train", WindowConfig(**meta["window"]),
+                          normalizers_from_state_dict(meta["normalizers"]), train=False)
+    index = next(i for i, d in enumerate(ds.demos) if d.name == demo)
+    start = int(ds._ends[index - 1]) if index else 0
+    return lambda t: ds[start + t]
+
+
+def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_dataset):
     from fmvla.policy.runtime import load_policy
 
     policy = load_policy(trained_fm_vla)
-    meta = policy.meta["data_meta"]
-    w = {k: v for k, v in meta["window"].items()}
-    ds = VLAWindowDataset([tiny_dataset[0]], "train", WindowConfig(**w), normalizers_from_state_dict(
-        meta["normalizers"]), train=False)
-    demo0 = next(i for i, d in enumerate(ds.demos) if d.name == "demo_0")
-    start = int(ds._ends[demo0 - 1]) if demo0 else 0
+    item_at = _training_items(policy, tiny_dataset[0])
     vae = policy.model.memory.encoder
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
         policy.observe(obs)
         if t not in (0, 1, 37, 150):
             continue
-        online, item = policy._batch(obs["instruction"]), ds[start + t]
+        online, item = policy._batch(obs["instruction"]), item_at(t)
         torch.testing.assert_close(online["state"][0], item["state"], atol=1e-6, rtol=0)
         torch.testing.assert_close(online["state_window"][0], item["state_window"], atol=1e-6, rtol=0)
         torch.testing.assert_close(online["object_state"][0], item["object_state"], atol=1e-6, rtol=0)
@@ -290,7 +297,6 @@ def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_da
 
 def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_dataset, tiny_vae_checkpoints,
                                                                        tmp_path):
-    from fmvla.data.vla_dataset import VLAWindowDataset, WindowConfig, normalizers_from_state_dict
     from fmvla.modules.memory_encoders import StreamingGRU
     from fmvla.policy.runtime import load_policy
 
@@ -298,16 +304,12 @@ def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_data
                         "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert isinstance(policy._stream, StreamingGRU)  # the GRU is advanced per step, not re-run over the history
-    meta = policy.meta["data_meta"]
-    ds = VLAWindowDataset([tiny_dataset[0]], "train", WindowConfig(**meta["window"]),
-                          normalizers_from_state_dict(meta["normalizers"]), train=False)
-    demo0 = next(i for i, d in enumerate(ds.demos) if d.name == "demo_0")
-    start = int(ds._ends[demo0 - 1]) if demo0 else 0
+    item_at = _training_items(policy, tiny_dataset[0])
     gru = policy.model.memory.encoder
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
         policy.observe(obs)
         if t in (0, 37, 150):
-            history = ds[start + t]["force_history"][None]
+            history = item_at(t)["force_history"][None]
             offline = gru(history, torch.ones(history.shape[:2], dtype=torch.bool))[0]
             torch.testing.assert_close(policy._batch(obs["instruction"])["memory_latent"][0], offline,
                                        atol=1e-5, rtol=0)
