@@ -24,7 +24,6 @@ from fmvla.data.history_dataset import (
     fit_normalizer,
     load_histories,
     pad_collate,
-    reseed_history_worker,
     task_balanced_sampler,
 )
 from fmvla.data.wrench_pipeline import QuantileNormalizer
@@ -116,8 +115,7 @@ class HistoryDataModule(L.LightningDataModule):
             return DataLoader(batches, batch_size=None, num_workers=self.num_workers,
                               persistent_workers=self.num_workers > 0)
         return DataLoader(ds, batch_size=self.batch_size, sampler=sampler, collate_fn=pad_collate,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
-                          worker_init_fn=reseed_history_worker)
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
         ds = HistoryDataset(self.valid_histories, self.normalizer, train=False, seed=self.seed, **self.item_kwargs)

@@ -96,28 +96,30 @@ class HistoryDataset(Dataset):
         self.whole_prob, self.prepad_max, self.prepad_sigma = whole_prob, prepad_max, prepad_sigma
         self.seed = seed
         self._epoch_rng = np.random.default_rng(seed)
+        self._rng_worker: tuple[int, int] | None = None  # the loader worker the stream was seeded for
 
     def __len__(self) -> int:
         return len(self.histories)
 
+    def _train_rng(self) -> np.random.Generator:
+        # every loader worker holds a copy of this dataset and so of one random stream: reseed each copy
+        # from torch's per-worker seed (new for each worker and each fresh set of workers), or the workers
+        # would draw identical cut points and pre-pads. The main process keeps the stream of `seed`.
+        worker = get_worker_info()
+        key = None if worker is None else (worker.id, worker.seed)
+        if key != self._rng_worker:
+            self._rng_worker = key
+            self._epoch_rng = np.random.default_rng(self.seed if worker is None else [self.seed, worker.seed])
+        return self._epoch_rng
+
     def __getitem__(self, i: int) -> torch.Tensor:
-        rng = self._epoch_rng if self.train else np.random.default_rng([self.seed, i])
+        rng = self._train_rng() if self.train else np.random.default_rng([self.seed, i])
         frames = self.histories[i].frames
         cut = len(frames) if rng.random() < self.whole_prob else int(rng.integers(1, len(frames) + 1))
         x = self.normalizer.normalize(frames[:cut])
         if self.train and self.prepad_max > 0:  # never at inference: the paper disables it there
             x = noise_prepad(x, rng, self.prepad_max, self.prepad_sigma)
         return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-
-
-def reseed_history_worker(worker_id: int) -> None:
-    """DataLoader `worker_init_fn` for a training HistoryDataset: every worker process starts with a copy
-    of the same random stream, so without this the workers would draw identical cut points and pre-pads
-    for the items they are handed. torch gives each worker (and each epoch's fresh workers) its own seed."""
-    info = get_worker_info()
-    dataset = info.dataset
-    if isinstance(dataset, HistoryDataset):
-        dataset._epoch_rng = np.random.default_rng([dataset.seed, info.seed])
 
 
 def pad_collate(items: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -163,10 +165,8 @@ class LengthGroupedBatches(IterableDataset):
         return -(-len(self.indices) // self.batch_size)
 
     def __iter__(self):
-        worker = get_worker_info()
+        worker = get_worker_info()  # each worker's copy of the dataset draws its own stream (HistoryDataset)
         wid, nworkers = (worker.id, worker.num_workers) if worker is not None else (0, 1)
-        if worker is not None:  # each worker's copy of the dataset gets its own random stream
-            self.dataset._epoch_rng = np.random.default_rng([self.seed, self._epoch, wid])
         rng = np.random.default_rng([self.seed, self._epoch, wid, 1])
         self._epoch += 1
         indices = list(self.indices)

@@ -110,13 +110,10 @@ def test_datamodule_rejects_a_length_grouping_of_one(tiny_dataset):
 def test_ungrouped_loader_workers_draw_different_cuts_and_prepads(tiny_dataset):
     from torch.utils.data import DataLoader
 
-    from fmvla.data.history_dataset import reseed_history_worker
-
     path, _ = tiny_dataset
     hist = load_histories([path], split="train")[:1]  # one history: any difference comes from the draws
     ds = HistoryDataset(hist, fit_normalizer(hist), train=True, prepad_max=200, seed=3)
-    loader = DataLoader(ds, batch_size=1, sampler=[0] * 16, collate_fn=pad_collate, num_workers=2,
-                        worker_init_fn=reseed_history_worker)
+    loader = DataLoader(ds, batch_size=1, sampler=[0] * 16, collate_fn=pad_collate, num_workers=2)
     lengths = [int(mask.sum()) for _, mask in loader]
     # batches alternate between the two workers; copies of one random stream would repeat each other
     assert lengths[0::2] != lengths[1::2]
