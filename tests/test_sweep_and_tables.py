@@ -212,6 +212,30 @@ def test_rows_from_memory_names_and_k_from_the_job_config(tmp_path):
     assert [(p["k"], p["successes"]) for p in points] == [(4, 6), (8, None), (16, None), (32, None)]
 
 
+def test_one_table_from_jobs_of_several_sweeps(tmp_path):
+    # rows trained in different sweeps (or run alone) pooled into one table; a job reached twice counts once
+    _metrics(tmp_path / "sweep_a" / "pi05", "pi05", "buttons", 3, trials=36)
+    _metrics(tmp_path / "sweep_b" / "jobs" / "fm_vla", "fm_vla", "buttons", 18, trials=36)
+    single = tmp_path / "alone" / "ta_vla"
+    _metrics(single, "ta_vla", "buttons", 2, trials=36)
+    out = tmp_path / "pooled"
+    dirs = [tmp_path / "sweep_a", tmp_path / "sweep_b", single, tmp_path / "sweep_b" / "jobs"]
+    assert len(table.scan(dirs)) == 3
+    cmd = [sys.executable, "-m", "fmvla.eval.table", *map(str, dirs)]
+    refused = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT)
+    assert refused.returncode != 0 and "--out" in refused.stderr and not out.exists()
+    proc = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stderr
+    md = (out / "table1.md").read_text()
+    assert "| π0.5 (no history) | – | 8.3 (3/36) | – |" in md
+    assert "| TA-VLA | – | 5.6 (2/36) | – |" in md and "50.0 (18/36)" in md
+    significance = (out / "table1_significance.md").read_text()
+    assert "| FM-VLA (VAE, ours) | – | – | 50.0 [34.5, 65.5] | 9.12e-05 |" in significance  # vs the other sweep's pi0.5
+    assert not (tmp_path / "sweep_a" / "table1.md").exists()
+    with pytest.raises(ValueError, match="output folder"):
+        table.write_tables(dirs)
+
+
 def test_latency_table_in_the_paper_layout(tmp_path):
     entries = [{"variant": v, "preset": "pi05", "device": "RTX 4090", "mean_ms": m, "std_ms": s}
                for v, m, s in [("fm_vla", 64.0, 0.4), ("pi_mem_k16", 190.0, 1.0), ("pi05", 60.7, 0.3),

@@ -1,8 +1,9 @@
 """The paper's result tables from a sweep folder: Table 1 (success rates), the token ablation, Table 3 (latency).
 
-    python -m fmvla.eval.table SWEEP_DIR [--out DIR] [--latency bench.json]
+    python -m fmvla.eval.table SWEEP_DIR [SWEEP_DIR ...] [--out DIR] [--latency bench.json]
 
-Every folder under SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
+Several folders (sweeps or single job folders) are pooled into one table, e.g. rows trained in different
+sweeps; --out is then required. Every folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
 {"task", "row", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint"} and,
 for VAE memories, "num_memory_tokens" (K). What is read, in order:
   row   metrics "row", else the job's `.hydra/config.yaml` `row` (the Table-1 row id, conf/experiment/paper/);
@@ -128,10 +129,19 @@ def load_job(metrics_path: Path) -> JobResult:
                      mtime=metrics_path.stat().st_mtime)
 
 
-def scan(sweep_dir: str | Path) -> list[JobResult]:
-    """Every job folder under `sweep_dir` with an eval/metrics.json (unreadable ones warn and are skipped)."""
+def _as_dirs(sweep_dirs) -> list[Path]:
+    return [Path(sweep_dirs)] if isinstance(sweep_dirs, (str, Path)) else [Path(d) for d in sweep_dirs]
+
+
+def scan(sweep_dirs) -> list[JobResult]:
+    """Every job folder under `sweep_dirs` (one folder or several) with an eval/metrics.json; a job reached
+    through two of the folders counts once; unreadable ones warn and are skipped."""
+    paths = {}  # resolved -> as found, first wins
+    for d in _as_dirs(sweep_dirs):
+        for path in sorted(d.rglob("eval/metrics.json")):  # "**" also matches d itself: a job folder works
+            paths.setdefault(path.resolve(), path)
     results = []
-    for path in sorted(Path(sweep_dir).rglob("eval/metrics.json")):
+    for path in paths.values():
         try:
             results.append(load_job(path))
         except (OSError, ValueError, TypeError) as e:  # JSONDecodeError is a ValueError
@@ -316,19 +326,19 @@ def table1_significance_markdown(data) -> str:
 # ---------------------------------------------------------------------------------------------- token ablation
 
 
-def token_ablation(sweep_dir: str | Path, out: str | Path | None = None, *, results=None, row: str = ABLATION_ROW,
+def token_ablation(sweep_dirs, out: str | Path | None = None, *, results=None, row: str = ABLATION_ROW,
                    task: str = ABLATION_TASK, ks=ABLATION_KS) -> list[dict]:
     """Success rate vs K (the paper: fm_vla on wipe, K in {4, 8, 16, 32}) -> token_ablation.{png,md,csv}.
 
     Returns one dict per K ({k, trials, successes, success_rate, job}; missing Ks have None); writes nothing
     and returns [] when no job of `row` on `task` carries a K."""
-    results = scan(sweep_dir) if results is None else results
+    results = scan(sweep_dirs) if results is None else results
     tagged = [r for r in results if r.row == row and r.task == task and r.k is not None]
     if not tagged:
         return []
     chosen = newest_per_key(tagged, lambda r: r.k, f"token ablation ({row}, {task}) K =")
     points = [_ablation_point(k, chosen.get(k)) for k in sorted(set(ks) | set(chosen))]
-    out = Path(out if out is not None else sweep_dir)
+    out = Path(out if out is not None else _as_dirs(sweep_dirs)[0])
     out.mkdir(parents=True, exist_ok=True)
     _write(out / "token_ablation.md", _ablation_markdown(points, row, task))
     _write(out / "token_ablation.csv", _ablation_csv(points))
@@ -497,14 +507,18 @@ def _write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_tables(sweep_dir: str | Path, out: str | Path | None = None) -> dict:
-    """Table 1 (+ the token ablation when K-tagged jobs exist) from `sweep_dir` into `out` (default: sweep_dir).
+def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
+    """Table 1 (+ the token ablation when K-tagged jobs exist) from `sweep_dirs` (one folder or several) into
+    `out` (default: the folder, when there is one).
 
     Returns {"jobs": n, "markdown": str | None, "files": [paths]}; writes nothing when no job was evaluated."""
-    results = scan(sweep_dir)
+    dirs = _as_dirs(sweep_dirs)
+    if out is None and len(dirs) != 1:
+        raise ValueError(f"tables from {len(dirs)} folders need an output folder (out=...)")
+    results = scan(dirs)
     if not results:
         return {"jobs": 0, "markdown": None, "files": []}
-    out = Path(out if out is not None else sweep_dir)
+    out = Path(out if out is not None else dirs[0])
     out.mkdir(parents=True, exist_ok=True)
     data = table1_data(table1_cells(results))
     md = table1_markdown(data)
@@ -513,7 +527,7 @@ def write_tables(sweep_dir: str | Path, out: str | Path | None = None) -> dict:
                        ("table1_significance.md", table1_significance_markdown(data))):
         _write(out / name, text)
         files.append(out / name)
-    if token_ablation(sweep_dir, out, results=results):
+    if token_ablation(dirs, out, results=results):
         files += [out / f"token_ablation.{ext}" for ext in ("png", "md", "csv")]
     return {"jobs": len(results), "markdown": md, "files": files}
 
@@ -542,18 +556,22 @@ class WriteTablesOnMultirunEnd(Callback):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m fmvla.eval.table", description=__doc__.split("\n\n")[0])
-    p.add_argument("sweep_dir", type=Path, help="folder scanned recursively for <job>/eval/metrics.json")
-    p.add_argument("--out", type=Path, default=None, help="where the tables go (default: SWEEP_DIR)")
+    p.add_argument("sweep_dirs", type=Path, nargs="+", metavar="SWEEP_DIR",
+                   help="folders scanned recursively for <job>/eval/metrics.json (a job folder itself works too)")
+    p.add_argument("--out", type=Path, default=None, help="where the tables go (default: SWEEP_DIR, when one)")
     p.add_argument("--latency", type=Path, default=None, help="a latency benchmark JSON to format as Table 3")
     args = p.parse_args(argv)
-    if not args.sweep_dir.is_dir():
-        p.error(f"{args.sweep_dir} is not a folder")
-    report = write_tables(args.sweep_dir, args.out)
+    for d in args.sweep_dirs:
+        if not d.is_dir():
+            p.error(f"{d} is not a folder")
+    if len(args.sweep_dirs) > 1 and args.out is None:
+        p.error(f"{len(args.sweep_dirs)} folders given: say where the pooled tables go with --out")
+    report = write_tables(args.sweep_dirs, args.out)
     if args.latency is not None:
-        md, _ = latency_table(args.latency, args.out or args.sweep_dir)
+        md, _ = latency_table(args.latency, args.out or args.sweep_dirs[0])
         print(md)
     if not report["jobs"]:
-        print(f"no job under {args.sweep_dir} has eval/metrics.json", file=sys.stderr)
+        print(f"no job under {', '.join(map(str, args.sweep_dirs))} has eval/metrics.json", file=sys.stderr)
         return 0 if args.latency is not None else 1
     print(report["markdown"])
     print("wrote: " + ", ".join(str(f) for f in report["files"]))
