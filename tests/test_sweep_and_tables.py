@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 from omegaconf import OmegaConf
 
 from fmvla.eval import table
@@ -348,3 +349,26 @@ def test_two_process_cpu_ddp_spawn_trains_and_checkpoints(sweep):
     assert ckpt["global_step"] == 2 == result["global_step"]
     assert result["last_checkpoint"] == str(run_dir / "checkpoints" / "last.ckpt")
     assert "distributed_backend=gloo" in proc.out and "All distributed processes registered" in proc.out
+
+
+def test_flush_denormal_bench_on_a_real_sweep_job(sweep, capsys, monkeypatch):
+    # experiments/bench_flush_denormal.py rebuilds a finished job (config + last.ckpt) and times its step
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_flush_denormal",
+                                                  REPO_ROOT / "experiments" / "bench_flush_denormal.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    monkeypatch.chdir(sweep["tmp"])  # the job's data path is relative to where it ran
+    threads = torch.get_num_threads()
+    try:
+        assert bench.main([str(sweep["ok"]), "--repeats", "1"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(False)
+    rows = [line.strip("|").split("|") for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {sweep['ok'].name}")]
+    assert [r[1].strip() for r in rows] == ["init", "trained (last.ckpt)"]
+    for r in rows:
+        kept, flushed, ratio = float(r[2]), float(r[3]), float(r[4].strip().rstrip("x"))
+        assert kept > 0 and flushed > 0 and ratio == pytest.approx(kept / flushed, rel=0.02, abs=0.01)
+    assert not (sweep["ok"] / "bench_flush_denormal").exists()  # it writes nothing into the job

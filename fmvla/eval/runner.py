@@ -201,6 +201,7 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
     # one torch thread per worker: parallelism is across workers, and spare threads only spin-wait (a 2-thread
     # tiny policy on a busy 2-core machine measured 15x slower per chunk than a 1-thread one)
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # subnormals are slow on CPU (fmvla.training) and change no rollout
     from fmvla.policy.runtime import load_policy
     from fmvla.tasks.registry import make_env
 

@@ -39,6 +39,23 @@ def test_fast_dev_run_of_every_paper_row(row, tiny_dataset, tiny_rgb_dataset, ti
         assert np.isfinite(result["metrics"]["train/force_mse"])
 
 
+def _subnormal_survives() -> bool:
+    return bool((torch.tensor([1e-39]) * 1.0).item() != 0.0)  # 1e-39 < float32's smallest normal (1.2e-38)
+
+
+@pytest.mark.parametrize("flush", [True, False])
+def test_training_flushes_subnormals_as_configured(flush, tiny_dataset, tiny_vae_checkpoints, tmp_path):
+    # subnormal floats are slow on CPU (experiments/bench_flush_denormal.py); training flushes them by default
+    try:
+        torch.set_flush_denormal(not flush)
+        cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.fast_dev_run=true",
+                            f"flush_denormal={str(flush).lower()}")
+        run_training(cfg)
+        assert _subnormal_survives() is (not flush)
+    finally:
+        torch.set_flush_denormal(False)  # torch's default, for the tests after this one
+
+
 # ----------------------------------------------------------------------------- the model itself
 def _policy(memory: dict, vae=None, obs="lowdim", seed=0):
     from fmvla.modules.pi05.config import backbone_preset
