@@ -237,6 +237,16 @@ def test_one_table_from_jobs_of_several_sweeps(tmp_path):
         table.write_tables(dirs)
 
 
+def test_a_column_of_ties_bolds_nothing(tmp_path):
+    _metrics(tmp_path / "a", "pi05", "buttons", 0, trials=36)
+    _metrics(tmp_path / "b", "pi_mem", "buttons", 0, trials=36)
+    md = table.table1_markdown(table.table1_data(table.table1_cells(table.scan(tmp_path))))
+    assert "| π0.5 (no history) | – | 0.0 (0/36) | – | 0.0* |" in md and "| π-MEM | – | 0.0 (0/36) | – | 0.0* |" in md
+    _metrics(tmp_path / "c", "fm_vla", "buttons", 1, trials=36)
+    md = table.table1_markdown(table.table1_data(table.table1_cells(table.scan(tmp_path))))
+    assert "| **FM-VLA (VAE, ours)** | – | **2.8 (1/36)** | – | **2.8*** |" in md and "| π-MEM | – | 0.0 (0/36) |" in md
+
+
 def test_latency_table_in_the_paper_layout(tmp_path):
     entries = [{"variant": v, "preset": "pi05", "device": "RTX 4090", "mean_ms": m, "std_ms": s}
                for v, m, s in [("fm_vla", 64.0, 0.4), ("pi_mem_k16", 190.0, 1.0), ("pi05", 60.7, 0.3),

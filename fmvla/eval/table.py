@@ -190,7 +190,8 @@ def _average(cells, row: str) -> tuple[float | None, int]:
 
 def _best(values) -> float | None:
     present = [v for v in values if v is not None]
-    return max(present) if len(present) > 1 else None  # bold only when there is something to compare
+    # bold only when there is something to compare and one value stands out (all tied: nothing is best)
+    return max(present) if len({_round(v) for v in present}) > 1 else None
 
 
 def _round(v: float) -> float:
