@@ -33,11 +33,12 @@ data:
   length_grouping: 8
 
 trainer:
-  # 3000 steps take ~15 min on one thread beside another job (3.3-3.5 steps/s measured); max_time caps a
-  # slower machine at 15 min (the run stops, checkpoints and publishes as at max_steps). Contacts drawn
-  # (valid/event_recon_explained) at this budget: ~1/3 (single presses, the first of several); ~3/4 take
-  # 8000 steps (experiments/README.md, Stage 1 on CPU)
-  max_steps: 3000
+  # The budget is the 15-min cap (max_time: the run stops, checkpoints and publishes as at max_steps; the
+  # LR is constant after warm-up, so stopping on the clock is clean); max_steps is the most worth taking.
+  # Measured on buttons (experiments/README.md, Stage 1 on CPU): alone on 2 cores (2 threads) 15 min
+  # reach ~5700 steps and draw ~70% of the contacts (valid/event_recon_explained); one thread beside
+  # another job ~3000 steps, ~1/3 of the contacts; 8000 steps draw ~3/4
+  max_steps: 8000
   max_time: "00:00:15:00"
   precision: 32-true
   accelerator: cpu

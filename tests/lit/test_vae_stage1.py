@@ -85,7 +85,7 @@ def test_cpu_preset_is_capped_at_15_minutes_and_a_time_stopped_run_still_publish
     published, loadable encoder exactly as stopping on max_steps does."""
     path, _ = tiny_dataset
     preset = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path)], tmp_path / "p")
-    assert preset.trainer.max_steps == 3000 and preset.trainer.max_time == "00:00:15:00"
+    assert preset.trainer.max_steps == 8000 and preset.trainer.max_time == "00:00:15:00"
 
     published = tmp_path / "published" / "vae.ckpt"
     cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path),
