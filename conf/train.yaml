@@ -25,7 +25,7 @@ ckpt_path: null  # resume a run from this Lightning checkpoint
 optimized_metric: valid/recon  # what train.py returns (sweepers minimise/maximise it)
 monitor_mode: min
 torch_threads: null  # CPU threads for torch (null: torch's default); the sim preset uses 1
-flush_denormal: true  # CPU: subnormal floats -> 0 (a trained Q-Former step ran 2x faster; experiments/README.md)
+flush_denormal: true  # CPU: subnormal floats -> 0 (a trained Q-Former step ran 4.4x faster; experiments/README.md)
 publish_to: null  # also copy the best checkpoint here (Stage 1 publishes the encoder Stage 2 reads)
 evaluation:  # after training, roll the best checkpoint out with the paper's protocol (Stage 2)
   enabled: false

@@ -55,7 +55,7 @@ def run_training(cfg: DictConfig) -> dict:
     if cfg.get("torch_threads"):  # small CPU models train fastest on one thread (no sync between 2 cores)
         torch.set_num_threads(int(cfg.torch_threads))
     # subnormal floats are up to ~100x slower on x86 CPUs; trained weights and attention tails produce them
-    # (a Q-Former step at step 900 measured 2x slower than at init, and equal again with flushing)
+    # (a trained Q-Former step measured 4.4x slower than with flushing; experiments/bench_flush_denormal.py)
     torch.set_flush_denormal(bool(cfg.get("flush_denormal", True)))
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

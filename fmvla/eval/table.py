@@ -515,7 +515,7 @@ def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
     Returns {"jobs": n, "markdown": str | None, "files": [paths]}; writes nothing when no job was evaluated."""
     dirs = _as_dirs(sweep_dirs)
     if out is None and len(dirs) != 1:
-        raise ValueError(f"tables from {len(dirs)} folders need an output folder (out=...)")
+        raise ValueError(f"tables from {len(dirs)} folders need an output folder (--out / out=...)")
     results = scan(dirs)
     if not results:
         return {"jobs": 0, "markdown": None, "files": []}
@@ -565,9 +565,10 @@ def main(argv=None) -> int:
     for d in args.sweep_dirs:
         if not d.is_dir():
             p.error(f"{d} is not a folder")
-    if len(args.sweep_dirs) > 1 and args.out is None:
-        p.error(f"{len(args.sweep_dirs)} folders given: say where the pooled tables go with --out")
-    report = write_tables(args.sweep_dirs, args.out)
+    try:
+        report = write_tables(args.sweep_dirs, args.out)
+    except ValueError as e:  # several folders and no --out
+        p.error(str(e))
     if args.latency is not None:
         md, _ = latency_table(args.latency, args.out or args.sweep_dirs[0])
         print(md)
