@@ -222,6 +222,7 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
         return _failed_record(job, f"env_error: {_short(e)}", time.monotonic() - start)
     success, reason = env.outcome if env.outcome else (False, "not finished")
     record = {**_job_fields(job), "success": bool(success) and error is None, "reason": error or reason,
+              "detail": None if success and error is None else env.failure_detail(),
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "video": None, "wrench_plot": None}
@@ -461,8 +462,8 @@ def append_jsonl(path: Path, record: dict) -> None:
 
 
 def _failed_record(job: dict, reason: str, wall_s: float) -> dict:
-    return {**_job_fields(job), "success": False, "reason": reason, "events": {}, "duration_s": 0.0, "steps": 0,
-            "instruction": None, "video": None, "wrench_plot": None, "wall_s": wall_s}
+    return {**_job_fields(job), "success": False, "reason": reason, "detail": None, "events": {}, "duration_s": 0.0,
+            "steps": 0, "instruction": None, "video": None, "wrench_plot": None, "wall_s": wall_s}
 
 
 # ----------------------------------------------------------------------------- the entry

@@ -170,6 +170,11 @@ class BimanualWrenchEnv(TwoArmEnv):
     def task_event_counts(self) -> dict[str, int]:
         return {}
 
+    def failure_detail(self) -> str | None:
+        """How far a failed episode got, where the event counts and the reason do not say it (what fell,
+        whether the tool was ever picked up); written to the trial record. None: nothing to add."""
+        return None
+
     def event_times(self) -> dict[str, list[float]]:
         """Episode time (s) of every ground-truth event so far, by event name."""
         return {}

@@ -203,6 +203,11 @@ class CupsEnv(BimanualWrenchEnv):
     def event_times(self):
         return {"lift": list(self.lift_times), "grasp": list(self.grasp_times), "return": list(self.return_times)}
 
+    def failure_detail(self):
+        # "dropped" covers a knocked-over cup and a lost block alike; which one tells a reach that is off
+        # from a grasp that slips
+        return f"{self.dropped} fell" if self.dropped is not None else None
+
     def visible_object_state(self):
         """Both cups' poses, front then back: [pos(3), quat wxyz(4)] x 2. The block is hidden."""
         data = self.sim.data

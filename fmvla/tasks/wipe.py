@@ -288,6 +288,14 @@ class WipeEnv(BimanualWrenchEnv):
     def _task_started(self):
         return self._was_grasped
 
+    def failure_detail(self):
+        # a timeout with no stroke is either a missed grasp or a held sponge that never reached the bowl
+        if not self._was_grasped:
+            return "sponge never grasped"
+        if self.dropped:
+            return "sponge let go outside the bowl"
+        return None
+
     def _task_outcome(self, settled):
         rounds = len(self.round_times)
         if rounds > self.target:

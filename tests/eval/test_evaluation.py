@@ -20,7 +20,7 @@ from fmvla.config import compose_config, compose_train_config
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
           "num_memory_tokens", "execute_steps", "mean_episode_s"}
-TRIAL_KEYS = {"seed", "target", "success", "reason", "events", "duration_s", "steps", "wall_s", "video"}
+TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "steps", "wall_s", "video"}
 # the Stage-2 pattern of tests/lit/test_vla_stage2.py, shrunk to seconds (no evaluation after training)
 SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
          "data.val_items=4", "data.prepad_max_frames=30", "evaluation.enabled=false"]
@@ -106,6 +106,7 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     assert [(r["seed"], r["target"]) for r in trials] == [(1_000_000, 1), (1_000_001, 2)]
     assert all(set(r["events"]) == {"click"} and r["steps"] > 0 for r in trials)
     assert all(r["success"] or r["reason"] in ("timeout", "undercount", "overcount") for r in trials)
+    assert all(r["detail"] is None for r in trials)  # buttons: the click count says how far a trial got
     first, second = trials
     assert (out / first["video"]).stat().st_size > 0 and first["video"].endswith(".mp4")
     assert (out / first["wrench_plot"]).stat().st_size > 0

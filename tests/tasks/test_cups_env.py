@@ -110,6 +110,7 @@ def test_a_cup_that_falls_is_dropped(cups_env):
         if done:
             break
     assert done and info["failure_reason"] == "dropped" and env.dropped == "cup_front"
+    assert env.failure_detail() == "cup_front fell"  # what the trial record adds to "dropped"
     assert info["events"]["lift"] == 1 and info["events"]["return"] == 0  # a fall is no return
 
 

@@ -46,6 +46,7 @@ def test_reset_and_step(wipe_env):
         obs, _, done, info = wipe_env.step(np.zeros(ACTION_DIM))
     assert not done and info["events"] == {"round": 0, "stroke": 0}
     assert not wipe_env.sponge_touches_bowl()  # the sponge starts on the table, beside the bowl
+    assert wipe_env.failure_detail() == "sponge never grasped"
 
 
 def test_expert_wipes_one_round_and_releases(wipe_env, wipe_kwargs):
@@ -53,6 +54,7 @@ def test_expert_wipes_one_round_and_releases(wipe_env, wipe_kwargs):
     assert ep.success, ep.failure_reason
     assert len(ep.event_times["stroke"]) == 2 and len(ep.event_times["round"]) == 1
     assert ep.events["round"][-1] == 1 and ep.obs["joint_state"][-1, 14] > 0.8  # released: gripper open
+    assert wipe_env.failure_detail() is None  # grasped, and released over the bowl
 
 
 def test_partial_pass_is_not_counted(wipe_env, wipe_kwargs):
