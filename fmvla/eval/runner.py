@@ -221,8 +221,9 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
         state["env"] = _rebuild_env(state)
         return _failed_record(job, f"env_error: {_short(e)}", time.monotonic() - start)
     success, reason = env.outcome if env.outcome else (False, "not finished")
-    record = {**_job_fields(job), "success": bool(success) and error is None, "reason": error or reason,
-              "detail": None if success and error is None else env.failure_detail(),
+    success = bool(success) and error is None
+    record = {**_job_fields(job), "success": success, "reason": error or reason,
+              "detail": None if success else env.failure_detail(),
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "video": None, "wrench_plot": None}
