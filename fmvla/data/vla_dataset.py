@@ -74,6 +74,7 @@ class WindowConfig:
 
     fields: Sequence[str] = ("force_history", "state_window")  # FM-VLA; see the module docstring
     obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state + obs/eef_pose: lowdim_observation)
+    lowdim_hand_relative: bool = False  # obs=lowdim: append each object's offset from each hand
     cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
     arms: Sequence[str] = ("right",)  # wrist F/T streams, concatenated channel-wise in this order
     action_horizon: int = 30  # H
@@ -99,6 +100,9 @@ class WindowConfig:
             raise ValueError(f"WindowConfig.obs must be one of {OBS_MODES}, got {self.obs!r}")
         if self.obs == "rgb" and not self.cams:
             raise ValueError("WindowConfig.cams: obs=rgb needs at least one camera")
+        self.lowdim_hand_relative = bool(self.lowdim_hand_relative)
+        if self.lowdim_hand_relative and self.obs != "lowdim":
+            raise ValueError(f"WindowConfig.lowdim_hand_relative is an obs=lowdim feature, but obs={self.obs!r}")
         if not self.arms or set(self.arms) - set(store.ARMS):
             raise ValueError(f"WindowConfig.arms must be a non-empty subset of {store.ARMS}, got {self.arms}")
         for name in ("action_horizon", "state_taps", "wrench_taps", "visual_history_frames"):
@@ -225,18 +229,41 @@ def _check_cameras(path: str, summary: dict, demo: str, cams: Sequence[str]) -> 
 
 
 LOWDIM_KEYS = ("object_state", "eef_pose")
+OBJECT_BLOCK = 7  # every task's visible object state is [pos(3), quat wxyz(4)] per object
+HAND_POS_SLICES = (slice(0, 3), slice(7, 10))  # eef_pose = [right pos, quat, left pos, quat]
 
 
-def lowdim_observation(obs) -> np.ndarray:
+def hand_relative_positions(object_state, eef_pose) -> np.ndarray:
+    """Each object's position minus each hand's, (..., 6 x objects): [obj0 - right, obj0 - left, obj1 - right, ...].
+
+    What a wrist camera shows directly, and what a reach must drive to zero; from absolute poses alone a
+    small policy has to learn that subtraction from demos first."""
+    object_state, eef_pose = np.asarray(object_state, dtype=np.float64), np.asarray(eef_pose, dtype=np.float64)
+    if object_state.shape[-1] % OBJECT_BLOCK:
+        raise ValueError(f"object_state has {object_state.shape[-1]} values per step, not a multiple of "
+                         f"{OBJECT_BLOCK} ([pos(3), quat(4)] per object): hand-relative positions need that layout")
+    if eef_pose.shape[-1] != 14:
+        raise ValueError(f"eef_pose has {eef_pose.shape[-1]} values per step, expected 14 (both hands' pos + quat)")
+    objects = object_state.reshape(*object_state.shape[:-1], -1, OBJECT_BLOCK)[..., :3]  # (..., n, 3)
+    hands = np.stack([eef_pose[..., s] for s in HAND_POS_SLICES], axis=-2)  # (..., 2, 3)
+    rel = objects[..., :, None, :] - hands[..., None, :, :]  # (..., n, 2, 3)
+    return rel.reshape(*rel.shape[:-3], -1)
+
+
+def lowdim_observation(obs, hand_relative: bool = False) -> np.ndarray:
     """obs=lowdim's observation vector: the visible object state and both end-effector poses, (..., D).
 
     The hand poses stand in for what the wrist cameras show (where the object is relative to each hand);
-    without them a policy must learn the arm's forward kinematics from joint angles first. `obs` is an
-    env observation or a demo's `obs` group (arrays with a leading time axis)."""
-    return np.concatenate([np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS], axis=-1)
+    without them a policy must learn the arm's forward kinematics from joint angles first. With
+    `hand_relative` each object's offset from each hand is appended (`hand_relative_positions`). `obs` is
+    an env observation or a demo's `obs` group (arrays with a leading time axis)."""
+    parts = [np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS]
+    if hand_relative:
+        parts.append(hand_relative_positions(obs["object_state"], obs["eef_pose"]))
+    return np.concatenate(parts, axis=-1)
 
 
-def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
+def _object_state(f: h5py.File, path: str, demo: str, hand_relative: bool) -> np.ndarray:
     g = f["data"][demo]
     for key in LOWDIM_KEYS:
         if f"obs/{key}" not in g:
@@ -246,7 +273,10 @@ def _object_state(f: h5py.File, path: str, demo: str) -> np.ndarray:
         x = g[f"obs/{k}"][()].astype(np.float64)
         store._check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
         arrays[k] = x.reshape(len(x), -1)  # one flat vector per step
-    return lowdim_observation(arrays)
+    try:
+        return lowdim_observation(arrays, hand_relative)
+    except ValueError as e:
+        raise store.DatasetError(f"{path}: {demo}: {e}") from None
 
 
 def _wrench_frames(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.ndarray:
@@ -272,7 +302,7 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
     if joint_history:
         d.joint_history = process_stream(joint_state, control_rate, cfg.history_rate, cfg.ema_alpha)
     if object_state:
-        d.object_state = _object_state(f, path, demo)
+        d.object_state = _object_state(f, path, demo, cfg.lowdim_hand_relative)
     return d
 
 

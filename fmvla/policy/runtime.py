@@ -79,7 +79,8 @@ class Policy:
         if self.cfg.obs == "rgb":
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
-            self._frames.append(lowdim_observation(obs))
+            # checkpoints from before the option have no key: they were trained on absolute poses only
+            self._frames.append(lowdim_observation(obs, self.window.get("lowdim_hand_relative", False)))
         if self._needs_force:
             arms = self.window.get("arms", ["right"])
             raw = np.concatenate([np.asarray(obs["wrench_new"][a], dtype=np.float64).reshape(-1, 6) for a in arms], 1)

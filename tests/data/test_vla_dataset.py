@@ -20,6 +20,8 @@ from fmvla.data.vla_dataset import (
     denormalize_actions,
     fit_vla_normalizers,
     frames_at,
+    hand_relative_positions,
+    lowdim_observation,
     normalizers_from_state_dict,
     normalizers_state_dict,
     process_stream,
@@ -90,6 +92,35 @@ def test_item_shapes_per_field(tiny_dataset, norms, episode, field):
         assert tuple(item[key].shape) == shape and item[key].dtype == torch.float32, key
     expect_events = {k: int(v[t]) for k, v in episode.events.items()}
     assert {k: int(v) for k, v in item["events_so_far"].items()} == expect_events
+
+
+def test_hand_relative_positions_are_each_objects_offset_from_each_hand():
+    # two objects at known places, right hand at (1, 2, 3), left hand at (-1, 0, 0.5); quats are not positions
+    objects = np.array([0.1, 0.2, 0.3, 1, 0, 0, 0, 2.0, 2.0, 2.0, 0, 1, 0, 0])
+    eef = np.array([1, 2, 3, 1, 0, 0, 0, -1, 0, 0.5, 0, 0, 1, 0], dtype=float)
+    rel = hand_relative_positions(objects, eef)
+    np.testing.assert_allclose(rel, [-0.9, -1.8, -2.7, 1.1, 0.2, -0.2, 1.0, 0.0, -1.0, 3.0, 2.0, 1.5])
+    stacked = hand_relative_positions(np.stack([objects, objects]), np.stack([eef, eef]))  # a time axis
+    np.testing.assert_allclose(stacked, [rel, rel])
+    obs = {"object_state": objects, "eef_pose": eef}
+    np.testing.assert_array_equal(lowdim_observation(obs, hand_relative=True), np.concatenate([objects, eef, rel]))
+    np.testing.assert_array_equal(lowdim_observation(obs), np.concatenate([objects, eef]))
+    with pytest.raises(ValueError, match="multiple of 7"):
+        hand_relative_positions(objects[:10], eef)
+    with pytest.raises(ValueError, match="eef_pose has 7 values"):
+        hand_relative_positions(objects, eef[:7])
+
+
+def test_hand_relative_lowdim_items_carry_the_offsets_and_rgb_refuses_the_option(tiny_dataset, episode):
+    cfg = WindowConfig(obs="lowdim", lowdim_hand_relative=True)
+    norms = fit_vla_normalizers([tiny_dataset[0]], cfg)
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", cfg, norms, train=False, seed=0)
+    t = 40
+    raw = lowdim_observation({k: episode.obs[k][t] for k in ("object_state", "eef_pose")}, hand_relative=True)
+    np.testing.assert_allclose(ds[t]["object_state"].numpy(), norms["object_state"].normalize(raw), atol=1e-6)
+    assert raw.shape == (episode.obs["object_state"].shape[1] + 14 + 6 * (episode.obs["object_state"].shape[1] // 7),)
+    with pytest.raises(ValueError, match="lowdim_hand_relative is an obs=lowdim feature"):
+        WindowConfig(obs="rgb", lowdim_hand_relative=True)
 
 
 def test_state_window_taps_clamp_at_the_episode_start(tiny_dataset, norms, episode):
