@@ -33,7 +33,8 @@ def main(argv=None) -> None:
     pipeline = load_history_encoder(args.ckpt)
     with h5py.File(args.data, "r") as f:
         raw = f[f"data/{args.demo}/wrench/{pipeline.pipeline['arm']}"][()]
-    x = torch.from_numpy(pipeline.process(raw)).float()[None]
+        task = str(f["data"].attrs["task"])
+    x = torch.from_numpy(pipeline.process(raw, task)).float()[None]
     cfg = ForceVAEConfig(width=128, self_blocks=4, self_heads=4, self_head_dim=32, dec_heads=4, mlp_ratio=2,
                          dropout=0.0, input_dropout=0.0)
     vae = ForceVAE(cfg)

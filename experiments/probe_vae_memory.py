@@ -51,7 +51,7 @@ def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float)
             event = MEMORY_EVENT[task]
             for demo in (d.decode() for d in f[f"mask/{split}"][()]):
                 g = f["data"][demo]
-                full = enc.process(g[f"wrench/{p['arm']}"][()])  # causal: a prefix of it = processing the prefix
+                full = enc.process(g[f"wrench/{p['arm']}"][()], task)  # causal: a prefix of it = processing the prefix
                 counts = g[f"events/{event}"][()]
                 n_frames = frames_at(g["wrench/obs_index"][()], p["in_rate"], p["rate"])
                 for t in range(0, len(counts), max(int(round(stride_s * control)), 1)):
@@ -72,7 +72,7 @@ def contact_scores(enc: FrozenHistoryEncoder, files, split: str) -> dict[str, fl
             examples, recons = [], []
             for demo in (d.decode() for d in f[f"mask/{split}"][()]):
                 g = f["data"][demo]
-                x = torch.from_numpy(enc.process(g[f"wrench/{p['arm']}"][()])).float()[None]
+                x = torch.from_numpy(enc.process(g[f"wrench/{p['arm']}"][()], task)).float()[None]
                 recons.append(enc.vae.decode(enc.vae.encode(x)[0], torch.arange(x.shape[1])[None])[0].numpy())
                 examples.append(SimpleNamespace(frames=x[0].numpy(), event_frames=memory_event_frames(g, task, p["rate"])))
             out[task] = event_recon_scores(examples, recons, p["rate"]).get("event_recon_explained", float("nan"))

@@ -14,5 +14,6 @@ num_workers: 2
 whole_prob: 0.2  # fraction of items that are whole episodes (the rest cut at a uniform random frame)
 prepad_max: 1000  # frames of N(0, sigma) noise pre-pad, uniform length (paper: 1000); training only
 prepad_sigma: 0.05
+normalize_per_task: false  # true: each task its own q01/q99 as well (the paper pools one); the checkpoint keeps both
 length_grouping: 0  # N >= 2: batches of similar-length items, sorted within pools of N batches (less padding); 0: off
 seed: ${seed}

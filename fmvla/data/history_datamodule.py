@@ -1,7 +1,8 @@
 """LightningDataModule of Stage 1: long wrench (or joint-state) histories pooled over task files.
 
 Train/valid come from each file's mask/train and mask/valid; the normaliser is fitted on the training
-split only and travels with the checkpoint. Training draws `steps_per_epoch * batch_size` items per
+split only and travels with the checkpoint (one pooled over all tasks as the paper, or, with
+`normalize_per_task`, one per task as well). Training draws `steps_per_epoch * batch_size` items per
 epoch with inverse-frequency task weights (random cut + noise pre-pad each draw); validation is a
 fixed set of deterministic cuts with no pre-pad.
 """
@@ -22,6 +23,7 @@ from fmvla.data.history_dataset import (
     LengthGroupedBatches,
     check_length_grouping,
     fit_normalizer,
+    fit_task_normalizers,
     load_histories,
     pad_collate,
     task_balanced_sampler,
@@ -62,7 +64,8 @@ class HistoryDataModule(L.LightningDataModule):
                  stream: str = "wrench", arm: str = "right", rate: float = 30.0, ema_alpha: float = 0.3,
                  batch_size: int = 512, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  num_workers: int = 0, whole_prob: float = 0.2, prepad_max: int = 1000,
-                 prepad_sigma: float = 0.05, length_grouping: int = 0, seed: int = 0):
+                 prepad_sigma: float = 0.05, length_grouping: int = 0, normalize_per_task: bool = False,
+                 seed: int = 0):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         self.stream, self.arm, self.rate, self.ema_alpha = stream, arm, float(rate), float(ema_alpha)
@@ -70,7 +73,9 @@ class HistoryDataModule(L.LightningDataModule):
         self.steps_per_epoch, self.num_workers, self.seed = int(steps_per_epoch), int(num_workers), int(seed)
         self.length_grouping = check_length_grouping(length_grouping)  # batches per sorted pool; 0: off (the paper)
         self.item_kwargs = dict(whole_prob=whole_prob, prepad_max=int(prepad_max), prepad_sigma=float(prepad_sigma))
-        self.normalizer: QuantileNormalizer | None = None
+        self.normalize_per_task = bool(normalize_per_task)
+        self.normalizer: QuantileNormalizer | None = None  # pooled over every task (the paper's)
+        self.task_normalizers: dict[str, QuantileNormalizer] | None = None  # normalize_per_task only
         self.train_histories: list[History] = []
         self.valid_histories: list[History] = []
         self._event_examples: list[PlotExample] | None = None
@@ -83,6 +88,13 @@ class HistoryDataModule(L.LightningDataModule):
         self.train_histories = load_histories(self.paths, split="train", **load)
         self.valid_histories = load_histories(self.paths, split="valid", **load)
         self.normalizer = fit_normalizer(self.train_histories)
+        if self.normalize_per_task:
+            self.task_normalizers = fit_task_normalizers(self.train_histories)
+
+    def normalizer_for(self, task: str) -> QuantileNormalizer:
+        """The statistics a history of `task` is normalised with (its own under normalize_per_task)."""
+        self.setup()
+        return self.task_normalizers[task] if self.task_normalizers else self.normalizer
 
     @property
     def channels(self) -> int:
@@ -99,6 +111,8 @@ class HistoryDataModule(L.LightningDataModule):
                 # the training pre-pad: a frozen encoder's Stage-2 histories must be padded the same way
                 "prepad_max_frames": self.item_kwargs["prepad_max"], "prepad_sigma": self.item_kwargs["prepad_sigma"],
                 "channels": self.channels, "normalizer": self.normalizer.state_dict(),
+                **({"task_normalizers": {t: n.state_dict() for t, n in self.task_normalizers.items()}}
+                   if self.task_normalizers else {}),
                 "tasks": sorted({h.task for h in self.train_histories}),
                 "files": [str(p) for p in self.paths]}
 
@@ -108,7 +122,8 @@ class HistoryDataModule(L.LightningDataModule):
 
     # ----------------------------------------------------------------- loaders
     def train_dataloader(self) -> DataLoader:
-        ds = HistoryDataset(self.train_histories, self.normalizer, train=True, seed=self.seed, **self.item_kwargs)
+        ds = HistoryDataset(self.train_histories, self.normalizer, train=True, seed=self.seed,
+                            task_normalizers=self.task_normalizers, **self.item_kwargs)
         sampler = task_balanced_sampler(self.train_histories, self.steps_per_epoch * self.batch_size, self.seed)
         if self.length_grouping:
             batches = LengthGroupedBatches(ds, sampler, self.batch_size, self.length_grouping, self.seed)
@@ -118,7 +133,8 @@ class HistoryDataModule(L.LightningDataModule):
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def val_dataloader(self) -> DataLoader:
-        ds = HistoryDataset(self.valid_histories, self.normalizer, train=False, seed=self.seed, **self.item_kwargs)
+        ds = HistoryDataset(self.valid_histories, self.normalizer, train=False, seed=self.seed,
+                            task_normalizers=self.task_normalizers, **self.item_kwargs)
         return DataLoader(ds, batch_size=self.val_batch_size, shuffle=False, collate_fn=pad_collate,
                           num_workers=self.num_workers)
 
@@ -137,8 +153,8 @@ class HistoryDataModule(L.LightningDataModule):
                     task = str(f["data"].attrs["task"])
                     for h in histories:
                         frames = memory_event_frames(f["data"][h.demo], task, self.rate)
-                        self._event_examples.append(PlotExample(f"{task} {h.demo}", self.normalizer.normalize(h.frames),
-                                                                frames))
+                        self._event_examples.append(PlotExample(f"{task} {h.demo}",
+                                                                self.normalizer_for(h.task).normalize(h.frames), frames))
         return self._event_examples
 
     def plot_examples(self, per_task: int = 3) -> list[PlotExample]:

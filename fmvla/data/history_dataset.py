@@ -71,6 +71,17 @@ def fit_normalizer(histories: list[History]) -> QuantileNormalizer:
     return QuantileNormalizer.fit(np.concatenate([h.frames for h in histories], axis=0))
 
 
+def fit_task_normalizers(histories: list[History]) -> dict[str, QuantileNormalizer]:
+    """One normaliser per task, each fitted on that task's frames only.
+
+    One pooled q01/q99 lets the task with the widest forces set every task's scale: with buttons, wipe
+    and cups pooled, the cups' Fy and Mx shrink 9x and 16x (experiments/wrench_scale_by_task.py)."""
+    by_task: dict[str, list[History]] = {}
+    for h in histories:
+        by_task.setdefault(h.task, []).append(h)
+    return {task: fit_normalizer(hs) for task, hs in sorted(by_task.items())}
+
+
 def task_weights(tasks: list[str]) -> torch.Tensor:
     """Weight 1 / (items of its task) per item, so that every task is drawn equally often."""
     counts = Counter(tasks)
@@ -91,8 +102,13 @@ class HistoryDataset(Dataset):
     """Items: a normalised history prefix (L, C) float32; training adds the noise pre-pad."""
 
     def __init__(self, histories: list[History], normalizer: QuantileNormalizer, *, train: bool,
-                 whole_prob: float = 0.2, prepad_max: int = 1000, prepad_sigma: float = 0.05, seed: int = 0):
+                 whole_prob: float = 0.2, prepad_max: int = 1000, prepad_sigma: float = 0.05, seed: int = 0,
+                 task_normalizers: dict[str, QuantileNormalizer] | None = None):
         self.histories, self.normalizer, self.train = histories, normalizer, train
+        self.task_normalizers = task_normalizers  # when given, each history uses its task's statistics
+        missing = sorted({h.task for h in histories} - set(task_normalizers or {})) if task_normalizers else []
+        if missing:
+            raise ValueError(f"task_normalizers has no statistics for task(s) {missing}")
         self.whole_prob, self.prepad_max, self.prepad_sigma = whole_prob, prepad_max, prepad_sigma
         self.seed = seed
         self._epoch_rng = np.random.default_rng(seed)
@@ -100,6 +116,9 @@ class HistoryDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.histories)
+
+    def normalizer_for(self, task: str) -> QuantileNormalizer:
+        return self.normalizer if self.task_normalizers is None else self.task_normalizers[task]
 
     def _train_rng(self) -> np.random.Generator:
         # every loader worker holds a copy of this dataset and so of one random stream: reseed each copy
@@ -116,7 +135,7 @@ class HistoryDataset(Dataset):
         rng = self._train_rng() if self.train else np.random.default_rng([self.seed, i])
         frames = self.histories[i].frames
         cut = len(frames) if rng.random() < self.whole_prob else int(rng.integers(1, len(frames) + 1))
-        x = self.normalizer.normalize(frames[:cut])
+        x = self.normalizer_for(self.histories[i].task).normalize(frames[:cut])
         if self.train and self.prepad_max > 0:  # never at inference: the paper disables it there
             x = noise_prepad(x, rng, self.prepad_max, self.prepad_sigma)
         return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))

@@ -323,6 +323,14 @@ def scan_parts(parts_dir) -> tuple[dict[int, Path], dict[int, dict]]:
 # ----------------------------------------------------------------------------- merge
 
 
+def file_task(path) -> str:
+    """The task a dataset file holds (its root `task` attribute), without reading any demo."""
+    with h5py.File(path, "r") as f:
+        if "data" not in f or "task" not in f["data"].attrs:
+            raise DatasetError(f"{path}: no data/ group with a 'task' attribute (not an fmvla dataset)")
+        return str(f["data"].attrs["task"])
+
+
 def split_demos(names: list[str], valid_fraction: float = 0.1, split_seed: int = 0) -> tuple[list, list]:
     """Deterministic train/valid split; at least one valid demo when there are two or more demos."""
     if not 0.0 <= valid_fraction < 1.0:

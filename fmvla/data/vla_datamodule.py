@@ -14,6 +14,7 @@ import logging
 import lightning as L
 from torch.utils.data import DataLoader, Subset
 
+from fmvla.data import store
 from fmvla.data.history_datamodule import dataset_files
 from fmvla.data.vla_dataset import (
     VLAWindowDataset,
@@ -93,11 +94,19 @@ class VLADataModule(L.LightningDataModule):
         if self.memory.encoder == "vae":  # the frozen VAE's own statistics for the stream it reads
             vae = load_history_encoder(self.memory.vae_checkpoint)
             key = "wrench" if self.memory.long_history == "force" else "joint_history"
-            norms[key] = vae.normalizer
+            norms[key] = vae.normalizer_for(self._single_task()) if vae.task_normalizers else vae.normalizer
             self.window = vae_prepad(self.window, vae.pipeline, self.memory.vae_checkpoint)
         self.normalizers = norms
         self.train_set = VLAWindowDataset(self.paths, "train", self.window, norms, train=True, seed=self.seed)
         self.valid_set = VLAWindowDataset(self.paths, "valid", self.window, norms, train=False, seed=self.seed)
+
+    def _single_task(self) -> str:
+        # the policy gets one wrench normaliser: a per-task-normalised VAE needs one task per Stage-2 run
+        tasks = sorted({store.file_task(p) for p in self.paths})
+        if len(tasks) != 1:
+            raise ValueError(f"memory.vae_checkpoint={self.memory.vae_checkpoint} normalises per task, and the "
+                             f"Stage-2 data has tasks {tasks}: train one policy per task with it")
+        return tasks[0]
 
     def data_meta(self) -> dict:
         """Facts about the data the policy and its checkpoint need (shapes, rates, statistics, windows)."""

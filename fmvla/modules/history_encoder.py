@@ -42,7 +42,10 @@ class FrozenHistoryEncoder(nn.Module):
     def __init__(self, vae: ForceVAE, pipeline: dict, kind: str = "force_vae"):
         super().__init__()
         self.vae, self.pipeline, self.kind = vae, dict(pipeline), kind
-        self.normalizer = QuantileNormalizer.from_state_dict(pipeline["normalizer"])
+        self.normalizer = QuantileNormalizer.from_state_dict(pipeline["normalizer"])  # pooled over its tasks
+        # Stage 1 with normalize_per_task: each task's own statistics (older checkpoints have none)
+        self.task_normalizers = {str(t): QuantileNormalizer.from_state_dict(s)
+                                 for t, s in (pipeline.get("task_normalizers") or {}).items()}
         self.requires_grad_(False)
         self.eval()
 
@@ -61,11 +64,22 @@ class FrozenHistoryEncoder(nn.Module):
     def channels(self) -> int:
         return self.vae.cfg.in_dim
 
-    def process(self, raw: np.ndarray) -> np.ndarray:
+    def normalizer_for(self, task: str | None) -> QuantileNormalizer:
+        """The statistics the encoder was trained with on `task`: the pooled ones, or the task's own when
+        Stage 1 normalised per task (then the task must be one it was trained on)."""
+        if not self.task_normalizers:
+            return self.normalizer
+        if task not in self.task_normalizers:
+            raise ValueError(f"this {self.kind} was trained with per-task normalisation on "
+                             f"{sorted(self.task_normalizers)}: it has no statistics for task {task!r}")
+        return self.task_normalizers[task]
+
+    def process(self, raw: np.ndarray, task: str | None = None) -> np.ndarray:
         """Raw stream at the recording rate (N, C) -> normalised encoder frames (T, C), causally."""
         p = self.pipeline
         raw = check_history(raw, self.channels, f"{p['stream']} history")
-        return self.normalizer.normalize(ema(resample_causal(raw, p["in_rate"], p["rate"]), p["ema_alpha"]))
+        frames = ema(resample_causal(raw, p["in_rate"], p["rate"]), p["ema_alpha"])
+        return self.normalizer_for(task).normalize(frames)
 
     @torch.no_grad()
     def encode_frames(self, frames: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -87,9 +101,9 @@ class FrozenHistoryEncoder(nn.Module):
 
         return StreamingForceEncoder(self.vae, batch_size)
 
-    def encode(self, raw_history: np.ndarray) -> torch.Tensor:
+    def encode(self, raw_history: np.ndarray, task: str | None = None) -> torch.Tensor:
         """The whole raw stream of one episode so far -> posterior mean (K, d_z)."""
-        frames = torch.from_numpy(self.process(raw_history)).float()
+        frames = torch.from_numpy(self.process(raw_history, task)).float()
         return self.encode_frames(frames[None])[0]
 
 

@@ -160,3 +160,61 @@ def test_event_window_scores_tell_a_drawn_contact_from_a_baseline():
     assert flat["event_recon_explained"] == pytest.approx(0.0, abs=1e-9)
     assert event_recon_scores([ex], [half], 30.0)["event_recon_explained"] == pytest.approx(0.75, abs=1e-6)
     assert event_recon_scores([Ex(x, np.array([], dtype=int))], [x], 30.0) == {}
+
+
+def _louder_copy(path, tmp_path, task="cups", gain=5.0):
+    """The tiny buttons dataset relabelled as another task with every wrench sample `gain` times larger:
+    a task whose forces span a wider range than buttons'."""
+    import shutil
+
+    out = tmp_path / f"{task}.hdf5"
+    shutil.copyfile(path, out)
+    with h5py.File(out, "r+") as f:
+        f["data"].attrs["task"] = task
+        for demo in f["data"]:
+            for arm in ("right", "left"):
+                f[f"data/{demo}/wrench/{arm}"][...] *= gain
+    return out
+
+
+def test_per_task_normalisation_gives_each_task_its_own_scale_through_stage1_and_stage2(tiny_dataset, tmp_path):
+    from fmvla.data.history_datamodule import HistoryDataModule
+    from fmvla.data.vla_datamodule import VLADataModule
+
+    path, _ = tiny_dataset
+    loud = _louder_copy(path, tmp_path)
+    kw = dict(files=[str(path), str(loud)], num_workers=0, batch_size=2, prepad_max=0, whole_prob=1.0)
+    pooled, per_task = HistoryDataModule(**kw), HistoryDataModule(**kw, normalize_per_task=True)
+    pooled.setup(), per_task.setup()
+    # a quantile normaliser cancels a constant gain: with per-task stats the loud copy's items equal the
+    # originals'; with one pooled normaliser the quiet task is squashed next to the loud one
+    valid = per_task.val_dataloader().dataset
+    quiet = [i for i, h in enumerate(valid.histories) if h.task == "buttons"]
+    louds = [i for i, h in enumerate(valid.histories) if h.task == "cups"]
+    torch.testing.assert_close(valid[louds[0]], valid[quiet[0]], atol=1e-5, rtol=1e-5)
+    p_valid = pooled.val_dataloader().dataset
+    torch.testing.assert_close(5.0 * p_valid[quiet[0]].std(0), p_valid[louds[0]].std(0), atol=1e-4, rtol=1e-4)
+    assert "task_normalizers" not in pooled.pipeline()  # the paper's pooled stats stay the default
+    assert sorted(per_task.pipeline()["task_normalizers"]) == ["buttons", "cups"]
+
+    # Stage 1 with it: the checkpoint carries both, encode needs the task, Stage 2 picks its task's stats
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path),
+                                f"data.files=[{path},{loud}]", "data.normalize_per_task=true",
+                                "data.steps_per_epoch=2", "trainer.max_steps=2", "model.decode_frames=16"], tmp_path)
+    enc = load_history_encoder(run_training(cfg)["last_checkpoint"])
+    with h5py.File(path, "r") as f:
+        raw = f["data/demo_0/wrench/right"][()]
+    torch.testing.assert_close(enc.encode(raw * 5.0, "cups"), enc.encode(raw, "buttons"), atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="per-task normalisation on \\['buttons', 'cups'\\].*'wipe'"):
+        enc.encode(raw, "wipe")
+    with pytest.raises(ValueError, match="no statistics for task None"):
+        enc.process(raw)
+    vae_ckpt = tmp_path / "checkpoints" / "last.ckpt"
+    memory = {"name": "fm_vae", "encoder": "vae", "long_history": "force", "vae_checkpoint": str(vae_ckpt)}
+    stage2 = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(loud)], num_workers=0,
+                           prepad_max_frames=0)
+    stage2.setup()
+    np.testing.assert_allclose(stage2.normalizers["wrench"].q99, enc.task_normalizers["cups"].q99)
+    both = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(path), str(loud)], num_workers=0)
+    with pytest.raises(ValueError, match="normalises per task.*\\['buttons', 'cups'\\]"):
+        both.setup()
