@@ -1,0 +1,120 @@
+"""Why a policy does not grasp: where its hand is when it closes, and whether it reacts to the object.
+
+  rollout      roll the policy out and log, every control step, the right hand's offset from the grasp
+               target (wipe: the sponge; cups: the front cup) and the gripper command: how far off the
+               hand is when the gripper first closes.
+  sensitivity  drive the env with the scripted expert to the start of one of its phases, move the target
+               by +-2 cm in the policy's input only, and compare the sum of the next 10 predicted x / y
+               actions: d(sum)/d(target) per m. The expert steps `offset / 0.05` per step, about 20 per m.
+
+  python experiments/grasp_diagnostics.py rollout --ckpt <best.ckpt> --seeds 1000000,1000001
+  python experiments/grasp_diagnostics.py sensitivity --ckpt <best.ckpt> --phase descend
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fmvla.eval.runner import eval_env_kwargs  # noqa: E402
+from fmvla.policy.runtime import load_policy  # noqa: E402
+from fmvla.tasks.expert_base import hand_pos  # noqa: E402
+from fmvla.tasks.registry import make_env, make_expert  # noqa: E402
+from fmvla.tasks.rollout import expert_rng  # noqa: E402
+
+RIGHT_GRIPPER = 6  # action index of the right gripper command (+1 closes)
+RIGHT_OPENING = 14  # joint_state index of the right gripper opening (1 = open)
+
+
+def _target_pos(env, obs) -> np.ndarray:
+    return env.sponge_pos() if env.task_name == "wipe" else np.asarray(obs["object_state"][0:3])
+
+
+def _first_target(task: str) -> int:
+    return 0 if task == "cups" else 1
+
+
+def rollout(policy, env, seed: int, execute_steps: int) -> dict:
+    obs = env.reset(seed=seed, target=_first_target(policy.task))
+    policy.reset()
+    torch.manual_seed(seed)  # the flow-matching noise: a rollout is random, and repeatable with this
+    log, done = [], False
+    while not done:
+        chunk = policy.act(obs)
+        for k, action in enumerate(chunk[:execute_steps]):
+            offset = hand_pos(env, "right") - _target_pos(env, obs)
+            log.append((env.episode_time, *offset, action[RIGHT_GRIPPER], obs["joint_state"][RIGHT_OPENING]))
+            obs, _, done, _ = env.step(action)
+            if done:
+                break
+            if k < execute_steps - 1:
+                policy.observe(obs)
+    log = np.array(log)
+    closes = np.flatnonzero(log[:, 4] > 0)
+    first = None if not len(closes) else {"t": float(log[closes[0], 0]), "offset_cm": (100 * log[closes[0], 1:4]).tolist()}
+    return {"seed": seed, "outcome": env.outcome, "detail": env.failure_detail(), "first_close": first, "log": log}
+
+
+def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list[float]:
+    obs = env.reset(seed=seed, target=_first_target(policy.task))
+    expert = make_expert(policy.task, env, expert_rng(seed))
+    policy.reset()
+    while expert.phase_name != phase:
+        if env.timestep > env.horizon:
+            raise SystemExit(f"seed {seed}: the expert never reached phase {phase!r}")
+        policy.observe(obs)
+        obs, *_ = env.step(expert.act())
+    noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=torch.Generator().manual_seed(0))
+    history = (list(policy._states), list(policy._frames))
+    gains = []
+    for axis in (0, 1):
+        sums = []
+        for d in (-shift, shift):
+            moved = dict(obs, object_state=np.array(obs["object_state"], copy=True))
+            moved["object_state"][axis] += d  # the target's x / y (every task's object state starts with it)
+            policy._states, policy._frames = list(history[0]), list(history[1])
+            policy.observe(moved)
+            sums.append(policy.predict(str(obs["instruction"]), noise=noise)[:10, axis].sum())
+        gains.append(float((sums[1] - sums[0]) / (2 * shift)))
+    return gains
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("mode", choices=["rollout", "sensitivity"])
+    ap.add_argument("--ckpt", required=True, help="a Stage-2 checkpoint of wipe or cups")
+    ap.add_argument("--seeds", default="1000000,1000001,1000002,1000003,1000004")
+    ap.add_argument("--execute-steps", type=int, default=10)
+    ap.add_argument("--max-episode-s", type=float, default=15.0)
+    ap.add_argument("--phase", default="descend", help="the expert phase to probe at (sensitivity)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    policy = load_policy(args.ckpt)
+    if policy.task not in ("wipe", "cups"):
+        raise SystemExit(f"{args.ckpt}: task {policy.task!r}; these diagnostics are for the grasping tasks")
+    env = make_env(policy.task, **eval_env_kwargs(policy, {}, 0, args.max_episode_s))
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if args.mode == "rollout":
+        for seed in seeds:
+            r = rollout(policy, env, seed, args.execute_steps)
+            dist = np.hypot(r["log"][:, 1], r["log"][:, 2])
+            print(f"seed {seed}: {r['outcome']} ({r['detail']}); closest x-y approach {100 * dist.min():.1f} cm; "
+                  f"first close {r['first_close']}")
+    else:
+        gains = []
+        for seed in seeds:
+            g = sensitivity(policy, env, seed, args.phase)
+            gains += g
+            print(f"seed {seed}: d(sum of 10 actions)/d(target) x {g[0]:.1f}, y {g[1]:.1f} per m")
+        print(f"median {np.median(gains):.1f} per m (the expert: ~20)")
+
+
+if __name__ == "__main__":
+    main()
