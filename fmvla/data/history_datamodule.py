@@ -25,6 +25,7 @@ from fmvla.data.history_dataset import (
     fit_normalizer,
     fit_task_normalizers,
     load_histories,
+    normalizer_for,
     pad_collate,
     task_balanced_sampler,
 )
@@ -91,11 +92,6 @@ class HistoryDataModule(L.LightningDataModule):
         if self.normalize_per_task:
             self.task_normalizers = fit_task_normalizers(self.train_histories)
 
-    def normalizer_for(self, task: str) -> QuantileNormalizer:
-        """The statistics a history of `task` is normalised with (its own under normalize_per_task)."""
-        self.setup()
-        return self.task_normalizers[task] if self.task_normalizers else self.normalizer
-
     @property
     def channels(self) -> int:
         self.setup()
@@ -153,8 +149,8 @@ class HistoryDataModule(L.LightningDataModule):
                     task = str(f["data"].attrs["task"])
                     for h in histories:
                         frames = memory_event_frames(f["data"][h.demo], task, self.rate)
-                        self._event_examples.append(PlotExample(f"{task} {h.demo}",
-                                                                self.normalizer_for(h.task).normalize(h.frames), frames))
+                        norm = normalizer_for(h.task, self.normalizer, self.task_normalizers)
+                        self._event_examples.append(PlotExample(f"{task} {h.demo}", norm.normalize(h.frames), frames))
         return self._event_examples
 
     def plot_examples(self, per_task: int = 3) -> list[PlotExample]:

@@ -82,6 +82,17 @@ def fit_task_normalizers(histories: list[History]) -> dict[str, QuantileNormaliz
     return {task: fit_normalizer(hs) for task, hs in sorted(by_task.items())}
 
 
+def normalizer_for(task: str | None, pooled: QuantileNormalizer, by_task: dict[str, QuantileNormalizer] | None,
+                   what: str = "this normaliser") -> QuantileNormalizer:
+    """`pooled`, or `task`'s own statistics when there are per-task ones (Stage 1's normalize_per_task)."""
+    if not by_task:
+        return pooled
+    if task not in by_task:
+        raise ValueError(f"{what} was trained with per-task normalisation on {sorted(by_task)}: "
+                         f"it has no statistics for task {task!r}")
+    return by_task[task]
+
+
 def task_weights(tasks: list[str]) -> torch.Tensor:
     """Weight 1 / (items of its task) per item, so that every task is drawn equally often."""
     counts = Counter(tasks)
@@ -117,9 +128,6 @@ class HistoryDataset(Dataset):
     def __len__(self) -> int:
         return len(self.histories)
 
-    def normalizer_for(self, task: str) -> QuantileNormalizer:
-        return self.normalizer if self.task_normalizers is None else self.task_normalizers[task]
-
     def _train_rng(self) -> np.random.Generator:
         # every loader worker holds a copy of this dataset and so of one random stream: reseed each copy
         # from torch's per-worker seed (new for each worker and each fresh set of workers), or the workers
@@ -135,7 +143,7 @@ class HistoryDataset(Dataset):
         rng = self._train_rng() if self.train else np.random.default_rng([self.seed, i])
         frames = self.histories[i].frames
         cut = len(frames) if rng.random() < self.whole_prob else int(rng.integers(1, len(frames) + 1))
-        x = self.normalizer_for(self.histories[i].task).normalize(frames[:cut])
+        x = normalizer_for(self.histories[i].task, self.normalizer, self.task_normalizers).normalize(frames[:cut])
         if self.train and self.prepad_max > 0:  # never at inference: the paper disables it there
             x = noise_prepad(x, rng, self.prepad_max, self.prepad_sigma)
         return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fmvla.data.history_dataset import normalizer_for
 from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, resample_causal
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.utils import dataclass_from_dict
@@ -67,12 +68,7 @@ class FrozenHistoryEncoder(nn.Module):
     def normalizer_for(self, task: str | None) -> QuantileNormalizer:
         """The statistics the encoder was trained with on `task`: the pooled ones, or the task's own when
         Stage 1 normalised per task (then the task must be one it was trained on)."""
-        if not self.task_normalizers:
-            return self.normalizer
-        if task not in self.task_normalizers:
-            raise ValueError(f"this {self.kind} was trained with per-task normalisation on "
-                             f"{sorted(self.task_normalizers)}: it has no statistics for task {task!r}")
-        return self.task_normalizers[task]
+        return normalizer_for(task, self.normalizer, self.task_normalizers, f"this {self.kind}")
 
     def process(self, raw: np.ndarray, task: str | None = None) -> np.ndarray:
         """Raw stream at the recording rate (N, C) -> normalised encoder frames (T, C), causally."""
