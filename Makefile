@@ -42,9 +42,10 @@ lint: install ## ruff over the code
 run: install ## quickstart (~30 min, 2 cores): buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> evaluation table
 	$(PY) -m fmvla.quickstart
 
-bench: install ## benchmarks: env steps/s and demos/min per task; streaming vs full Force-VAE encode per call
+bench: install ## benchmarks: env steps/s, demos/min; streaming vs full Force-VAE encode; FM-VLA's overhead by part
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups
 	$(PY) experiments/bench_vae_streaming.py
+	$(PY) experiments/bench_policy.py --part breakdown --presets sim
 
 clean: ## remove generated data, outputs and caches (keeps .venv)
 	rm -rf data outputs multirun wandb .cache .pytest_cache .ruff_cache

@@ -20,7 +20,15 @@ latency  One `sample_actions` call (batch 1, 10 Euler steps, KV-cached prefix), 
          Mean +- std over rounds in which the variants take turns. `--json` writes the latency rows (variant ids
          as above, plus label, dtype, repeats, threads, num_frames) for fmvla.eval.table.latency_table.
 
-    python experiments/bench_policy.py [--part train|latency|all] [--presets sim pi05] [--repeats N]
+breakdown  The fm_vae overhead from its parts, each timed alone: the prefix (vision + language model into the
+         KV cache: the same code, weights and inputs for `none` and fm_vae), the 10 Euler steps without and with
+         the K + 1 memory/state-window tokens (back to back in every round, so their difference is paired), and
+         the streaming Force-VAE update + latent pass + projections. Overhead = (Euler fm_vae - Euler none +
+         encoder) / (prefix + Euler none), median over rounds. It does not subtract two whole calls, so the
+         prefix's noise drops out: at pi05 size on CPU a call takes ~10 s with a std of ~0.3 s, too coarse for a
+         2% target when whole calls are compared.
+
+    python experiments/bench_policy.py [--part train|latency|breakdown|all] [--presets sim pi05] [--repeats N]
                                        [--variants ...] [--threads 1] [--device cpu|cuda] [--json out.json]
                                        [--quick] [--warmup N] [--budget-s S] [--autocast]
 
@@ -78,6 +86,8 @@ VARIANTS = ("pi05", "fm_vla", "fm_vla_full_reencode") + tuple(f"pi_mem_k{k}" for
 DEFAULT_REPEATS = {"train": 10, "sim": 30, "pi05": 3}
 # pi05: no warm-up (a call takes seconds; first-call allocation and kernel set-up are milliseconds)
 DEFAULT_WARMUP = {"train": 2, "sim": 2, "pi05": 0}
+# breakdown: (rounds of the cheap parts, rounds of the prefix); pi05's prefix alone is ~10 s on this CPU
+BREAKDOWN_REPEATS = {"sim": (100, 30), "pi05": (15, 3)}
 SLOW_CALL_S = 5.0  # a warm-up call longer than this ends the warm-up of its fn
 
 
@@ -372,11 +382,31 @@ def format_train(rows: list[TrainRow]) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- latency part
+def streaming_fm_vla(base: VLAPolicy, backbone: BackboneConfig, setup: Setup, preset: str, gen: torch.Generator,
+                     calls: int | None):
+    """FM-VLA on `base`'s weights as the robot runs it: (model, batch without the history (the stream has it),
+    the naive batch with the whole history, the stream already holding the history so far, one call's new
+    frames). `calls`: how many stream updates will be made (checked against the VAE's max_frames)."""
+    sizes, device = setup.sizes, setup.device
+    fm_cfg = policy_config("fm_vae", "rgb", sizes)
+    fm = build_shared(base, fm_cfg, backbone, setup.vae_net(preset), device, setup.weights_dtype(preset))
+    naive_batch = make_batch(1, fm_cfg, backbone, sizes.reencode_frames, device, setup.weights_dtype(preset))
+    fm_batch = {k: v for k, v in naive_batch.items() if k not in ("force_history", "force_history_mask")}
+    stream = fm.memory.encoder.streaming()
+    stream.append(torch.randn(sizes.reencode_frames, FORCE_DIM, generator=gen))
+    new_frames = torch.randn(FRAMES_PER_CALL, FORCE_DIM, generator=gen)  # on the host, as a robot's are
+    limit = fm.memory.encoder.vae.cfg.max_frames
+    if calls is not None and sizes.reencode_frames + calls * FRAMES_PER_CALL > limit:
+        raise ValueError(f"{calls} fm_vla calls would grow the stream past the VAE's max_frames={limit}: "
+                         f"use fewer --repeats/--warmup")
+    return fm, fm_batch, naive_batch, stream, new_frames
+
+
 def latency_fns(preset: str, setup: Setup, variants=VARIANTS, calls: int | None = None):
     """({variant: zero-arg call, one policy call each}, {variant: (label, pi-MEM frames)}, weights dtype,
     [ms of the streaming update inside each fm_vla call]). `calls`: how many fm_vla calls will be made."""
     sizes, device = setup.sizes, setup.device
-    dtype, vae_net = setup.weights_dtype(preset), setup.vae_net(preset)
+    dtype = setup.weights_dtype(preset)
     backbone = backbone_preset(preset)
     none_cfg = policy_config("none", "rgb", sizes)
     base = build_base(none_cfg, backbone, device, dtype)
@@ -393,20 +423,7 @@ def latency_fns(preset: str, setup: Setup, variants=VARIANTS, calls: int | None 
     info = {"pi05": ("none", None)}
     stream_ms: list[float] = []
     if {"fm_vla", "fm_vla_full_reencode"} & set(variants):
-        fm_cfg = policy_config("fm_vae", "rgb", sizes)
-        fm = build_shared(base, fm_cfg, backbone, vae_net, device, dtype)
-        fm_batch = make_batch(1, fm_cfg, backbone, sizes.reencode_frames, device, dtype)
-        naive_batch = dict(fm_batch)  # the policy encodes the whole history itself
-        for key in ("force_history", "force_history_mask"):
-            fm_batch.pop(key)
-        # as the robot runs it: the history so far is already streamed in; a call brings its new frames
-        stream = fm.memory.encoder.streaming()
-        stream.append(torch.randn(sizes.reencode_frames, FORCE_DIM, generator=gen))
-        new_frames = torch.randn(FRAMES_PER_CALL, FORCE_DIM, generator=gen)  # on the host, as a robot's are
-        limit = fm.memory.encoder.vae.cfg.max_frames
-        if calls is not None and sizes.reencode_frames + calls * FRAMES_PER_CALL > limit:
-            raise ValueError(f"{calls} fm_vla calls would grow the stream past the VAE's max_frames={limit}: "
-                             f"use fewer --repeats/--warmup")
+        fm, fm_batch, naive_batch, stream, new_frames = streaming_fm_vla(base, backbone, setup, preset, gen, calls)
 
         def fm_call():
             start = time.perf_counter()
@@ -459,11 +476,103 @@ def format_latency(rows: list[LatencyRow]) -> str:
     return "\n".join(lines)
 
 
+# ---------------------------------------------------------------------------------------------- breakdown part
+@dataclass
+class Breakdown:
+    """FM-VLA's inference overhead from its parts, each timed alone (`none` and fm_vae share the prefix code
+    and weights, so the difference of two whole calls is only these parts, without the prefix's noise)."""
+
+    preset: str
+    pieces: dict[str, list[float]]  # ms per call: prefix, denoise_none, denoise_fm, memory
+    action_tokens: int  # none's suffix
+    extra_tokens: int  # what fm_vae appends to it (K memory tokens + the state window)
+
+    def median(self, piece: str) -> float:
+        return statistics.median(self.pieces[piece])
+
+    @property
+    def none_ms(self) -> float:
+        return self.median("prefix") + self.median("denoise_none")
+
+    def per_round_pct(self) -> tuple[list[float], list[float]]:
+        """(memory-token share, streaming-encoder share) of each timed round, % of a `none` call: the two
+        denoising loops of a round ran back to back, so their difference is paired."""
+        p = self.pieces
+        tokens = [100 * (f - n) / self.none_ms for f, n in zip(p["denoise_fm"], p["denoise_none"])]
+        memory = [100 * m / self.none_ms for m in p["memory"]]
+        return tokens, memory
+
+    def summary(self) -> dict:
+        tokens, memory = self.per_round_pct()
+        total = [a + b for a, b in zip(tokens, memory)]
+        return {"preset": self.preset, "none_ms": self.none_ms,
+                **{f"{k}_ms": self.median(k) for k in self.pieces},
+                "suffix_tokens_pct": statistics.median(tokens), "memory_encoder_pct": statistics.median(memory),
+                "overhead_pct": statistics.median(total), "overhead_pct_p10_p90": _p10_p90(total)}
+
+
+def _p10_p90(xs: list[float]) -> tuple[float, float]:
+    if len(xs) < 2:
+        return xs[0], xs[0]
+    q = statistics.quantiles(xs, n=10, method="inclusive")
+    return q[0], q[-1]
+
+
+def run_breakdown(preset: str, setup: Setup, repeats: int, prefix_repeats: int, warmup: int) -> Breakdown:
+    torch.manual_seed(0)
+    backbone, dtype, device = backbone_preset(preset), setup.weights_dtype(preset), setup.device
+    none_cfg = policy_config("none", "rgb", setup.sizes)
+    base = build_base(none_cfg, backbone, device, dtype)
+    gen = torch.Generator().manual_seed(1)
+    noise = torch.randn(1, none_cfg.horizon, base.target_dim, generator=gen).to(device)
+    fm, fm_batch, _, stream, new_frames = streaming_fm_vla(base, backbone, setup, preset, gen, warmup + repeats + 1)
+    with torch.no_grad(), setup.autocast():
+        prefix_mask, cache = base.prefix_cache(fm_batch)  # the same prefix (weights, inputs) for both models
+        front, back = fm.context_tokens({**fm_batch, "memory_latent": stream.posterior_mean()[None]})
+    assert front is None and back.shape[1] == fm.memory.num_tokens + 1  # K memory tokens + the state window
+
+    def timed(fn):
+        def run():
+            with torch.no_grad(), setup.autocast():
+                fn()
+        return run
+
+    def memory():  # one call's new frames into the stream, latent pass, projections to memory tokens
+        fm.context_tokens({**fm_batch, "memory_latent": stream.update(new_frames)[None]})
+
+    pieces = take_turns({"prefix": timed(lambda: base.prefix_cache(fm_batch))}, prefix_repeats, min(warmup, 1),
+                        device, setup.budget_s)
+    pieces |= take_turns({"denoise_none": timed(lambda: base.denoise(None, None, prefix_mask, cache, noise)),
+                          "denoise_fm": timed(lambda: fm.denoise(None, back, prefix_mask, cache, noise)),
+                          "memory": timed(memory)}, repeats, warmup, device)
+    return Breakdown(preset, pieces, none_cfg.horizon, back.shape[1])
+
+
+def format_breakdown(b: Breakdown, setup: Setup) -> str:
+    s = b.summary()
+    lo, hi = s["overhead_pct_p10_p90"]
+    n = {k: len(v) for k, v in b.pieces.items()}
+    return "\n".join([
+        "| part | calls | median ms |", "| --- | --- | --- |",
+        f"| prefix (vision + language model, into the KV cache) | {n['prefix']} | {s['prefix_ms']:.2f} |",
+        f"| 10 Euler steps, none ({b.action_tokens} suffix tokens) | {n['denoise_none']} | {s['denoise_none_ms']:.2f} |",
+        f"| 10 Euler steps, fm_vae ({b.action_tokens} + {b.extra_tokens} memory/state-window tokens) | "
+        f"{n['denoise_fm']} | {s['denoise_fm_ms']:.2f} |",
+        f"| streaming Force-VAE (+{FRAMES_PER_CALL} frames onto {setup.sizes.reencode_frames}) + latent pass "
+        f"+ projections | {n['memory']} | {s['memory_ms']:.2f} |",
+        "",
+        f"fm_vae overhead vs a none call ({s['none_ms']:.1f} ms = prefix + none's Euler steps): "
+        f"**{s['overhead_pct']:+.1f}%** (rounds p10..p90 {lo:+.1f}..{hi:+.1f}%) = memory tokens in the Euler steps "
+        f"{s['suffix_tokens_pct']:+.1f}% + streaming encoder {s['memory_encoder_pct']:+.1f}%",
+    ])
+
+
 # ---------------------------------------------------------------------------------------------- main
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--part", choices=("train", "latency", "all"), default="all")
-    p.add_argument("--presets", nargs="+", choices=("sim", "pi05"), default=["sim"], help="latency presets")
+    p.add_argument("--part", choices=("train", "latency", "breakdown", "all"), default="all")
+    p.add_argument("--presets", nargs="+", choices=("sim", "pi05"), default=["sim"],
+                   help="latency and breakdown presets")
     p.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS),
                    help="latency variants (pi05 = none, the reference, is always timed)")
     p.add_argument("--repeats", type=int, default=None, help=f"timed rounds (default: {DEFAULT_REPEATS})")
@@ -504,7 +613,7 @@ def main(argv=None) -> dict:
     print(f"machine: {platform.platform()} ({platform.processor() or platform.machine()}), "
           f"python {platform.python_version()}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"device {setup.device_name}")
-    out = {"train": [], "latency": [], "stream_ms": {}}
+    out = {"train": [], "latency": [], "stream_ms": {}, "breakdown": {}}
     if args.part in ("train", "all"):
         start = time.perf_counter()
         out["train"] = run_train(setup, repeats("train"), warmup("train"))
@@ -532,6 +641,16 @@ def main(argv=None) -> dict:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps([r.to_json(args.threads) for r in out["latency"]], indent=1) + "\n")
             print(f"wrote {args.json}")
+    if args.part in ("breakdown", "all"):
+        for preset in presets:
+            start = time.perf_counter()
+            rounds, prefix_rounds = (2, 2) if args.quick else BREAKDOWN_REPEATS[preset]
+            rounds = args.repeats or rounds
+            b = run_breakdown(preset, setup, rounds, min(prefix_rounds, rounds), warmup(preset) or 1)
+            out["breakdown"][preset] = b
+            print(f"\nfm_vae overhead by part, preset {preset}: batch 1, obs rgb 3 views, medians, the parts taking "
+                  f"turns ({time.perf_counter() - start:.0f} s)")
+            print(format_breakdown(b, setup))
     return out
 
 

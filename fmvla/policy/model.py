@@ -24,7 +24,7 @@ from fmvla.modules.flow_matching import euler_sample, interpolate, masked_mse, s
 from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.modules.memory_encoders import EventCountOracle, GRUHistoryEncoder, QFormerHistoryEncoder, zero_linear
 from fmvla.modules.pi05.config import BackboneConfig
-from fmvla.modules.pi05.gemma import JointTransformer
+from fmvla.modules.pi05.gemma import JointTransformer, KVCache
 from fmvla.modules.pi05.siglip import VisionTower
 from fmvla.modules.pi05.tokenizer import ByteTokenizer
 from fmvla.policy.config import PolicyConfig
@@ -264,20 +264,32 @@ class VLAPolicy(nn.Module):
         return loss, info
 
     @torch.no_grad()
-    def sample_actions(self, batch: dict, noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
-        """Normalised action chunk (B, H, action_dim): the prefix runs once into a KV cache, then Euler steps."""
+    def prefix_cache(self, batch: dict) -> tuple[Tensor, KVCache]:
+        """Run the prefix once: (its valid mask (B, Lp), the per-layer K/V cache every denoising step reads)."""
         prefix, prefix_mask = self.embed_prefix(batch, train=False)
-        B, Lp = prefix_mask.shape
+        Lp = prefix_mask.shape[1]
         p_mask = prefix_mask[:, None, :] & prefix_mask[:, :, None]
         p_mask[:, torch.arange(Lp), torch.arange(Lp)] = True
         positions = (prefix_mask.long().cumsum(1) - 1).clamp_min(0)
         _, _, cache = self.joint(prefix, None, p_mask, positions, use_cache=True)
-        front, back = self.context_tokens(batch)
-        if noise is None:
-            noise = torch.randn(B, self.cfg.horizon, self.target_dim, device=prefix.device)
+        return prefix_mask, cache
+
+    @torch.no_grad()
+    def denoise(self, front: Tensor | None, back: Tensor | None, prefix_mask: Tensor, cache: KVCache, noise: Tensor,
+                num_steps: int | None = None) -> Tensor:
+        """Euler steps from `noise` (B, H, target_dim) at t = 1 to the normalised chunk (B, H, action_dim)."""
 
         def velocity(x, t):
             return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache)
 
         x0 = euler_sample(velocity, noise, num_steps or self.cfg.flow_steps)
         return x0[..., : self.cfg.action_dim]
+
+    @torch.no_grad()
+    def sample_actions(self, batch: dict, noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        """Normalised action chunk (B, H, action_dim): the prefix runs once into a KV cache, then Euler steps."""
+        prefix_mask, cache = self.prefix_cache(batch)
+        front, back = self.context_tokens(batch)
+        if noise is None:
+            noise = torch.randn(prefix_mask.shape[0], self.cfg.horizon, self.target_dim, device=prefix_mask.device)
+        return self.denoise(front, back, prefix_mask, cache, noise, num_steps)
