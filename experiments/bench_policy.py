@@ -149,8 +149,11 @@ class LatencyRow:
 
 
 # ---------------------------------------------------------------------------------------------- building
-def policy_config(memory: str, obs: str, sizes: Sizes, visual_frames: int | None = None) -> PolicyConfig:
+def policy_config(memory: str, obs: str, sizes: Sizes, visual_frames: int | None = None,
+                  attention: str = "joint") -> PolicyConfig:
     fields = dict(MEMORIES[memory][1], name=memory, **sizes.memory)
+    if attention != "joint":
+        fields["attention"] = attention
     if fields.get("encoder") == "vae":
         fields["vae_checkpoint"] = "random-init"  # the VAE object is passed in, nothing is loaded
     if visual_frames is not None:
@@ -483,7 +486,10 @@ class Breakdown:
     and weights, so the difference of two whole calls is only these parts, without the prefix's noise)."""
 
     preset: str
-    pieces: dict[str, list[float]]  # ms per call: prefix, denoise_none, denoise_fm, memory
+    # ms per call: prefix, denoise_none; per layout (joint = the paper's, cached = memory.attention=cached):
+    # denoise_<layout> (10 Euler steps), memory_<layout> (stream update + latent pass + projections [+ the
+    # cached layout's one expert pass of the memory tokens])
+    pieces: dict[str, list[float]]
     action_tokens: int  # none's suffix
     extra_tokens: int  # what fm_vae appends to it (K memory tokens + the state window)
 
@@ -494,21 +500,26 @@ class Breakdown:
     def none_ms(self) -> float:
         return self.median("prefix") + self.median("denoise_none")
 
-    def per_round_pct(self) -> tuple[list[float], list[float]]:
-        """(memory-token share, streaming-encoder share) of each timed round, % of a `none` call: the two
-        denoising loops of a round ran back to back, so their difference is paired."""
+    @property
+    def layouts(self) -> list[str]:
+        return [k.removeprefix("denoise_") for k in self.pieces if k.startswith("denoise_") and k != "denoise_none"]
+
+    def per_round_pct(self, layout: str = "joint") -> tuple[list[float], list[float]]:
+        """(Euler-step share, memory-encoding share) of each timed round, % of a `none` call: the denoising
+        loops of a round ran back to back, so their difference is paired."""
         p = self.pieces
-        tokens = [100 * (f - n) / self.none_ms for f, n in zip(p["denoise_fm"], p["denoise_none"])]
-        memory = [100 * m / self.none_ms for m in p["memory"]]
+        tokens = [100 * (f - n) / self.none_ms for f, n in zip(p[f"denoise_{layout}"], p["denoise_none"])]
+        memory = [100 * m / self.none_ms for m in p[f"memory_{layout}"]]
         return tokens, memory
 
     def summary(self) -> dict:
-        tokens, memory = self.per_round_pct()
-        total = [a + b for a, b in zip(tokens, memory)]
-        return {"preset": self.preset, "none_ms": self.none_ms,
-                **{f"{k}_ms": self.median(k) for k in self.pieces},
-                "suffix_tokens_pct": statistics.median(tokens), "memory_encoder_pct": statistics.median(memory),
-                "overhead_pct": statistics.median(total), "overhead_pct_p10_p90": _p10_p90(total)}
+        out = {"preset": self.preset, "none_ms": self.none_ms, **{f"{k}_ms": self.median(k) for k in self.pieces}}
+        for layout in self.layouts:
+            tokens, memory = self.per_round_pct(layout)
+            total = [a + b for a, b in zip(tokens, memory)]
+            out[layout] = {"euler_pct": statistics.median(tokens), "memory_pct": statistics.median(memory),
+                           "overhead_pct": statistics.median(total), "overhead_pct_p10_p90": _p10_p90(total)}
+        return out
 
 
 def _p10_p90(xs: list[float]) -> tuple[float, float]:
@@ -525,10 +536,15 @@ def run_breakdown(preset: str, setup: Setup, repeats: int, prefix_repeats: int, 
     base = build_base(none_cfg, backbone, device, dtype)
     gen = torch.Generator().manual_seed(1)
     noise = torch.randn(1, none_cfg.horizon, base.target_dim, generator=gen).to(device)
-    fm, fm_batch, _, stream, new_frames = streaming_fm_vla(base, backbone, setup, preset, gen, warmup + repeats + 1)
+    # both layouts' memory pieces advance the one stream: 2 updates per round
+    fm, fm_batch, _, stream, new_frames = streaming_fm_vla(base, backbone, setup, preset, gen,
+                                                           2 * (warmup + repeats) + 1)
+    cached_cfg = policy_config("fm_vae", "rgb", setup.sizes, attention="cached")
+    cached = build_shared(fm, cached_cfg, backbone, setup.vae_net(preset), device, dtype)  # fm's weights, all
     with torch.no_grad(), setup.autocast():
-        prefix_mask, cache = base.prefix_cache(fm_batch)  # the same prefix (weights, inputs) for both models
+        prefix_mask, cache = base.prefix_cache(fm_batch)  # the same prefix (weights, inputs) for every model
         front, back = fm.context_tokens({**fm_batch, "memory_latent": stream.posterior_mean()[None]})
+        memory_cache, memory_mask = cached.cache_memory(back, prefix_mask, 0, cache=cache)
     assert front is None and back.shape[1] == fm.memory.num_tokens + 1  # K memory tokens + the state window
 
     def timed(fn):
@@ -537,34 +553,46 @@ def run_breakdown(preset: str, setup: Setup, repeats: int, prefix_repeats: int, 
                 fn()
         return run
 
-    def memory():  # one call's new frames into the stream, latent pass, projections to memory tokens
-        fm.context_tokens({**fm_batch, "memory_latent": stream.update(new_frames)[None]})
+    def memory_tokens(model):  # one call's new frames into the stream, latent pass, projections to memory tokens
+        return model.context_tokens({**fm_batch, "memory_latent": stream.update(new_frames)[None]})[1]
 
     pieces = take_turns({"prefix": timed(lambda: base.prefix_cache(fm_batch))}, prefix_repeats, min(warmup, 1),
                         device, setup.budget_s)
-    pieces |= take_turns({"denoise_none": timed(lambda: base.denoise(None, None, prefix_mask, cache, noise)),
-                          "denoise_fm": timed(lambda: fm.denoise(None, back, prefix_mask, cache, noise)),
-                          "memory": timed(memory)}, repeats, warmup, device)
+    pieces |= take_turns({
+        "denoise_none": timed(lambda: base.denoise(None, None, prefix_mask, cache, noise)),
+        "denoise_joint": timed(lambda: fm.denoise(None, back, prefix_mask, cache, noise)),
+        "memory_joint": timed(lambda: memory_tokens(fm)),
+        "denoise_cached": timed(lambda: cached.denoise(None, None, prefix_mask, memory_cache, noise,
+                                                       memory_mask=memory_mask)),
+        "memory_cached": timed(lambda: cached.cache_memory(memory_tokens(cached), prefix_mask, 0, cache=cache)),
+    }, repeats, warmup, device)
     return Breakdown(preset, pieces, none_cfg.horizon, back.shape[1])
 
 
 def format_breakdown(b: Breakdown, setup: Setup) -> str:
     s = b.summary()
-    lo, hi = s["overhead_pct_p10_p90"]
     n = {k: len(v) for k, v in b.pieces.items()}
-    return "\n".join([
-        "| part | calls | median ms |", "| --- | --- | --- |",
-        f"| prefix (vision + language model, into the KV cache) | {n['prefix']} | {s['prefix_ms']:.2f} |",
-        f"| 10 Euler steps, none ({b.action_tokens} suffix tokens) | {n['denoise_none']} | {s['denoise_none_ms']:.2f} |",
-        f"| 10 Euler steps, fm_vae ({b.action_tokens} + {b.extra_tokens} memory/state-window tokens) | "
-        f"{n['denoise_fm']} | {s['denoise_fm_ms']:.2f} |",
-        f"| streaming Force-VAE (+{FRAMES_PER_CALL} frames onto {setup.sizes.reencode_frames}) + latent pass "
-        f"+ projections | {n['memory']} | {s['memory_ms']:.2f} |",
-        "",
-        f"fm_vae overhead vs a none call ({s['none_ms']:.1f} ms = prefix + none's Euler steps): "
-        f"**{s['overhead_pct']:+.1f}%** (rounds p10..p90 {lo:+.1f}..{hi:+.1f}%) = memory tokens in the Euler steps "
-        f"{s['suffix_tokens_pct']:+.1f}% + streaming encoder {s['memory_encoder_pct']:+.1f}%",
-    ])
+    stream = f"streaming Force-VAE (+{FRAMES_PER_CALL} frames onto {setup.sizes.reencode_frames}) + latent pass"
+    rows = [
+        ("prefix (vision + language model, into the KV cache)", "prefix"),
+        (f"10 Euler steps, none ({b.action_tokens} suffix tokens)", "denoise_none"),
+        (f"10 Euler steps, fm_vae joint ({b.action_tokens} + {b.extra_tokens} memory/state-window tokens)",
+         "denoise_joint"),
+        (f"fm_vae joint: {stream} + projections", "memory_joint"),
+        (f"10 Euler steps, fm_vae cached ({b.action_tokens} tokens + {b.extra_tokens} cached keys)", "denoise_cached"),
+        (f"fm_vae cached: {stream} + projections + one expert pass of the {b.extra_tokens} tokens", "memory_cached"),
+    ]
+    lines = ["| part | calls | median ms |", "| --- | --- | --- |"]
+    lines += [f"| {label} | {n[key]} | {s[key + '_ms']:.2f} |" for label, key in rows if key in b.pieces]
+    lines.append("")
+    names = {"joint": "fm_vae (the paper's joint suffix)", "cached": "fm_vae with memory.attention=cached"}
+    for layout in b.layouts:
+        o = s[layout]
+        lo, hi = o["overhead_pct_p10_p90"]
+        lines.append(f"{names[layout]} vs a none call ({s['none_ms']:.1f} ms = prefix + none's Euler steps): "
+                     f"**{o['overhead_pct']:+.1f}%** (rounds p10..p90 {lo:+.1f}..{hi:+.1f}%) = Euler steps "
+                     f"{o['euler_pct']:+.1f}% + memory encoding {o['memory_pct']:+.1f}%")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------------------------------- main

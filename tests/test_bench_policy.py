@@ -70,24 +70,32 @@ def test_quick_run_times_every_row_and_variant(restore_threads, tmp_path, capsys
     assert [e.get("num_frames") for e in entries if e["variant"].startswith("pi_mem")] == list(bench.PI_MEM_KS)
 
     breakdown = out["breakdown"]["sim"]
-    assert set(breakdown.pieces) == {"prefix", "denoise_none", "denoise_fm", "memory"}
+    assert set(breakdown.pieces) == {"prefix", "denoise_none", "denoise_joint", "memory_joint", "denoise_cached",
+                                     "memory_cached"}
+    assert breakdown.layouts == ["joint", "cached"]
     assert all(len(v) == 2 and all(ms > 0 for ms in v) for v in breakdown.pieces.values())
     assert breakdown.extra_tokens == 9 and breakdown.action_tokens == 30  # K = 8 memory tokens + the state window
     parts = _table_rows(text, "| part |")
-    assert len(parts) == 4 and all(float(r[2]) > 0 for r in parts)
-    assert "fm_vae overhead vs a none call" in text
+    assert len(parts) == 6 and all(float(r[2]) > 0 for r in parts)
+    assert "fm_vae (the paper's joint suffix) vs a none call" in text
+    assert "fm_vae with memory.attention=cached vs a none call" in text
 
 
 def test_breakdown_overhead_is_the_paired_token_cost_plus_the_encoder_over_a_none_call():
     bench = load_bench()
     b = bench.Breakdown("sim", {"prefix": [9.0, 10.0, 11.0], "denoise_none": [20.0, 20.0],
-                                "denoise_fm": [23.0, 26.0], "memory": [1.0, 2.0]}, action_tokens=30, extra_tokens=9)
+                                "denoise_joint": [23.0, 26.0], "memory_joint": [1.0, 2.0],
+                                "denoise_cached": [20.3, 20.6], "memory_cached": [1.5, 1.5]},
+                        action_tokens=30, extra_tokens=9)
     s = b.summary()
     assert s["none_ms"] == 30.0  # median prefix + median none Euler steps
-    tokens, memory = b.per_round_pct()
+    tokens, memory = b.per_round_pct("joint")
     assert tokens == pytest.approx([10.0, 20.0]) and memory == pytest.approx([100 / 30, 200 / 30])
-    assert s["overhead_pct"] == pytest.approx(20.0)  # median of the rounds' sums 13.3% and 26.7%
-    assert s["overhead_pct_p10_p90"][0] < s["overhead_pct"] < s["overhead_pct_p10_p90"][1]
+    joint, cached = s["joint"], s["cached"]
+    assert joint["overhead_pct"] == pytest.approx(20.0)  # median of the rounds' sums 13.3% and 26.7%
+    assert joint["overhead_pct_p10_p90"][0] < joint["overhead_pct"] < joint["overhead_pct_p10_p90"][1]
+    assert cached["euler_pct"] == pytest.approx(1.5) and cached["memory_pct"] == pytest.approx(5.0)
+    assert cached["overhead_pct"] == pytest.approx(6.5)
 
 
 def test_variant_models_share_the_base_weights_and_nothing_is_left_on_meta():

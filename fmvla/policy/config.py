@@ -19,6 +19,7 @@ from fmvla.utils import dataclass_from_dict
 
 LONG_HISTORIES = ("none", "force", "joint_state", "events")
 ENCODERS = ("none", "vae", "gru", "qformer", "count")
+MEMORY_ATTENTIONS = ("joint", "cached")  # see conf/memory/none.yaml
 
 
 @dataclass
@@ -42,8 +43,14 @@ class MemoryConfig:
     force_loss_weight: float = 0.1
     visual_frames: int = 1
     visual_stride_s: float = 1.5
+    attention: str = "joint"
 
     def __post_init__(self):
+        if self.attention not in MEMORY_ATTENTIONS:
+            raise ValueError(f"memory.attention: {self.attention!r} not in {MEMORY_ATTENTIONS}")
+        if self.attention == "cached" and self.encoder == "none" and not self.state_window:
+            raise ValueError(f"memory ({self.name}): attention=cached needs memory tokens after the actions "
+                             "(an encoder or the state window)")
         if self.long_history not in LONG_HISTORIES:
             raise ValueError(f"memory.long_history: {self.long_history!r} not in {LONG_HISTORIES}")
         if self.encoder not in ENCODERS:

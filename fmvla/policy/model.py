@@ -8,6 +8,10 @@ Actions are read from the H action outputs, which come FIRST (after the optional
 memory tokens take positions after the actions, so the action tokens keep the RoPE positions they
 have without memory. New projectors are zero-initialised.
 
+memory.attention=cached (beyond the paper) keeps the memory/state-window tokens out of the denoising loop:
+they attend to the prefix and to each other only and are not time-conditioned, so at inference one expert
+pass per call puts their keys/values in the prefix's KV cache and the Euler steps attend to them there.
+
 Batch keys (fmvla.data.vla_dataset.vla_collate): state (B,16), instruction [str], images (B,V,3,H,W) or
 the pi-MEM history (B,F,V,3,H,W) | object_state (B,D), actions (B,H,A) + action_pad_mask (B,H) for
 training, force_history(+_mask), state_history(+_mask), state_window (B,taps,16), wrench_window (B,taps,6),
@@ -197,9 +201,45 @@ class VLAPolicy(nn.Module):
         offsets = torch.arange(n_front + H + n_back, device=prefix_mask.device)
         return start + offsets[None].expand(B, -1), n_front
 
+    @staticmethod
+    def prefix_attention(prefix_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """The prefix's own mask (B, Lp, Lp) (bidirectional over valid tokens) and positions (B, Lp)."""
+        Lp = prefix_mask.shape[1]
+        mask = prefix_mask[:, None, :] & prefix_mask[:, :, None]
+        # a padded prefix query row must still see something: let it see itself (its output is unused)
+        mask[:, torch.arange(Lp), torch.arange(Lp)] = True
+        return mask, (prefix_mask.long().cumsum(1) - 1).clamp_min(0)
+
+    def cache_memory(self, back: Tensor, prefix_mask: Tensor, n_front: int, *, cache: KVCache | None = None,
+                     prefix: Tensor | None = None) -> tuple[KVCache, Tensor]:
+        """memory.attention=cached: one expert pass of the memory/state-window tokens, attending to the valid
+        prefix and to each other, not time-conditioned (cond None: plain RMSNorm, ungated residuals). They keep
+        the positions after the actions. -> (K/V cache of prefix + memory, the memory keys' mask (B, n)).
+        Pass the prefix tokens (training: one pass with the prefix) or the prefix's cache (inference)."""
+        B, n, device = back.shape[0], back.shape[1], back.device
+        start = prefix_mask.sum(dim=1, keepdim=True)
+        memory_pos = start + n_front + self.cfg.horizon + torch.arange(n, device=device)[None]
+        memory_rows = torch.cat([prefix_mask[:, None, :].expand(B, n, -1),
+                                 torch.ones(B, n, n, dtype=torch.bool, device=device)], dim=2)
+        back = back.to(self.action_in_proj.weight.dtype)
+        if prefix is None:
+            _, _, cache = self.joint(None, back, memory_rows, memory_pos, kv_cache=cache, use_cache=True)
+        else:
+            Lp = prefix_mask.shape[1]
+            p_mask, p_pos = self.prefix_attention(prefix_mask)
+            mask = torch.cat([torch.cat([p_mask, torch.zeros(B, Lp, n, dtype=torch.bool, device=device)], dim=2),
+                              memory_rows], dim=1)
+            _, _, cache = self.joint(prefix, back, mask, torch.cat([p_pos, memory_pos], dim=1), use_cache=True)
+        return cache, torch.ones(B, n, dtype=torch.bool, device=device)
+
+    @property
+    def cached_memory(self) -> bool:
+        return self.cfg.memory.attention == "cached"
+
     def velocity(self, x_t: Tensor, t: Tensor, front, back, prefix_mask: Tensor, *, prefix: Tensor | None = None,
-                 kv_cache=None) -> Tensor:
-        """Predicted velocity (B, H, target_dim) of the noisy chunk x_t at time t."""
+                 kv_cache=None, memory_mask: Tensor | None = None) -> Tensor:
+        """Predicted velocity (B, H, target_dim) of the noisy chunk x_t at time t. `memory_mask` (B, n): the
+        cache also holds n memory keys after the prefix's (memory.attention=cached; `back` is then None)."""
         B, H = x_t.shape[0], self.cfg.horizon
         tokens = [self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))]
         if front is not None:
@@ -209,19 +249,20 @@ class VLAPolicy(nn.Module):
         suffix = torch.cat(tokens, dim=1)
         Ls, Lp = suffix.shape[1], prefix_mask.shape[1]
         suffix_pos, n_front = self.suffix_layout(front, back, prefix_mask)
-        # suffix attends to the valid prefix and to the whole suffix; prefix attends only to the prefix
-        s_mask = torch.cat([prefix_mask[:, None, :].expand(B, Ls, Lp),
+        # suffix attends to the valid prefix (+ cached memory) and to the whole suffix; prefix only to the prefix
+        keys = prefix_mask if memory_mask is None else torch.cat([prefix_mask, memory_mask], dim=1)
+        s_mask = torch.cat([keys[:, None, :].expand(B, Ls, keys.shape[1]),
                             torch.ones(B, Ls, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
         cond = self.time_condition(t)
         if kv_cache is not None:
             _, out, _ = self.joint(None, suffix, s_mask, suffix_pos, cond=cond, kv_cache=kv_cache)
         else:
-            p_mask = torch.cat([prefix_mask[:, None, :] & prefix_mask[:, :, None],
-                                torch.zeros(B, Lp, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
-            # a padded prefix query row must still see something: let it see itself (its output is unused)
-            p_mask[:, torch.arange(Lp), torch.arange(Lp)] = True
+            if memory_mask is not None:
+                raise ValueError("velocity: cached memory keys need kv_cache")
+            p_mask, p_pos = self.prefix_attention(prefix_mask)
+            p_mask = torch.cat([p_mask, torch.zeros(B, Lp, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
             mask = torch.cat([p_mask, s_mask], dim=1)
-            positions = torch.cat([(prefix_mask.long().cumsum(1) - 1).clamp_min(0), suffix_pos], dim=1)
+            positions = torch.cat([p_pos, suffix_pos], dim=1)
             _, out, _ = self.joint(prefix, suffix, mask, positions, cond=cond)
         return self.action_out_proj(out[:, n_front: n_front + H]).float()
 
@@ -250,7 +291,11 @@ class VLAPolicy(nn.Module):
         x_t, u = interpolate(target, noise, t)
         prefix, prefix_mask = self.embed_prefix(batch, train=self.training)
         front, back = self.context_tokens(batch)
-        v = self.velocity(x_t, t, front, back, prefix_mask, prefix=prefix)
+        if self.cached_memory:  # the same two passes as inference: prefix + memory, then the suffix over their K/V
+            cache, memory_mask = self.cache_memory(back, prefix_mask, 0 if front is None else 1, prefix=prefix)
+            v = self.velocity(x_t, t, front, None, prefix_mask, kv_cache=cache, memory_mask=memory_mask)
+        else:
+            v = self.velocity(x_t, t, front, back, prefix_mask, prefix=prefix)
         err = (v - u).pow(2) * weight
         A, P = self.cfg.action_dim, self.cfg.action_pad_dim
         action_loss = err[..., :A].sum() / weight[..., :A].sum().clamp_min(1.0)
@@ -267,20 +312,18 @@ class VLAPolicy(nn.Module):
     def prefix_cache(self, batch: dict) -> tuple[Tensor, KVCache]:
         """Run the prefix once: (its valid mask (B, Lp), the per-layer K/V cache every denoising step reads)."""
         prefix, prefix_mask = self.embed_prefix(batch, train=False)
-        Lp = prefix_mask.shape[1]
-        p_mask = prefix_mask[:, None, :] & prefix_mask[:, :, None]
-        p_mask[:, torch.arange(Lp), torch.arange(Lp)] = True
-        positions = (prefix_mask.long().cumsum(1) - 1).clamp_min(0)
+        p_mask, positions = self.prefix_attention(prefix_mask)
         _, _, cache = self.joint(prefix, None, p_mask, positions, use_cache=True)
         return prefix_mask, cache
 
     @torch.no_grad()
     def denoise(self, front: Tensor | None, back: Tensor | None, prefix_mask: Tensor, cache: KVCache, noise: Tensor,
-                num_steps: int | None = None) -> Tensor:
-        """Euler steps from `noise` (B, H, target_dim) at t = 1 to the normalised chunk (B, H, action_dim)."""
+                num_steps: int | None = None, memory_mask: Tensor | None = None) -> Tensor:
+        """Euler steps from `noise` (B, H, target_dim) at t = 1 to the normalised chunk (B, H, action_dim).
+        memory.attention=cached: `back` None, the cache from `cache_memory` and its `memory_mask`."""
 
         def velocity(x, t):
-            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache)
+            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache, memory_mask=memory_mask)
 
         x0 = euler_sample(velocity, noise, num_steps or self.cfg.flow_steps)
         return x0[..., : self.cfg.action_dim]
@@ -290,6 +333,10 @@ class VLAPolicy(nn.Module):
         """Normalised action chunk (B, H, action_dim): the prefix runs once into a KV cache, then Euler steps."""
         prefix_mask, cache = self.prefix_cache(batch)
         front, back = self.context_tokens(batch)
+        memory_mask = None
+        if self.cached_memory:
+            cache, memory_mask = self.cache_memory(back, prefix_mask, 0 if front is None else 1, cache=cache)
+            back = None
         if noise is None:
             noise = torch.randn(prefix_mask.shape[0], self.cfg.horizon, self.target_dim, device=prefix_mask.device)
-        return self.denoise(front, back, prefix_mask, cache, noise, num_steps)
+        return self.denoise(front, back, prefix_mask, cache, noise, num_steps, memory_mask)

@@ -111,6 +111,7 @@ def _memories(vaes):
                      "vae_checkpoint": vaes["force"]}
     out["state_only"] = {"name": "state_only", "long_history": "joint_state", "encoder": "vae", "state_window": True,
                          "vae_checkpoint": vaes["state"]}
+    out["fm_vae_cached"] = dict(out["fm_vae"], attention="cached")
     return out
 
 
@@ -120,7 +121,7 @@ def _vae_for(memory):
     return load_history_encoder(memory["vae_checkpoint"]) if memory.get("encoder") == "vae" else None
 
 
-@pytest.mark.parametrize("variant", ["fm_vae", "state_only", "gru", "qformer", "ta_vla"])
+@pytest.mark.parametrize("variant", ["fm_vae", "fm_vae_cached", "state_only", "gru", "qformer", "ta_vla"])
 def test_zero_init_variant_equals_none_and_ignores_its_memory(variant, tiny_vae_checkpoints):
     memory = _memories(tiny_vae_checkpoints)[variant]
     base = _policy({})
@@ -208,6 +209,88 @@ def test_memory_tokens_follow_the_actions_which_keep_their_positions_and_are_rea
     front, back = ta.context_tokens(batch)
     pos_ta, n_front = ta.suffix_layout(front, back, p_mask)
     assert n_front == 1 and back is None and torch.equal(pos_ta[:, 1:], pos_none + 1)  # the TA token comes first
+
+
+def _randomize_memory_projections(model, seed=4):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.startswith(("memory.proj", "state_window_proj")):
+                p.copy_(torch.randn(p.shape, generator=g) * 0.5)
+
+
+def test_cached_memory_is_one_pass_the_euler_steps_read_and_inference_equals_training(tiny_vae_checkpoints):
+    memories = _memories(tiny_vae_checkpoints)
+    model = _policy(memories["fm_vae_cached"], _vae_for(memories["fm_vae_cached"]))
+    paper = _policy(memories["fm_vae"], _vae_for(memories["fm_vae"]))
+    assert not _copy_shared(model, paper)  # the option adds no parameters: the same weights, the paper's layout
+    for m in (model, paper):
+        _open_gates(m), _randomize_memory_projections(m)
+    batch = _batch()
+    H = model.cfg.horizon
+    x_t, t = torch.randn(2, H, 32, generator=torch.Generator().manual_seed(6)), torch.full((2,), 0.4)
+
+    with torch.no_grad():
+        # training: prefix + memory in one pass; inference: the prefix's cache, then the memory pass over it
+        prefix, p_mask = model.embed_prefix(batch, train=False)
+        front, back = model.context_tokens(batch)
+        cache, memory_mask = model.cache_memory(back, p_mask, 0, prefix=prefix)
+        trained = model.velocity(x_t, t, front, None, p_mask, kv_cache=cache, memory_mask=memory_mask)
+        p_mask2, prefix_cache = model.prefix_cache(batch)
+        cache2, memory_mask2 = model.cache_memory(back, p_mask2, 0, cache=prefix_cache)
+        served = model.velocity(x_t, t, front, None, p_mask2, kv_cache=cache2, memory_mask=memory_mask2)
+    torch.testing.assert_close(served, trained, atol=1e-5, rtol=0)
+    loss, _ = model.train().loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and model.memory.proj.weight.grad.abs().sum() > 0  # the memory is trained
+    model.eval()
+
+    # one call: the prefix, one pass of the 9 memory tokens at the positions after the actions, then 10 Euler
+    # steps of the H action tokens alone
+    calls = []
+    hook = model.joint.register_forward_hook(lambda m, args, kwargs, out: calls.append((args, kwargs)),
+                                             with_kwargs=True)
+    noise = torch.randn(2, H, 32, generator=torch.Generator().manual_seed(5))
+    actions = model.sample_actions(batch, noise=noise)
+    hook.remove()
+    suffix_lengths = [None if a[1] is None else a[1].shape[1] for a, _ in calls]
+    assert suffix_lengths == [None, back.shape[1]] + [H] * model.cfg.flow_steps
+    (_, _, _, memory_pos), _ = calls[1]
+    joint_pos, _ = paper.suffix_layout(None, back, p_mask)
+    assert torch.equal(memory_pos, joint_pos[:, H:])  # the memory tokens keep the paper's positions
+    conds = [kw.get("cond") for _, kw in calls]
+    assert conds[:2] == [None, None] and all(c is not None for c in conds[2:])  # only the actions are timed
+
+    # a different model from the paper's joint attention, and the memory content still steers the actions
+    assert not torch.allclose(actions, paper.sample_actions(batch, noise=noise), atol=1e-4)
+    other = dict(batch, force_history=torch.randn_like(batch["force_history"]) * 3)
+    assert (actions - model.sample_actions(other, noise=noise)).abs().max() > 1e-5
+
+
+def test_memory_attention_config_errors_name_the_field():
+    from fmvla.policy.config import PolicyConfig
+
+    with pytest.raises(ValueError, match="memory.attention: 'lazy'"):
+        PolicyConfig.from_dict({"memory": {"attention": "lazy"}})
+    with pytest.raises(ValueError, match="attention=cached needs memory tokens"):
+        PolicyConfig.from_dict({"memory": {"name": "none", "attention": "cached"}})
+
+
+def test_cached_memory_trains_and_the_loaded_policy_acts(tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs,
+                                                         tmp_path):
+    from fmvla.policy.runtime import load_policy
+    from fmvla.tasks.registry import make_env
+
+    cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "memory.attention=cached",
+                        "trainer.max_steps=2", "data.steps_per_epoch=2")
+    result = run_training(cfg)
+    assert np.isfinite(result["metrics"]["valid/loss"])
+    policy = load_policy(result["last_checkpoint"])
+    assert policy.model.cached_memory  # recorded in the checkpoint
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    chunk = policy.act(env.reset(seed=3))
+    assert chunk.shape == (30, 14) and np.isfinite(chunk).all()
+    env.close()
 
 
 def test_pi_mem_with_one_frame_equals_none_and_history_matters_with_five():
