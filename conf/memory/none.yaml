@@ -19,6 +19,6 @@ force_loss_weight: 0.1
 visual_frames: 1
 visual_stride_s: 1.5
 # joint: the paper's suffix, the memory/state-window tokens attend with the noisy actions in every Euler step.
-# cached (beyond the paper): they attend to the prefix and to each other only, without time conditioning, so
-# one pass per policy call puts them in the KV cache and the Euler steps only read them (lower latency)
+# cached (beyond the paper): they attend to the prefix and to each other only, conditioned on t = 0 at every
+# step, so one pass per policy call puts them in the KV cache and the Euler steps only read them (lower latency)
 attention: joint

@@ -9,8 +9,9 @@ memory tokens take positions after the actions, so the action tokens keep the Ro
 have without memory. New projectors are zero-initialised.
 
 memory.attention=cached (beyond the paper) keeps the memory/state-window tokens out of the denoising loop:
-they attend to the prefix and to each other only and are not time-conditioned, so at inference one expert
-pass per call puts their keys/values in the prefix's KV cache and the Euler steps attend to them there.
+they attend to the prefix and to each other only and are conditioned on t = 0 whatever the step, so at
+inference one expert pass per call puts their keys/values in the prefix's KV cache and the Euler steps
+attend to them there.
 
 Batch keys (fmvla.data.vla_dataset.vla_collate): state (B,16), instruction [str], images (B,V,3,H,W) or
 the pi-MEM history (B,F,V,3,H,W) | object_state (B,D), actions (B,H,A) + action_pad_mask (B,H) for
@@ -213,23 +214,29 @@ class VLAPolicy(nn.Module):
     def cache_memory(self, back: Tensor, prefix_mask: Tensor, n_front: int, *, cache: KVCache | None = None,
                      prefix: Tensor | None = None) -> tuple[KVCache, Tensor]:
         """memory.attention=cached: one expert pass of the memory/state-window tokens, attending to the valid
-        prefix and to each other, not time-conditioned (cond None: plain RMSNorm, ungated residuals). They keep
-        the positions after the actions. -> (K/V cache of prefix + memory, the memory keys' mask (B, n)).
-        Pass the prefix tokens (training: one pass with the prefix) or the prefix's cache (inference)."""
+        prefix and to each other, conditioned on the clean end of the flow (t = 0) rather than the actions' t,
+        so the pass does not depend on the denoising step. They keep the positions after the actions.
+        -> (K/V cache of prefix + memory, the memory keys' mask (B, n)). Pass the prefix tokens (training: one
+        pass with the prefix) or the prefix's cache (inference)."""
         B, n, device = back.shape[0], back.shape[1], back.device
+        # t = 0, not cond None: with the adaRMS gates (zero at init, like the actions') the memory tokens start
+        # as their inputs and open up as training goes; ungated residuals (cond None) trained to a policy that
+        # counted no further than one press (buttons, 3000 steps: experiments/README.md)
+        cond = self.time_condition(torch.zeros(B, device=device))
         start = prefix_mask.sum(dim=1, keepdim=True)
         memory_pos = start + n_front + self.cfg.horizon + torch.arange(n, device=device)[None]
         memory_rows = torch.cat([prefix_mask[:, None, :].expand(B, n, -1),
                                  torch.ones(B, n, n, dtype=torch.bool, device=device)], dim=2)
         back = back.to(self.action_in_proj.weight.dtype)
         if prefix is None:
-            _, _, cache = self.joint(None, back, memory_rows, memory_pos, kv_cache=cache, use_cache=True)
+            _, _, cache = self.joint(None, back, memory_rows, memory_pos, cond=cond, kv_cache=cache, use_cache=True)
         else:
             Lp = prefix_mask.shape[1]
             p_mask, p_pos = self.prefix_attention(prefix_mask)
             mask = torch.cat([torch.cat([p_mask, torch.zeros(B, Lp, n, dtype=torch.bool, device=device)], dim=2),
                               memory_rows], dim=1)
-            _, _, cache = self.joint(prefix, back, mask, torch.cat([p_pos, memory_pos], dim=1), use_cache=True)
+            _, _, cache = self.joint(prefix, back, mask, torch.cat([p_pos, memory_pos], dim=1), cond=cond,
+                                     use_cache=True)
         return cache, torch.ones(B, n, dtype=torch.bool, device=device)
 
     @property

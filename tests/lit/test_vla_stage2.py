@@ -259,11 +259,16 @@ def test_cached_memory_is_one_pass_the_euler_steps_read_and_inference_equals_tra
     joint_pos, _ = paper.suffix_layout(None, back, p_mask)
     assert torch.equal(memory_pos, joint_pos[:, H:])  # the memory tokens keep the paper's positions
     conds = [kw.get("cond") for _, kw in calls]
-    assert conds[:2] == [None, None] and all(c is not None for c in conds[2:])  # only the actions are timed
+    assert conds[0] is None  # the prefix stream has no time condition
+    torch.testing.assert_close(conds[1], model.time_condition(torch.zeros(2)), atol=0, rtol=0)  # memory: t = 0
+    steps = model.cfg.flow_steps
+    for i, cond in enumerate(conds[2:]):  # the Euler steps' own t, from 1 down, as euler_sample computes it
+        torch.testing.assert_close(cond, model.time_condition(torch.full((2,), 1.0 + i * (-1.0 / steps))),
+                                   atol=0, rtol=0)
 
     # a different model from the paper's joint attention, and the memory content still steers the actions
-    assert not torch.allclose(actions, paper.sample_actions(batch, noise=noise), atol=1e-4)
     other = dict(batch, force_history=torch.randn_like(batch["force_history"]) * 3)
+    assert (actions - paper.sample_actions(batch, noise=noise)).abs().max() > 1e-5
     assert (actions - model.sample_actions(other, noise=noise)).abs().max() > 1e-5
 
 
