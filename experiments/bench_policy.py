@@ -544,7 +544,7 @@ def run_breakdown(preset: str, setup: Setup, repeats: int, prefix_repeats: int, 
     with torch.no_grad(), setup.autocast():
         prefix_mask, cache = base.prefix_cache(fm_batch)  # the same prefix (weights, inputs) for every model
         front, back = fm.context_tokens({**fm_batch, "memory_latent": stream.posterior_mean()[None]})
-        memory_cache, memory_mask = cached.cache_memory(back, prefix_mask, 0, cache=cache)
+        memory_cache = cached.cache_memory(None, back, prefix_mask, cache=cache)
     assert front is None and back.shape[1] == fm.memory.num_tokens + 1  # K memory tokens + the state window
 
     def timed(fn):
@@ -562,9 +562,8 @@ def run_breakdown(preset: str, setup: Setup, repeats: int, prefix_repeats: int, 
         "denoise_none": timed(lambda: base.denoise(None, None, prefix_mask, cache, noise)),
         "denoise_joint": timed(lambda: fm.denoise(None, back, prefix_mask, cache, noise)),
         "memory_joint": timed(lambda: memory_tokens(fm)),
-        "denoise_cached": timed(lambda: cached.denoise(None, None, prefix_mask, memory_cache, noise,
-                                                       memory_mask=memory_mask)),
-        "memory_cached": timed(lambda: cached.cache_memory(memory_tokens(cached), prefix_mask, 0, cache=cache)),
+        "denoise_cached": timed(lambda: cached.denoise(None, None, prefix_mask, memory_cache, noise)),
+        "memory_cached": timed(lambda: cached.cache_memory(None, memory_tokens(cached), prefix_mask, cache=cache)),
     }, repeats, warmup, device)
     return Breakdown(preset, pieces, none_cfg.horizon, back.shape[1])
 

@@ -211,20 +211,20 @@ class VLAPolicy(nn.Module):
         mask[:, torch.arange(Lp), torch.arange(Lp)] = True
         return mask, (prefix_mask.long().cumsum(1) - 1).clamp_min(0)
 
-    def cache_memory(self, back: Tensor, prefix_mask: Tensor, n_front: int, *, cache: KVCache | None = None,
-                     prefix: Tensor | None = None) -> tuple[KVCache, Tensor]:
+    def cache_memory(self, front: Tensor | None, back: Tensor, prefix_mask: Tensor, *, cache: KVCache | None = None,
+                     prefix: Tensor | None = None) -> KVCache:
         """memory.attention=cached: one expert pass of the memory/state-window tokens, attending to the valid
         prefix and to each other, conditioned on the clean end of the flow (t = 0) rather than the actions' t,
-        so the pass does not depend on the denoising step. They keep the positions after the actions.
-        -> (K/V cache of prefix + memory, the memory keys' mask (B, n)). Pass the prefix tokens (training: one
-        pass with the prefix) or the prefix's cache (inference)."""
+        so the pass does not depend on the denoising step. They keep the positions `suffix_layout` gives them.
+        -> the K/V cache of prefix + memory. Pass the prefix tokens (training: one pass with the prefix) or the
+        prefix's cache (inference)."""
         B, n, device = back.shape[0], back.shape[1], back.device
         # t = 0, not cond None: with the adaRMS gates (zero at init, like the actions') the memory tokens start
         # as their inputs and open up as training goes; ungated residuals (cond None) trained to a policy that
         # counted no further than one press (buttons, 3000 steps: experiments/README.md)
         cond = self.time_condition(torch.zeros(B, device=device))
-        start = prefix_mask.sum(dim=1, keepdim=True)
-        memory_pos = start + n_front + self.cfg.horizon + torch.arange(n, device=device)[None]
+        positions, n_front = self.suffix_layout(front, back, prefix_mask)
+        memory_pos = positions[:, n_front + self.cfg.horizon:]
         memory_rows = torch.cat([prefix_mask[:, None, :].expand(B, n, -1),
                                  torch.ones(B, n, n, dtype=torch.bool, device=device)], dim=2)
         back = back.to(self.action_in_proj.weight.dtype)
@@ -237,16 +237,16 @@ class VLAPolicy(nn.Module):
                               memory_rows], dim=1)
             _, _, cache = self.joint(prefix, back, mask, torch.cat([p_pos, memory_pos], dim=1), cond=cond,
                                      use_cache=True)
-        return cache, torch.ones(B, n, dtype=torch.bool, device=device)
+        return cache
 
     @property
     def cached_memory(self) -> bool:
         return self.cfg.memory.attention == "cached"
 
     def velocity(self, x_t: Tensor, t: Tensor, front, back, prefix_mask: Tensor, *, prefix: Tensor | None = None,
-                 kv_cache=None, memory_mask: Tensor | None = None) -> Tensor:
-        """Predicted velocity (B, H, target_dim) of the noisy chunk x_t at time t. `memory_mask` (B, n): the
-        cache also holds n memory keys after the prefix's (memory.attention=cached; `back` is then None)."""
+                 kv_cache=None) -> Tensor:
+        """Predicted velocity (B, H, target_dim) of the noisy chunk x_t at time t. A cache longer than the
+        prefix also holds the memory tokens' keys after the prefix's (memory.attention=cached: `back` is None)."""
         B, H = x_t.shape[0], self.cfg.horizon
         tokens = [self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))]
         if front is not None:
@@ -256,16 +256,14 @@ class VLAPolicy(nn.Module):
         suffix = torch.cat(tokens, dim=1)
         Ls, Lp = suffix.shape[1], prefix_mask.shape[1]
         suffix_pos, n_front = self.suffix_layout(front, back, prefix_mask)
-        # suffix attends to the valid prefix (+ cached memory) and to the whole suffix; prefix only to the prefix
-        keys = prefix_mask if memory_mask is None else torch.cat([prefix_mask, memory_mask], dim=1)
-        s_mask = torch.cat([keys[:, None, :].expand(B, Ls, keys.shape[1]),
-                            torch.ones(B, Ls, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
+        # suffix attends to the valid prefix, any cached memory keys and the whole suffix; prefix only to the prefix
+        memory_keys = kv_cache[0][0].shape[2] - Lp if kv_cache else 0
+        s_mask = torch.cat([prefix_mask[:, None, :].expand(B, Ls, Lp),
+                            torch.ones(B, Ls, memory_keys + Ls, dtype=torch.bool, device=x_t.device)], dim=2)
         cond = self.time_condition(t)
         if kv_cache is not None:
             _, out, _ = self.joint(None, suffix, s_mask, suffix_pos, cond=cond, kv_cache=kv_cache)
         else:
-            if memory_mask is not None:
-                raise ValueError("velocity: cached memory keys need kv_cache")
             p_mask, p_pos = self.prefix_attention(prefix_mask)
             p_mask = torch.cat([p_mask, torch.zeros(B, Lp, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
             mask = torch.cat([p_mask, s_mask], dim=1)
@@ -299,8 +297,8 @@ class VLAPolicy(nn.Module):
         prefix, prefix_mask = self.embed_prefix(batch, train=self.training)
         front, back = self.context_tokens(batch)
         if self.cached_memory:  # the same two passes as inference: prefix + memory, then the suffix over their K/V
-            cache, memory_mask = self.cache_memory(back, prefix_mask, 0 if front is None else 1, prefix=prefix)
-            v = self.velocity(x_t, t, front, None, prefix_mask, kv_cache=cache, memory_mask=memory_mask)
+            cache = self.cache_memory(front, back, prefix_mask, prefix=prefix)
+            v = self.velocity(x_t, t, front, None, prefix_mask, kv_cache=cache)
         else:
             v = self.velocity(x_t, t, front, back, prefix_mask, prefix=prefix)
         err = (v - u).pow(2) * weight
@@ -325,12 +323,12 @@ class VLAPolicy(nn.Module):
 
     @torch.no_grad()
     def denoise(self, front: Tensor | None, back: Tensor | None, prefix_mask: Tensor, cache: KVCache, noise: Tensor,
-                num_steps: int | None = None, memory_mask: Tensor | None = None) -> Tensor:
+                num_steps: int | None = None) -> Tensor:
         """Euler steps from `noise` (B, H, target_dim) at t = 1 to the normalised chunk (B, H, action_dim).
-        memory.attention=cached: `back` None, the cache from `cache_memory` and its `memory_mask`."""
+        memory.attention=cached: `back` None and the cache from `cache_memory`."""
 
         def velocity(x, t):
-            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache, memory_mask=memory_mask)
+            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache)
 
         x0 = euler_sample(velocity, noise, num_steps or self.cfg.flow_steps)
         return x0[..., : self.cfg.action_dim]
@@ -340,10 +338,8 @@ class VLAPolicy(nn.Module):
         """Normalised action chunk (B, H, action_dim): the prefix runs once into a KV cache, then Euler steps."""
         prefix_mask, cache = self.prefix_cache(batch)
         front, back = self.context_tokens(batch)
-        memory_mask = None
         if self.cached_memory:
-            cache, memory_mask = self.cache_memory(back, prefix_mask, 0 if front is None else 1, cache=cache)
-            back = None
+            cache, back = self.cache_memory(front, back, prefix_mask, cache=cache), None
         if noise is None:
             noise = torch.randn(prefix_mask.shape[0], self.cfg.horizon, self.target_dim, device=prefix_mask.device)
-        return self.denoise(front, back, prefix_mask, cache, noise, num_steps, memory_mask)
+        return self.denoise(front, back, prefix_mask, cache, noise, num_steps)
