@@ -17,7 +17,10 @@ env:  # kwargs of fmvla.tasks.buttons.ButtonsEnv (everything needed to rebuild t
   camera_width: 64
   render_geoms: collision  # collision geoms painted like the visuals: ~5x faster than visual meshes on CPU
   still_duration_s: 3.0  # success needs the gripper open and the arms still this long (paper: ~3 s)
-  still_speed: 0.02  # m/s: hands slower than this count as still
+  still_radius: 0.004  # m: both hands stay this close to where the still window began (a stopped robot, not a slow one)
+  gravity_compensation: true  # tare the hand's weight below the wrist sensor, as real F/T drivers do (env.wrench_history(tool_weight=True): uncompensated)
+  force_limit: 70.0  # N of contact force on either wrist, held for force_limit_window_s: protective stop (failure "force_limit"); null: off
+  force_limit_window_s: 0.15
   end_on_failure: true  # stop an episode as soon as it cannot succeed any more (e.g. overcount)
   init_joint_noise: 0.02  # rad, std of the initial joint perturbation
   targets: [1, 2, 3]
@@ -28,7 +31,7 @@ env:  # kwargs of fmvla.tasks.buttons.ButtonsEnv (everything needed to rebuild t
 
 expert:  # fmvla.tasks.buttons_expert.ButtonsExpertConfig: ranges are drawn per episode or per press
   start_delay_s: [0.2, 4.0]  # wide, so elapsed time at the hover does not tell the press count
-  hover_height: [0.035, 0.07]
+  hover_height: [0.008, 0.011]  # m, grip site above the cap (fingertips 2.5-5.5 mm above it): a press moves the hand ~1.5-2 cm, so the count is in the wrench, not the joints
   hover_dwell_s: [0.3, 3.0]
   descent_speed: [0.05, 0.12]
   extra_depth: [0.002, 0.005]

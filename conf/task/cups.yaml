@@ -17,7 +17,10 @@ env:  # kwargs of fmvla.tasks.cups.CupsEnv (everything needed to rebuild the env
   camera_width: 64
   render_geoms: collision  # collision geoms painted like the visuals: ~5x faster than visual meshes on CPU
   still_duration_s: 3.0  # the episode ends once the right gripper is open and both arms still this long
-  still_speed: 0.02  # m/s: hands slower than this count as still
+  still_radius: 0.004  # m: both hands stay this close to where the still window began (a stopped robot, not a slow one)
+  gravity_compensation: true  # tare the hand's weight below the wrist sensor, as real F/T drivers do (env.wrench_history(tool_weight=True): uncompensated)
+  force_limit: 70.0  # N of contact force on either wrist, held for force_limit_window_s: protective stop (failure "force_limit"); null: off
+  force_limit_window_s: 0.15
   end_on_failure: true  # stop an episode as soon as it cannot succeed any more (re-inspection, a drop)
   init_joint_noise: 0.02  # rad, std of the initial joint perturbation
   front_x_range: [-0.18, -0.13]  # m, the front cup's centre (robots at -x); the left arm reaches x <= ~0

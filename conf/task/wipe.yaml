@@ -17,7 +17,10 @@ env:  # kwargs of fmvla.tasks.wipe.WipeEnv
   camera_width: 64
   render_geoms: collision
   still_duration_s: 3.0
-  still_speed: 0.02
+  still_radius: 0.004  # m: both hands stay this close to where the still window began (a stopped robot, not a slow one)
+  gravity_compensation: true  # tare the hand's weight below the wrist sensor, as real F/T drivers do (env.wrench_history(tool_weight=True): uncompensated)
+  force_limit: 70.0  # N of contact force on either wrist, held for force_limit_window_s: protective stop (failure "force_limit"); null: off
+  force_limit_window_s: 0.15
   end_on_failure: true
   init_joint_noise: 0.02
   targets: [1, 2, 3]

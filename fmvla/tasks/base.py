@@ -64,12 +64,14 @@ class BimanualWrenchEnv(TwoArmEnv):
         camera_width: int = 64,
         render_geoms: str = "visual",
         still_duration_s: float = 3.0,
-        still_speed: float = 0.02,
+        still_radius: float = 0.004,
         gripper_open_threshold: float = 0.8,
-        gripper_closed_threshold: float = 0.5,
         end_on_failure: bool = True,
         init_joint_noise: float = 0.02,
         osc_kp: float = 150.0,
+        gravity_compensation: bool = True,
+        force_limit: float | None = 70.0,
+        force_limit_window_s: float = 0.15,
         **task_kwargs,
     ):
         if task_kwargs:
@@ -91,6 +93,12 @@ class BimanualWrenchEnv(TwoArmEnv):
             raise ValueError(f"cameras: unknown {sorted(unknown_cams)}; valid: {sorted(CAMERAS)}")
         if render_geoms not in ("visual", "collision"):
             raise ValueError(f"render_geoms must be 'visual' or 'collision', got {render_geoms!r}")
+        if not still_radius > 0:
+            raise ValueError(f"still_radius must be > 0 m, got {still_radius}")
+        if force_limit is not None and not force_limit > 0:
+            raise ValueError(f"force_limit must be > 0 N or null (off), got {force_limit}")
+        if not force_limit_window_s > 0:
+            raise ValueError(f"force_limit_window_s must be > 0 s, got {force_limit_window_s}")
 
         self.wrench_freq = float(wrench_freq)
         self.horizon_s = float(horizon_s)
@@ -99,9 +107,11 @@ class BimanualWrenchEnv(TwoArmEnv):
         self.camera_keys = tuple(cameras) if render else ()
         self.camera_height, self.camera_width = int(camera_height), int(camera_width)
         self.still_duration_s = float(still_duration_s)
-        self.still_speed = float(still_speed)
+        self.still_radius = float(still_radius)
+        self.gravity_compensation = bool(gravity_compensation)
+        self.force_limit = None if force_limit is None else float(force_limit)
+        self._force_window = max(1, int(round(force_limit_window_s * wrench_freq)))
         self.gripper_open_threshold = float(gripper_open_threshold)
-        self.gripper_closed_threshold = float(gripper_closed_threshold)
         self.end_on_failure = bool(end_on_failure)
         self._substeps_per_sample = int(round(per_sample))
         self._noise = WrenchNoise.from_dict(wrench_noise)
@@ -225,6 +235,7 @@ class BimanualWrenchEnv(TwoArmEnv):
         super()._setup_references()
         model = self.sim.model
         self._sensor_slices = {}
+        self._sensor_site = {}
         for arm, robot in zip(ARMS, self.robots):
             gripper = robot.gripper["right"]  # each Panda's single arm is called "right" by robosuite
             slices = []
@@ -233,6 +244,8 @@ class BimanualWrenchEnv(TwoArmEnv):
                 adr = int(model.sensor_adr[sid])
                 slices.append(slice(adr, adr + 3))
             self._sensor_slices[arm] = slices
+            site = int(model.sensor_objid[model.sensor_name2id(gripper.important_sensors["force_ee"])])
+            self._sensor_site[arm] = (site, int(model.site_bodyid[site]))
         self._eef_site = {arm: robot.eef_site_id["right"] for arm, robot in zip(ARMS, self.robots)}
         self._arm_qpos = [robot._ref_joint_pos_indexes for robot in self.robots]
         self._finger_qpos = [robot._ref_gripper_joint_pos_indexes["right"] for robot in self.robots]
@@ -253,7 +266,10 @@ class BimanualWrenchEnv(TwoArmEnv):
             self.target = int(target)
         else:
             self.target = self.target_for_seed(seed) if seed is not None else self._sample_target(self.rng)
-        self.layout = copy.deepcopy(layout) if layout is not None else self._sample_layout(self.rng)
+        # The layout is drawn even when a stored one replaces it, so the draws after it (the initial joint
+        # noise, the sensor noise) are the same as in the episode being rebuilt.
+        drawn = self._sample_layout(self.rng)
+        self.layout = copy.deepcopy(layout) if layout is not None else drawn
         self._noise_rng = np.random.default_rng(self.rng.integers(2**63))
         return super().reset()
 
@@ -267,7 +283,8 @@ class BimanualWrenchEnv(TwoArmEnv):
         self.sim.forward()
         self._substep = 0
         self._still_steps = 0
-        self._last_hands = np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
+        self._still_anchor = self._hand_positions()
+        self.peak_force = {arm: 0.0 for arm in ARMS}  # N, the largest force held over the limit's window
         self._last_obs_sample = -1
         self.outcome = None  # (success, reason) once the episode is over
         self._reset_task()
@@ -289,7 +306,19 @@ class BimanualWrenchEnv(TwoArmEnv):
     def _record_wrench(self):
         data = self.sim.data.sensordata
         readings = {arm: np.concatenate([data[f], data[t]]) for arm, (f, t) in self._sensor_slices.items()}
-        self._wrench.append(readings)
+        tool = {arm: self._tool_gravity_reading(arm) for arm in ARMS} if self.gravity_compensation else None
+        self._wrench.append(readings, tool)
+
+    def _tool_gravity_reading(self, arm: str) -> np.ndarray:
+        """What the wrist sensor reads from the weight of the hand below it at its current pose (force,
+        torque in the sensor frame). A real F/T driver tares this with the tool's mass and centre of mass;
+        MuJoCo's force sensor reports minus the gravity wrench of the sensor body's subtree."""
+        model, data = self.sim.model._model, self.sim.data._data
+        site, body = self._sensor_site[arm]
+        weight = model.opt.gravity * model.body_subtreemass[body]
+        rot = data.site_xmat[site].reshape(3, 3)
+        lever = data.subtree_com[body] - data.site_xpos[site]
+        return -np.concatenate([rot.T @ weight, rot.T @ np.cross(lever, weight)])
 
     def _post_action(self, action):
         reward, done, info = super()._post_action(action)
@@ -298,6 +327,8 @@ class BimanualWrenchEnv(TwoArmEnv):
         over, success, reason = self._task_outcome(settled)
         if reason is not None and not over and self.end_on_failure:
             over = True  # an unrecoverable failure (e.g. overcount): stop early
+        if self._force_limit_exceeded():
+            over, success, reason = True, False, "force_limit"  # a real arm's protective stop
         if not over and self.timestep >= self.horizon:
             over, success, reason = True, False, reason or "timeout"
         if over:
@@ -313,17 +344,33 @@ class BimanualWrenchEnv(TwoArmEnv):
         )
         return float(success) if over else 0.0, self.done, info
 
+    def _hand_positions(self) -> np.ndarray:
+        return np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
+
     def _update_stillness(self) -> bool:
-        """Gripper(s) open and both hands still for `still_duration_s` once the task has started."""
-        opening = self.gripper_openings()
-        hands = np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
-        speed = np.linalg.norm(hands - self._last_hands, axis=1).max() * self.control_freq
-        self._last_hands = hands
-        if self._task_started() and opening[0] >= self.gripper_open_threshold and speed < self.still_speed:
+        """The right gripper open and both hands within `still_radius` of where they were when the still
+        window began, for `still_duration_s`, once the task has started: a stopped robot, not a slow one
+        (a hand creeping at 1 cm/s leaves a 4 mm radius in under half a second)."""
+        hands = self._hand_positions()
+        drift = np.linalg.norm(hands - self._still_anchor, axis=1).max()
+        open_ = self.gripper_openings()[0] >= self.gripper_open_threshold
+        if self._task_started() and open_ and drift <= self.still_radius:
             self._still_steps += 1
         else:
             self._still_steps = 0
+            self._still_anchor = hands
         return self._still_steps >= round(self.still_duration_s * self.control_freq)
+
+    def _force_limit_exceeded(self) -> bool:
+        """Either wrist's contact force (noise-free, tool weight tared) above `force_limit` for every sample
+        of the last `force_limit_window_s`: a sustained push, not an impact transient."""
+        n = self._force_window
+        if self._wrench.count < n:
+            return False
+        for arm in ARMS:
+            held = float(np.linalg.norm(self._wrench.history(arm, clean=True)[-n:, :3], axis=1).min())
+            self.peak_force[arm] = max(self.peak_force[arm], held)
+        return self.force_limit is not None and max(self.peak_force.values()) > self.force_limit
 
     # ----------------------------------------------------------------- observations
     @property
@@ -350,8 +397,10 @@ class BimanualWrenchEnv(TwoArmEnv):
         img = self.sim.render(camera_name=CAMERAS[key], height=h, width=w, depth=False)
         return np.ascontiguousarray(img[::-1])  # MuJoCo renders bottom-up; store top-down (OpenCV)
 
-    def wrench_history(self, arm: str = "right", clean: bool = False) -> np.ndarray:
-        return self._wrench.history(arm, clean)
+    def wrench_history(self, arm: str = "right", clean: bool = False, tool_weight: bool = False) -> np.ndarray:
+        """The wrist's samples so far, (count, 6). `tool_weight=True` adds back the hand's weight that
+        gravity compensation tared (the uncompensated sensor stream); a copy then, else a view."""
+        return self._wrench.history(arm, clean, with_tool=tool_weight)
 
     def wrench_times(self) -> np.ndarray:
         return self._wrench.times()
@@ -379,7 +428,13 @@ class BimanualWrenchEnv(TwoArmEnv):
 
     # ----------------------------------------------------------------- stored episodes
     def set_flat_state(self, state: np.ndarray) -> None:
-        """Restore a stored flattened MuJoCo state (after a reset with the episode's layout)."""
+        """Restore a stored flattened MuJoCo state (after a reset with the episode's layout).
+
+        It restores time, positions and velocities, hence observations and images, exactly. It does not
+        restore the actuator commands or the contact solver's warm start, and the wrist sensors read the
+        constraint forces these produce, so the wrench at a restored instant can differ from the stored
+        sample by a few newtons. To get the stored wrench back, replay the episode: reset with its seed,
+        target and layout and step its actions (tests/tasks/test_task_rules.py)."""
         self.sim.set_state_from_flattened(np.asarray(state, dtype=np.float64))
         self.sim.forward()
 

@@ -5,6 +5,10 @@ passes `click_depth`; the detector then waits until the cap rises above `rearm_d
 click again (hysteresis), so a soft tap or chatter at the bottom never counts twice. Depth and the
 click counter are hidden internals: observations carry only the button's pose, which is the same
 after every press, so only the wrench history tells how many presses were made.
+
+The task is one-handed, as in the paper: a click counts when the right hand is on the cap. A click
+made by anything else (the left arm) ends the episode as `wrong_hand`, and the episode can only
+settle as finished after the right hand has pushed the cap (at least to the re-arm depth).
 """
 
 from __future__ import annotations
@@ -60,6 +64,10 @@ class ButtonsEnv(BimanualWrenchEnv):
         model = self.sim.model
         self._button_body = model.body_name2id(self.button.root_body)
         self._press_qpos = model.get_joint_qpos_addr(self.button.naming_prefix + "press")
+        self._cap_geoms = np.array([model.geom_name2id(self.button.naming_prefix + "cap")])
+        # every geom of the right robot (arm links and gripper): what may press the cap
+        right_root = model.body_name2id(self.robots[0].robot_model.root_body)
+        self._right_geoms = np.flatnonzero(model.body_rootid[model.geom_bodyid] == right_root)
 
     def _sample_layout(self, rng):
         return {"button_pos": [float(rng.uniform(*self.button_x_range)), float(rng.uniform(*self.button_y_range)),
@@ -71,9 +79,10 @@ class ButtonsEnv(BimanualWrenchEnv):
     # ---------------------------------------------------------------- events
     def _reset_task(self):
         self.click_times: list[float] = []
+        self.other_clicks = 0  # clicks without the right hand on the cap
+        self._right_pressed = False  # the right hand has pushed the cap past the re-arm depth
         self._armed = True
         self.max_depth = 0.0
-        self._gripper_was_closed = False
 
     def button_depth(self) -> float:
         """How far the cap is pushed in (m). Hidden internal: never part of the observation."""
@@ -87,10 +96,22 @@ class ButtonsEnv(BimanualWrenchEnv):
         depth = self.button_depth()
         self.max_depth = max(self.max_depth, depth)
         if self._armed and depth >= self.click_depth:
-            self.click_times.append(self.episode_time)
+            if self._right_hand_on_cap():
+                self.click_times.append(self.episode_time)
+            else:
+                self.other_clicks += 1
             self._armed = False
         elif not self._armed and depth <= self.rearm_depth:
             self._armed = True
+        if not self._right_pressed and depth > self.rearm_depth:
+            self._right_pressed = self._right_hand_on_cap()
+
+    def _right_hand_on_cap(self) -> bool:
+        contact = self.sim.data.contact
+        n = self.sim.data.ncon
+        g1, g2 = contact.geom1[:n], contact.geom2[:n]
+        cap1, cap2 = np.isin(g1, self._cap_geoms), np.isin(g2, self._cap_geoms)
+        return bool(np.any((cap1 & np.isin(g2, self._right_geoms)) | (cap2 & np.isin(g1, self._right_geoms))))
 
     def task_event_counts(self):
         return {"click": len(self.click_times)}
@@ -106,15 +127,14 @@ class ButtonsEnv(BimanualWrenchEnv):
         return button_instruction(self.target)
 
     # ---------------------------------------------------------------- outcome
-    def _task_step(self):
-        self._gripper_was_closed |= bool(self.gripper_openings()[0] < self.gripper_closed_threshold)
-
     def _task_started(self):
-        # Standing still with an open gripper only means "done" after the gripper was closed to press.
-        return self._gripper_was_closed
+        # Standing still with an open gripper only means "done" after the right hand has pressed.
+        return self._right_pressed
 
     def _task_outcome(self, settled):
         clicks = len(self.click_times)
+        if self.other_clicks:
+            return False, False, "wrong_hand"
         if clicks > self.target:
             return False, False, "overcount"
         if settled:

@@ -19,7 +19,9 @@ from fmvla.utils import dataclass_from_dict
 @dataclass(frozen=True)
 class ButtonsExpertConfig:
     start_delay_s: tuple[float, float] = (0.2, 4.0)
-    hover_height: tuple[float, float] = (0.035, 0.07)  # m above the cap's top, one draw per episode
+    # m of the grip site above the cap's top, one draw per episode; the closed fingertips reach ~5.5 mm below
+    # the grip site, so they hover 2.5-5.5 mm above the cap and a press moves the hand ~1.5-2 cm
+    hover_height: tuple[float, float] = (0.008, 0.011)
     hover_dwell_s: tuple[float, float] = (0.3, 3.0)  # each time at the hover
     descent_speed: tuple[float, float] = (0.05, 0.12)  # m/s, one draw per press
     extra_depth: tuple[float, float] = (0.002, 0.005)  # m past the click depth, one draw per press

@@ -89,6 +89,8 @@ def _quat_mul(a, b):
 class WipeEnv(BimanualWrenchEnv):
     task_name = "wipe"
     SPONGE_HALF = (0.03, 0.022, 0.022)  # m
+    SPONGE_GRASP_OPENING = 2 * SPONGE_HALF[0] / 0.08  # gripper opening with the pads on its long sides
+    GRASP_OPENING_TOLERANCE = 0.06  # of the opening (~5 mm of finger span): squeeze and soft contact
 
     def __init__(
         self,
@@ -271,17 +273,27 @@ class WipeEnv(BimanualWrenchEnv):
         data.eq_active[self._grasp_weld] = 1 if on else 0
         self.welded = on
 
+    def fingers_close_on_sponge(self) -> bool:
+        """A real grasp: both pads touch the sponge, the fingers stopped near its width (not closed on
+        nothing, not merely resting open on it), and the fingertips between its faces (below its top,
+        inside its footprint), so a closed hand pushing the sponge stays a push."""
+        opening = self.gripper_openings()[0]
+        if abs(opening - self.SPONGE_GRASP_OPENING) > self.GRASP_OPENING_TOLERANCE or not self.sponge_grasped():
+            return False
+        data = self.sim.data
+        rot = data.body_xmat[self._sponge_body].reshape(3, 3)
+        tip = rot.T @ (data.site_xpos[self._eef_site["right"]] - data.body_xpos[self._sponge_body])
+        return bool(np.all(np.abs(tip) < self.SPONGE_HALF))
+
     def _task_step(self):
         opening = self.gripper_openings()[0]
-        width = 2 * self.SPONGE_HALF[0] / 0.08  # the fingers (closing along world x) squeeze its long sides
-        if not self.welded and self.sponge_grasped() and opening < width + 0.02:
+        if not self.welded and self.fingers_close_on_sponge():
             self._set_grasp_weld(True)
-        elif self.welded and opening > width + 0.08:
+        elif self.welded and opening > self.SPONGE_GRASP_OPENING + 0.08:
             self._set_grasp_weld(False)  # the fingers opened: let go
         self._was_grasped |= self.welded
-        # Letting go anywhere but over the bowl drops the sponge (a release in the bowl is judged by
-        # the round count when the robot settles).
-        if self._was_grasped and not self.welded and len(self.round_times) < self.target:
+        # Letting go anywhere but over the bowl drops the sponge, before the N-th round or after it.
+        if self._was_grasped and not self.welded:
             off = self.sponge_pos()[:2] - self.bowl_center()[:2]
             self.dropped |= bool(np.linalg.norm(off) > self.bowl.rim_radius)
 

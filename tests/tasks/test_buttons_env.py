@@ -64,8 +64,9 @@ def test_wrench_is_sampled_at_exactly_100hz_and_aligned_to_steps(buttons_env):
     assert clean.shape == (1 + 5 * steps, 6)
     np.testing.assert_allclose(np.diff(env.wrench_times()), 0.01, atol=1e-12)
     assert obs["wrench_index"] == 5 * steps and env.wrench_times()[-1] == pytest.approx(obs["time"])
-    # The newest sample is the sensor reading of exactly the observed state.
-    last = clean[-1].copy()
+    # The newest sample is the sensor reading of exactly the observed state (the tared hand weight added
+    # back gives MuJoCo's raw reading).
+    last = env.wrench_history("right", clean=True, tool_weight=True)[-1].copy()
     env.set_flat_state(env.flat_state())
     data = env.sim.data.sensordata
     f, t = env._sensor_slices["right"]
