@@ -1,7 +1,9 @@
 """Measure a scripted expert's success rate over a range of seeds (the issue target: >= 98%).
 
     python experiments/expert_success.py --task buttons --episodes 100 --workers 2
-Prints the success rate, per-target breakdown, failure reasons and episode-length statistics.
+Prints the success rate, per-target breakdown, failure reasons, episode-length statistics and the
+peak wrist force (the largest contact force held over the env's force-limit window, and the largest
+single 100 Hz sample, both tool-weight tared and noise-free) against the env's protective force limit.
 """
 
 from __future__ import annotations
@@ -30,8 +32,10 @@ def _episode(seed):
 
     ep = record_expert_episode(_ENV["env"], task=_ENV["task"], seed=seed, env_kwargs=_ENV["env_kwargs"],
                                expert_config=_ENV["expert"])
+    env = _ENV["env"]
+    sample_peak = max(float(np.linalg.norm(ep.wrench_clean[arm][:, :3], axis=1).max()) for arm in ep.wrench_clean)
     return (seed, ep.target, ep.success, ep.failure_reason, ep.info["duration_s"], ep.info["final_events"],
-            ep.info["phases"])
+            ep.info["phases"], max(env.peak_force.values()), sample_peak)
 
 
 def time_leak(results, bin_s: float = 1.0) -> tuple[float, float, int]:
@@ -93,6 +97,12 @@ def main():
     print(f"  failures: {dict(reasons) or 'none'}" + "".join(
         f"\n    seed {r[0]}: {r[3]} (target {r[1]}, events {r[5]})" for r in results if not r[2]))
     print(f"  episode length: mean {durations.mean():.1f} s, min {durations.min():.1f} s, max {durations.max():.1f} s")
+    held = np.array([r[7] for r in results])
+    sample = np.array([r[8] for r in results])
+    limit = env_kwargs.get("force_limit")
+    print(f"  peak wrist force held over {env_kwargs.get('force_limit_window_s')} s: median {np.median(held):.1f} N, "
+          f"max {held.max():.1f} N (limit {limit} N); largest single sample: median {np.median(sample):.1f} N, "
+          f"max {sample.max():.1f} N (impacts)")
     leak, chance, n = time_leak(results)
     print(f"  elapsed-time leak at the same-looking waypoints: {100 * leak:.1f}% of held-out waypoints' "
           f"event count guessed from elapsed time alone (majority-class baseline {100 * chance:.1f}%, {n} waypoints)")
