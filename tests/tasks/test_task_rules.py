@@ -59,7 +59,7 @@ def drive(env, right_of_step, left_of_step, steps):
 
 # ----------------------------------------------------------------------------------- replay
 @pytest.mark.slow
-@pytest.mark.parametrize("task, seed", [("buttons", 3), ("wipe", 4), ("cups", 5)])
+@pytest.mark.parametrize("task, seed", [("buttons", 3), ("wipe", 3), ("cups", 4)])  # N = 1, 1, front: short
 def test_replaying_a_demo_from_its_stored_seed_target_and_layout_rebuilds_it_exactly(task, seed):
     env_kwargs, expert_cfg = kwargs_of(task)
     recorder = make_env(task, **env_kwargs)
