@@ -23,6 +23,9 @@ _ENV = {}
 
 def _init(task, env_kwargs, expert_cfg):
     from fmvla.tasks.registry import make_env
+    from fmvla.utils import exit_with_parent
+
+    exit_with_parent()
 
     _ENV.update(task=task, env=make_env(task, **env_kwargs), env_kwargs=env_kwargs, expert=expert_cfg)
 

@@ -15,3 +15,21 @@ def dataclass_from_dict(cls, cfg: dict | None, where: str):
     if unknown:
         raise ValueError(f"{where}: unknown keys {sorted(unknown)}; valid: {sorted(fields)}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+
+
+def exit_with_parent(poll_s: float = 0.5) -> None:
+    """Make this worker process exit as soon as the process that started it dies (e.g. `kill -9` of
+    the parent): a daemon thread watches the parent pid. Without it a pool worker keeps running, writes
+    more files and then blocks for good on a pipe nobody reads."""
+    import os
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()

@@ -32,6 +32,8 @@ from torchmetrics import Metric
 from torchmetrics.aggregation import MeanMetric, SumMetric
 from tqdm.auto import tqdm
 
+from fmvla.utils import exit_with_parent
+
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
 VIDEO_CAMERA = "head"
 VIDEO_SIZE = 128  # px; lowdim policies render no camera themselves, so videos need not be as small as rgb inputs
@@ -319,6 +321,7 @@ def _write_media(env, state: dict, job: dict, frames: list, record: dict) -> dic
 # ----------------------------------------------------------------------------- the worker pool
 def _worker_main(conn, init_fn, init_args, run_fn) -> None:
     """Worker loop: init once, then run each job the parent sends (None: stop)."""
+    exit_with_parent()  # also mid-trial, not only when blocked on the pipe
     try:
         state, init_error = init_fn(*init_args), None
     except Exception as e:

@@ -94,6 +94,59 @@ def test_resume_after_killed_run_keeps_finished_episodes(tmp_path, buttons_env_k
     assert seeds[: len(kept)] == sorted(int(n[5:14]) for n in kept)
 
 
+def _descendants(pid: int) -> set[int]:
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_generation_workers_exit_when_the_parent_is_killed(tmp_path):
+    """kill -9 of generate.py alone (not its group): its pool workers must not live on."""
+    out = tmp_path / "buttons.hdf5"
+    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=6", "workers=2", f"out={out}",
+           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    workers: set[int] = set()
+    while time.monotonic() < deadline and len(workers) < 2:
+        assert proc.poll() is None, proc.stderr.read().decode()
+        workers = {p for p in _descendants(proc.pid)
+                   if "spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes().decode(errors="replace")}
+        time.sleep(0.2)
+    assert len(workers) >= 2, "the pool workers never started"
+    time.sleep(3.0)  # let them build their envs and start an episode
+    everyone = _descendants(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in everyone):
+        time.sleep(0.2)
+    left = [p for p in everyone if _alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    assert not left, f"processes of the killed run still running: {left}"
+    assert not out.exists()
+
+
 def test_rerendered_images_equal_live_rendered(buttons_env_kwargs):
     kwargs = render_env_kwargs(dict(buttons_env_kwargs, horizon_s=0.6), height=48, width=48)
     env = make_env("buttons", **kwargs)
