@@ -74,9 +74,15 @@ class VLADataModule(L.LightningDataModule):
                  horizon: int = 30, data_dir: str = "data", tasks=("buttons",), files=None,
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
-                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False):
+                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
+        if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
+            for path in self.paths:
+                held = store.file_task(path)
+                if held != task:
+                    raise ValueError(f"data: {path} holds task '{held}' but the run's task={task} (whose env "
+                                     f"settings the evaluation uses); pass task={held}, or data of task {task}")
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),

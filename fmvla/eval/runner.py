@@ -333,7 +333,7 @@ def _worker_main(conn, init_fn, init_args, run_fn) -> None:
             return
         if job is None:
             return
-        conn.send(("fail", init_error) if init_error else ("ok", run_fn(state, job)))
+        conn.send(("init_error", init_error) if init_error else ("ok", run_fn(state, job)))
 
 
 class _Slot:
@@ -351,7 +351,7 @@ class _Slot:
         self.conn.send(job)
 
     def reply(self):
-        """('ok', result) / ('fail', reason) when a reply is waiting, ('crash', reason) when the worker died."""
+        """('ok', result) or ('init_error', reason) when a reply is waiting, ('crash', reason) when the worker died."""
         if self.conn.poll():
             try:
                 return self.conn.recv()
@@ -390,6 +390,8 @@ def run_pool(jobs: list, workers: int, init_fn, init_args: tuple, run_fn, on_don
                 reply = slot.reply()
                 if reply is None:
                     continue
+                if reply[0] == "init_error":  # e.g. the env cannot be built: no trial can run, so none is counted
+                    raise RuntimeError(f"evaluation: a worker could not start: {reply[1]}")
                 job, slot.job = slot.job, None
                 on_done(job, *reply, time.monotonic() - slot.since)
                 if reply[0] == "crash":  # a fresh worker takes the dead one's place

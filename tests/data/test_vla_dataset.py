@@ -309,3 +309,14 @@ def test_config_and_normaliser_mismatches_are_refused(tiny_dataset, norms):
         make(tiny_dataset[0], {k: v for k, v in norms.items() if k != "joint_history"}, {"state_history"})
     with pytest.raises(ValueError, match="normalizer 'wrench' has \\(6,\\) channels"):
         make(tiny_dataset[0], norms, {"force_history"}, arms=("right", "left"))
+
+
+def test_stage2_data_of_another_task_is_refused_at_start(tiny_dataset):
+    """task=wipe with buttons data used to train, then evaluate every trial in a broken env (0%)."""
+    from fmvla.data.vla_datamodule import VLADataModule
+
+    memory = {"name": "none", "encoder": "none"}
+    with pytest.raises(ValueError, match=r"buttons.hdf5 holds task 'buttons' but the run's task=wipe"):
+        VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])], task="wipe")
+    same = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])], task="buttons")
+    assert same.paths == [tiny_dataset[0]]

@@ -153,6 +153,21 @@ def test_a_dying_worker_fails_only_the_trial_it_held():
     assert {j: done[j] for j in (0, 2, 3)} == {0: ("ok", "ok0"), 2: ("ok", "ok2"), 3: ("ok", "ok3")}
 
 
+def _broken_init(tag):
+    raise TypeError("ButtonsEnv: unknown env options ['rim_zone']")
+
+
+def test_workers_that_cannot_start_stop_the_evaluation_instead_of_failing_trials():
+    """An env that cannot be built used to fail every trial with rc 0: a plausible 0% row in a sweep."""
+    from fmvla.eval.runner import run_pool
+
+    done = {}
+    with pytest.raises(RuntimeError, match="could not start: .*unknown env options \\['rim_zone'\\]"):
+        run_pool([0, 1, 2], 2, _broken_init, ("x",), _crash_run,
+                 lambda job, status, payload, wall_s: done.setdefault(job, status))
+    assert done == {}  # no trial was counted
+
+
 # ----------------------------------------------------------------------------- training integration
 def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, tiny_vae_checkpoints, tmp_path):
     from fmvla.training import run_training
