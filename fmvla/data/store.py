@@ -440,7 +440,14 @@ def _check_cols(path: Path, demo: str, key: str, ds, cols: int) -> None:
         raise DatasetError(f"{path}: {demo} '{key}' has shape {ds.shape}, expected (*, {cols})")
 
 
-def _check_finite(path: Path, demo: str, key: str, arr: np.ndarray) -> None:
+def check_finite(path: Path, demo: str, key: str, ds) -> None:
+    """A float array with no NaN/inf; the dtype is checked first (a string or integer array is named, not
+    a TypeError from isfinite)."""
+    if ds.dtype.kind != "f":
+        raise DatasetError(f"{path}: {demo} '{key}' has dtype {ds.dtype}, expected floating point (float32)")
+    arr = ds[()]
+    if arr.ndim == 0 or arr.shape[0] == 0:
+        return
     bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
     if bad.any():
         idx = int(np.flatnonzero(bad)[0])
@@ -457,8 +464,8 @@ def _check_wrench(path: Path, demo: str, g: h5py.Group, T: int) -> int:
     for key in keys:
         _check_cols(path, demo, key, g[key], WRENCH_DIM)
         _check_len(path, demo, key, g[key], N, "wrench samples")
-        _check_finite(path, demo, key, g[key][()])
-    _check_finite(path, demo, "wrench/time", g["wrench/time"][()])
+        check_finite(path, demo, key, g[key])
+    check_finite(path, demo, "wrench/time", g["wrench/time"])
     index = g["wrench/obs_index"]
     _check_len(path, demo, "wrench/obs_index", index, T, "steps")
     idx = index[()]
@@ -475,6 +482,8 @@ def _check_obs(path: Path, demo: str, g: h5py.Group, T: int) -> dict[str, tuple]
     for key, ds in g["obs"].items():
         _check_len(path, demo, f"obs/{key}", ds, T, "steps")
         shapes[key] = (tuple(ds.shape[1:]), ds.dtype)  # images: shape and dtype only, never read
+        if not _is_image(ds.dtype, ds.ndim):  # what Stage 2 reads as numbers must be numbers
+            check_finite(path, demo, f"obs/{key}", ds)
     _check_cols(path, demo, "obs/joint_state", g["obs/joint_state"], JOINT_STATE_DIM)
     if g["obs/time"].ndim != 1:
         raise DatasetError(f"{path}: {demo} 'obs/time' has shape {g['obs/time'].shape}, expected ({T},)")
@@ -504,7 +513,7 @@ def _check_demo(path: Path, demo: str, g: h5py.Group) -> dict:
     T = actions.shape[0]
     if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != T:
         raise DatasetError(f"{path}: {demo} attr num_samples={g.attrs['num_samples']} but 'actions' has {T}")
-    _check_finite(path, demo, "actions", actions[()])
+    check_finite(path, demo, "actions", actions)
     _check_len(path, demo, "states", g["states"], T, "steps")
     return {
         "T": T,

@@ -271,7 +271,7 @@ def _object_state(f: h5py.File, path: str, demo: str, hand_relative: bool) -> np
     arrays = {}
     for k in LOWDIM_KEYS:
         x = g[f"obs/{k}"][()].astype(np.float64)
-        store._check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
+        store.check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
         arrays[k] = x.reshape(len(x), -1)  # one flat vector per step
     try:
         return lowdim_observation(arrays, hand_relative)

@@ -196,6 +196,31 @@ def test_corrupt_and_incomplete_files_get_clear_errors(tiny_dataset, tmp_path, c
         store.validate_dataset(tmp_path / "nope.hdf5")
 
 
+@pytest.mark.parametrize("key, value, error", [
+    ("actions", lambda a: np.full(a.shape, b"x", dtype="S1"), r"'actions' has dtype \|S1, expected floating point"),
+    ("actions", lambda a: a.astype(np.int64), r"'actions' has dtype int64, expected floating point"),
+    ("wrench/right", lambda a: a.astype(np.int32), r"'wrench/right' has dtype int32"),
+    ("obs/joint_state", lambda a: np.where(np.arange(len(a))[:, None] == 4, np.nan, a),
+     r"'obs/joint_state' has a non-finite value at sample 4"),
+    ("obs/object_state", lambda a: np.where(np.arange(len(a))[:, None] == 2, np.inf, a),
+     r"'obs/object_state' has a non-finite value at sample 2"),
+])
+def test_wrong_dtypes_and_non_finite_observations_are_named(tiny_dataset, tmp_path, capsys, key, value, error):
+    """A string array used to crash the validator with a raw TypeError; NaN observations passed inspect
+    and were only caught by Stage 2."""
+    out, _ = tiny_dataset
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(Path(out).read_bytes())
+    with h5py.File(bad, "r+") as f:
+        arr = f[f"data/demo_1/{key}"][()]
+        del f[f"data/demo_1/{key}"]
+        f[f"data/demo_1/{key}"] = value(arr)
+    with pytest.raises(store.DatasetError, match=r"bad\.hdf5: demo_1 " + error):
+        store.validate_dataset(bad)
+    assert cli_main(["inspect", str(bad)]) == 2
+    assert "demo_1" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["wipe", "cups"])
 def test_other_tasks_generate_tiny_datasets(task, tmp_path):
