@@ -12,6 +12,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from fmvla.entry import report_known_errors
+
 
 def default_out_dir(ckpt: Path) -> Path:
     """<run>/eval for a checkpoint inside a training run's checkpoints/, else this Hydra run's folder."""
@@ -68,6 +70,7 @@ def run(cfg: DictConfig) -> float:
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
+@report_known_errors
 def main(cfg: DictConfig) -> float:
     return run(cfg)
 

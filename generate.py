@@ -5,8 +5,11 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from fmvla.entry import report_known_errors
+
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="generate")
+@report_known_errors
 def main(cfg: DictConfig) -> float:
     from fmvla.data.generate import generate_dataset
 

@@ -11,6 +11,8 @@ import warnings
 import hydra
 from omegaconf import DictConfig
 
+from fmvla.entry import report_known_errors
+
 # module level on purpose: launcher workers (joblib, submitit) unpickle `main` and so import this,
 # which registers the `fmvla.job_dir` resolver the sweep folder names need
 from fmvla.sweep import run_job
@@ -20,6 +22,7 @@ warnings.filterwarnings("ignore", message=r"\s*'hydra/launcher/joblib' is valida
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
+@report_known_errors
 def main(cfg: DictConfig) -> float | None:
     result = run_job(cfg)
     if result is None:  # a failed job of a multirun (see <job>/FAILED)

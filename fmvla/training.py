@@ -7,14 +7,17 @@ self-contained. The final metrics are written to <run>/metrics.json before retur
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
 import shutil
+import typing
 from pathlib import Path
 
 import lightning as L
 from hydra.errors import InstantiationException
+from hydra.utils import get_object as _locate
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -23,13 +26,66 @@ from fmvla.eval.after_training import evaluate_run
 
 def build(node, **kwargs):
     """hydra `instantiate`, but our own config/data errors surface as themselves (they name the
-    file, key or field) instead of wrapped in Hydra's InstantiationException."""
+    file, key or field) instead of wrapped in Hydra's InstantiationException; values of the wrong type
+    for the target's annotated int/float/bool parameters are refused first, naming their full key."""
+    check_value_types(node)
     try:
         return instantiate(node, **kwargs)
     except InstantiationException as e:
         if isinstance(e.__cause__, (ValueError, FileNotFoundError, KeyError)):
             raise e.__cause__ from e
         raise
+
+
+_CONVERTIBLE = {int: "an integer", float: "a number", bool: "true or false"}
+
+
+def _plain_type(annotation):
+    """int, float or bool for `x`, `x | None` and Optional[x] (float for int | float); None for anything
+    else (not checked)."""
+    if annotation in _CONVERTIBLE:
+        return annotation
+    args = {a for a in typing.get_args(annotation) if a is not type(None)}
+    if args == {int, float}:
+        return float
+    return args.pop() if len(args) == 1 and next(iter(args)) in _CONVERTIBLE else None
+
+
+def _fits(value, kind) -> bool:
+    if value is None or isinstance(value, bool):
+        return value is None or kind is bool
+    if kind is bool:
+        return isinstance(value, str) and value.lower() in ("true", "false")
+    if kind is int and isinstance(value, float):
+        return value.is_integer()
+    try:
+        kind(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def check_value_types(node) -> None:
+    """Raise ValueError naming `<full.key>=<value>` and the expected type for every value of `node`
+    that its `_target_`'s annotated int, float or bool parameter could not take (e.g.
+    `data.batch_size=abc`, `trainer.max_steps=-5x`), instead of the target's own int()/comparison error."""
+    if not OmegaConf.is_dict(node) or "_target_" not in node:
+        return
+    try:
+        target = _locate(node._target_)
+        hints = typing.get_type_hints(target.__init__ if inspect.isclass(target) else target)
+    except Exception:  # unresolvable annotations: nothing to check against
+        return
+    for key in node:
+        kind = _plain_type(hints.get(key))
+        if kind is None:
+            continue
+        value = node[key]
+        if OmegaConf.is_dict(value):
+            check_value_types(value)
+        if OmegaConf.is_config(value) or _fits(value, kind):
+            continue
+        raise ValueError(f"{node._get_full_key(key)}={value!r}: expected {_CONVERTIBLE[kind]}")
 
 
 def instantiate_group(cfg: DictConfig | None) -> list:
@@ -57,6 +113,9 @@ def run_training(cfg: DictConfig) -> dict:
     # subnormal floats are up to ~100x slower on x86 CPUs; trained weights and attention tails produce them
     # (a trained Q-Former step measured 4.4x slower than with flushing; experiments/bench_flush_denormal.py)
     torch.set_flush_denormal(bool(cfg.get("flush_denormal", True)))
+    for node in (cfg.data, cfg.model, cfg.trainer, *(cfg.get("logger") or {}).values(),
+                 *(cfg.get("callbacks") or {}).values()):
+        check_value_types(node)  # every bad value named before anything is built or loaded
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 

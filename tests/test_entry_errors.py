@@ -1,0 +1,55 @@
+"""Known errors at the entry points: bad config values name their full key, and a known error (bad data,
+bad value, missing file) prints one line and exits 2 instead of a Hydra traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from fmvla.config import compose_train_config
+from fmvla.paths import REPO_ROOT
+from fmvla.training import check_value_types
+
+
+@pytest.mark.parametrize("override, node, message", [
+    ("data.batch_size=abc", "data", "data.batch_size='abc': expected an integer"),
+    ("trainer.max_steps=-5x", "trainer", "trainer.max_steps='-5x': expected an integer"),
+    ("trainer.gradient_clip_val=strong", "trainer", "trainer.gradient_clip_val='strong': expected a number"),
+    ("data.prepad_sigma=wide", "data", "data.prepad_sigma='wide': expected a number"),
+])
+def test_a_bad_config_value_names_its_full_key_and_the_expected_type(tmp_path, override, node, message):
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", override], output_dir=tmp_path)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        check_value_types(cfg[node])
+
+
+def test_good_values_pass_the_type_check(tmp_path):
+    cfg = compose_train_config(["+experiment=paper/fm_vla", "+preset=sim", "obs=lowdim", "data.batch_size=4",
+                                "trainer.max_steps=7"], output_dir=tmp_path)
+    for node in ("data", "model", "trainer"):
+        check_value_types(cfg[node])  # raises on a false alarm
+
+
+def _train(tmp_path, *overrides, env=None):
+    return subprocess.run([sys.executable, str(REPO_ROOT / "train.py"), "+experiment=vae_stage1_cpu",
+                           f"paths.data_dir={tmp_path / 'nodata'}", f"hydra.run.dir={tmp_path / 'run'}",
+                           "logger=none", *overrides], cwd=tmp_path, capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, timeout=300)
+
+
+def test_known_errors_print_one_line_and_exit_2(tmp_path):
+    bad_value = _train(tmp_path, "trainer.max_steps=-5x")
+    assert bad_value.returncode == 2, bad_value.stderr
+    assert "Traceback" not in bad_value.stderr
+    error_lines = [line for line in bad_value.stderr.splitlines() if line.startswith("error: ")]
+    assert error_lines == ["error: trainer.max_steps='-5x': expected an integer  (traceback: HYDRA_FULL_ERROR=1)"]
+
+    missing = _train(tmp_path)
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert f"error: data: dataset file {tmp_path / 'nodata' / 'buttons.hdf5'} does not exist" in missing.stderr
+
+    full = _train(tmp_path, env={"HYDRA_FULL_ERROR": "1"})
+    assert full.returncode != 0 and "Traceback" in full.stderr and "FileNotFoundError" in full.stderr
