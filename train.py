@@ -1,11 +1,13 @@
 """Train a Stage-1 VAE or a Stage-2 policy: `python train.py +experiment=vae_stage1` (see conf/experiment/).
 
-Sweeps: `python train.py -m ...`; a failing job leaves <job>/FAILED and the sweep goes on; re-running the
-command with `hydra.sweep.dir=<old sweep dir>` skips the jobs that left <job>/DONE (fmvla/sweep.py).
+Sweeps: `python train.py -m ...`; a failing job leaves <job>/FAILED and the sweep goes on; at the end the
+FAILED jobs are listed and the exit status is 1. Re-running the command with `hydra.sweep.dir=<old sweep
+dir>` skips the jobs that left <job>/DONE (fmvla/sweep.py).
 """
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import hydra
@@ -33,3 +35,6 @@ def main(cfg: DictConfig) -> float | None:
 
 if __name__ == "__main__":
     main()
+    from fmvla.sweep import last_sweep_failed
+
+    sys.exit(1 if last_sweep_failed() else 0)  # a multirun with a FAILED job: non-zero, after all jobs ran

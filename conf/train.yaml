@@ -27,6 +27,7 @@ monitor_mode: min
 torch_threads: null  # CPU threads for torch (null: torch's default); the sim preset uses 1
 flush_denormal: true  # CPU: subnormal floats -> 0 (a trained Q-Former step ran 4.4x faster; experiments/README.md)
 publish_to: null  # also copy the best checkpoint here (Stage 1 publishes the encoder Stage 2 reads)
+publish_force: false  # publish even over a checkpoint trained more steps (the replaced one is kept either way)
 evaluation:  # after training, roll the best checkpoint out with the paper's protocol (Stage 2)
   enabled: false
   trials: null  # null: the task's eval.trials (18: 6 per N; cups 9 + 9)

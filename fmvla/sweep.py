@@ -11,6 +11,10 @@
   with `hydra.sweep.dir=<old sweep dir>` skips every job whose DONE exists and re-runs the failed
   and unfinished ones (from scratch: a job's partial checkpoints are not resumed).
 
+* exit status: `ReportFailedJobsOnMultirunEnd` (a Hydra callback, conf/hydra/default.yaml) lists the
+  FAILED jobs with their error line once every job has run, and `train.py` then exits 1, so a script
+  or CI can tell a sweep with a failed job from a clean one.
+
 Importing this module registers the resolver; it stays light (no torch) because Hydra callbacks
 and launcher workers import it before any job runs.
 """
@@ -27,6 +31,7 @@ import traceback
 from collections.abc import Callable
 from pathlib import Path
 
+from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 DONE, FAILED = "DONE", "FAILED"
@@ -145,3 +150,35 @@ def run_job(cfg: DictConfig, train_fn: Callable[[DictConfig], dict] | None = Non
         (job_dir / FAILED).unlink(missing_ok=True)  # an earlier failure of this job is fixed now
         _mark_done(job_dir, result)
     return result
+
+
+def failed_jobs(sweep_dir: Path) -> list[tuple[Path, str]]:
+    """(job folder, the error line of its traceback) for every job of the sweep that left FAILED."""
+    found = []
+    for marker in sorted(Path(sweep_dir).glob(f"*/{FAILED}")):
+        lines = [line for line in marker.read_text(errors="replace").splitlines() if line.strip()]
+        found.append((marker.parent, lines[-1].strip() if lines else "(empty FAILED file)"))
+    return found
+
+
+_LAST_SWEEP_FAILURES: list[tuple[Path, str]] = []
+
+
+def last_sweep_failed() -> bool:
+    """Whether the multirun that just ended in this process left a FAILED job (train.py's exit status)."""
+    return bool(_LAST_SWEEP_FAILURES)
+
+
+class ReportFailedJobsOnMultirunEnd(Callback):
+    """At the end of a multirun: print each FAILED job's folder and error line, and remember them."""
+
+    def on_multirun_end(self, config, **kwargs) -> None:
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        _LAST_SWEEP_FAILURES[:] = failed_jobs(sweep_dir)
+        if not _LAST_SWEEP_FAILURES:
+            return
+        total = sum(1 for p in sweep_dir.iterdir() if p.is_dir() and ((p / DONE).exists() or (p / FAILED).exists()))
+        print(f"[fmvla.sweep] {len(_LAST_SWEEP_FAILURES)} of {total} jobs FAILED (tracebacks in <job>/{FAILED}; "
+              f"re-run the command with hydra.sweep.dir={sweep_dir} to retry only those):", file=sys.stderr)
+        for job, error in _LAST_SWEEP_FAILURES:
+            print(f"  {job.name}: {error}", file=sys.stderr)

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import shutil
+import time
 import typing
 from pathlib import Path
 
@@ -138,10 +139,15 @@ def run_training(cfg: DictConfig) -> dict:
         "global_step": int(trainer.global_step),
     }
     _fill_from_spawned_run(result, out_dir)
-    result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
-    if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run"):
-        result["published"] = publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"],
-                                                 cfg.publish_to)
+    result["interrupted"] = bool(trainer.interrupted)
+    if trainer.interrupted:  # Ctrl-C: Lightning stops the fit cleanly; the checkpoints so far are kept
+        print(f"interrupted at step {result['global_step']}: not evaluated, not published; resume with "
+              f"ckpt_path={result['last_checkpoint']}")
+    else:
+        result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
+    if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run") and not trainer.interrupted:
+        result.update(publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"], cfg.publish_to,
+                                         force=bool(cfg.get("publish_force", False))))
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -160,14 +166,35 @@ def _fill_from_spawned_run(result: dict, out_dir: Path) -> None:
     result["global_step"] = int(torch.load(last, map_location="cpu", weights_only=False).get("global_step", 0))
 
 
-def publish_checkpoint(src: str | None, dest: str | Path) -> str:
+def _trained_steps(path: Path) -> int:
+    import torch
+
+    return int(torch.load(path, map_location="cpu", weights_only=False).get("global_step", 0))
+
+
+def publish_checkpoint(src: str | None, dest: str | Path, *, force: bool = False) -> dict:
     """Copy a run's checkpoint to a fixed path (e.g. checkpoints/force_vae.ckpt) via a temp file + rename,
-    so a reader never sees half a file."""
+    so a reader never sees half a file. The shared encoder is never replaced silently: a checkpoint
+    trained fewer steps than the one there is not published unless `force` (publish_force=true), and a
+    replaced one is kept beside it as <name>.replaced-<time>.ckpt. Returns {published, replaced, kept_as}
+    or {published: None, publish_skipped: why}; each outcome is also printed."""
     if not src:
         raise FileNotFoundError("publish_to: the run wrote no checkpoint to publish (fast_dev_run?)")
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
+    kept_as = None
+    if dest.is_file():
+        new_steps, old_steps = _trained_steps(Path(src)), _trained_steps(dest)
+        if new_steps < old_steps and not force:
+            why = (f"{dest} holds a checkpoint trained {old_steps} steps and this run trained {new_steps}: kept it "
+                   f"(publish_force=true replaces it; this run's checkpoint is {src})")
+            print(f"publish_to: not published: {why}")
+            return {"published": None, "publish_skipped": why}
+        kept_as = dest.with_name(f"{dest.stem}.replaced-{time.strftime('%Y%m%d-%H%M%S')}{dest.suffix}")
+        os.replace(dest, kept_as)
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     shutil.copyfile(src, tmp)
     os.replace(tmp, dest)
-    return str(dest)
+    print(f"publish_to: published {src} -> {dest}" + (f" (the checkpoint it replaced is kept as {kept_as})"
+                                                      if kept_as else ""))
+    return {"published": str(dest), "replaced": kept_as is not None, "kept_as": str(kept_as) if kept_as else None}

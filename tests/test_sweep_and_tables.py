@@ -85,7 +85,10 @@ def sweep(tiny_dataset, tmp_path_factory):
 
 def test_a_failing_job_does_not_stop_the_sweep(sweep):
     proc, ok, bad = sweep["proc"], sweep["ok"], sweep["bad"]
-    assert proc.returncode == 0, proc.out[-4000:]
+    # every job ran, and the sweep's exit status says one failed (it was 0: a script could not tell)
+    assert proc.returncode == 1, proc.out[-4000:]
+    assert "[fmvla.sweep] 1 of 2 jobs FAILED" in proc.stderr
+    assert f"  {bad.name}: FileNotFoundError: data: dataset file" in proc.stderr
     assert sorted(p.name for p in sweep["dir"].iterdir() if p.is_dir()) == sorted([ok.name, bad.name])
     done = json.loads((ok / "DONE").read_text())
     assert done["result"]["global_step"] == 2 and done["override_dirname"] == ok.name

@@ -22,3 +22,6 @@ callbacks:
   # a sweep with nothing to aggregate (no <job>/eval/metrics.json) only prints a note
   write_tables:
     _target_: fmvla.eval.table.WriteTablesOnMultirunEnd
+  # then list the FAILED jobs with their error lines; train.py exits 1 when there are any
+  report_failed:
+    _target_: fmvla.sweep.ReportFailedJobsOnMultirunEnd

@@ -80,6 +80,33 @@ def test_cpu_preset_trains_checkpoints_and_encodes_from_the_checkpoint_alone(tin
         enc.encode(raw[:0])
 
 
+def test_a_shorter_run_never_silently_replaces_the_published_encoder(tiny_dataset, tmp_path, capsys):
+    """A 3-step smoke run of vae_stage1* used to overwrite checkpoints/force_vae.ckpt, the encoder every
+    Stage-2 row reads."""
+    path, _ = tiny_dataset
+    published = tmp_path / "checkpoints" / "force_vae.ckpt"
+
+    def train(steps, *extra):
+        cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path), "model.decode_frames=16",
+                                    f"trainer.max_steps={steps}", "data.steps_per_epoch=2",
+                                    f"publish_to={published}", *extra], tmp_path / f"run{steps}{len(extra)}")
+        return run_training(cfg)
+
+    first = train(4)
+    assert first["published"] == str(published) and not first["replaced"]
+    longer = published.read_bytes()
+    smoke = train(2)
+    assert smoke["published"] is None and "trained 4 steps and this run trained 2" in smoke["publish_skipped"]
+    assert published.read_bytes() == longer  # untouched
+    assert "publish_to: not published" in capsys.readouterr().out
+    forced = train(2, "publish_force=true")
+    assert forced["published"] == str(published) and forced["replaced"]
+    assert torch.load(published, weights_only=False)["global_step"] == 2
+    kept = forced["kept_as"]
+    assert kept and torch.load(kept, weights_only=False)["global_step"] == 4  # the replaced one is kept
+    assert f"the checkpoint it replaced is kept as {kept}" in capsys.readouterr().out
+
+
 def test_cpu_preset_is_capped_at_15_minutes_and_a_time_stopped_run_still_publishes(tiny_dataset, tmp_path):
     """The CPU preset's budget is a step count with a wall-time cap; stopping on the cap must leave a
     published, loadable encoder exactly as stopping on max_steps does."""
