@@ -1,5 +1,7 @@
 """Does the Force-VAE latent carry the memory? A linear probe on frozen posterior means.
 
+It probes a State-VAE (joint-state stream) the same way: how much of the count the joint history holds.
+
 On held-out episodes (the files' mask/valid: never seen in Stage-1 training), cut every episode every
 `--stride-s` seconds, encode the history up to the cut with the checkpoint's frozen encoder, and fit a
 multinomial logistic-regression probe that predicts the number of memory events so far (clicks for
@@ -41,8 +43,6 @@ from fmvla.tasks.registry import MEMORY_EVENT  # noqa: E402
 def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float):
     """(processed prefix list, events-so-far labels, episode ids, task names) over every cut."""
     p = enc.pipeline
-    if p["stream"] != "wrench":
-        raise SystemExit("this probe reads wrench histories; the checkpoint's stream is " + p["stream"])
     prefixes, labels, episodes, tasks = [], [], [], []
     for path in files:
         with h5py.File(path, "r") as f:
@@ -51,15 +51,27 @@ def probe_samples(enc: FrozenHistoryEncoder, files, split: str, stride_s: float)
             event = MEMORY_EVENT[task]
             for demo in (d.decode() for d in f[f"mask/{split}"][()]):
                 g = f["data"][demo]
-                full = enc.process(g[f"wrench/{p['arm']}"][()], task)  # causal: a prefix of it = processing the prefix
+                raw, newest = raw_stream(g, p)
+                full = enc.process(raw, task)  # causal: a prefix of it = processing the prefix
                 counts = g[f"events/{event}"][()]
-                n_frames = frames_at(g["wrench/obs_index"][()], p["in_rate"], p["rate"])
+                n_frames = frames_at(newest, p["in_rate"], p["rate"])
                 for t in range(0, len(counts), max(int(round(stride_s * control)), 1)):
                     prefixes.append(full[: n_frames[t]])
                     labels.append(int(counts[t]))
                     episodes.append(f"{path}:{demo}")
                     tasks.append(task)
     return prefixes, np.array(labels), np.array(episodes), np.array(tasks)
+
+
+def raw_stream(g: h5py.Group, pipeline: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The demo's raw stream the encoder reads (the wrist wrench, or the joint state of a State-VAE) and,
+    per control step, the index of its newest sample at that observation."""
+    if pipeline["stream"] == "wrench":
+        return g[f"wrench/{pipeline['arm']}"][()], g["wrench/obs_index"][()]
+    if pipeline["stream"] == "joint_state":
+        states = g["obs/joint_state"][()]
+        return states, np.arange(len(states))
+    raise SystemExit(f"unknown stream {pipeline['stream']!r} in the checkpoint's pipeline")
 
 
 @torch.no_grad()
@@ -72,7 +84,7 @@ def contact_scores(enc: FrozenHistoryEncoder, files, split: str) -> dict[str, fl
             examples, recons = [], []
             for demo in (d.decode() for d in f[f"mask/{split}"][()]):
                 g = f["data"][demo]
-                x = torch.from_numpy(enc.process(g[f"wrench/{p['arm']}"][()], task)).float()[None]
+                x = torch.from_numpy(enc.process(raw_stream(g, p)[0], task)).float()[None]
                 recons.append(enc.vae.decode(enc.vae.encode(x)[0], torch.arange(x.shape[1])[None])[0].numpy())
                 examples.append(SimpleNamespace(frames=x[0].numpy(), event_frames=memory_event_frames(g, task, p["rate"])))
             out[task] = event_recon_scores(examples, recons, p["rate"]).get("event_recon_explained", float("nan"))
