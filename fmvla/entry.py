@@ -14,6 +14,7 @@ import sys
 # errors whose message names what to fix (fmvla raises these for bad data, config values and paths)
 KNOWN_ERRORS = (ValueError, KeyError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError)
 EXIT_KNOWN_ERROR = 2
+EXIT_INTERRUPTED = 130  # the shell's convention for SIGINT
 
 
 def _debugging() -> bool:
@@ -21,12 +22,20 @@ def _debugging() -> bool:
 
 
 def report_known_errors(fn):
-    """Wrap a Hydra task function: a known error prints `error: <message>` on one line and exits 2."""
+    """Wrap a Hydra task function: a known error prints `error: <message>` on one line and exits 2; Ctrl-C
+    prints one line and exits 130 (the work it interrupted writes through temp files and renames, so it
+    leaves nothing half-written)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            if _debugging():
+                raise
+            print("interrupted (Ctrl-C): everything finished so far is kept; run the same command again to "
+                  "continue", file=sys.stderr, flush=True)
+            sys.exit(EXIT_INTERRUPTED)
         except KNOWN_ERRORS as e:
             if _debugging():
                 raise

@@ -139,13 +139,9 @@ def run_training(cfg: DictConfig) -> dict:
         "global_step": int(trainer.global_step),
     }
     _fill_from_spawned_run(result, out_dir)
-    result["interrupted"] = bool(trainer.interrupted)
-    if trainer.interrupted:  # Ctrl-C: Lightning stops the fit cleanly; the checkpoints so far are kept
-        print(f"interrupted at step {result['global_step']}: not evaluated, not published; resume with "
-              f"ckpt_path={result['last_checkpoint']}")
-    else:
-        result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
-    if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run") and not trainer.interrupted:
+    result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
+    # (Ctrl-C never gets here: Lightning shuts the fit down and exits 1, so nothing is evaluated or published)
+    if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run"):
         result.update(publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"], cfg.publish_to,
                                          force=bool(cfg.get("publish_force", False))))
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))

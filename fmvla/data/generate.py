@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import shutil
+import sys
 import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -138,8 +139,9 @@ def generate_dataset(
     bar = tqdm(total=num_demos, initial=min(len(successes), num_demos), desc=f"generate {task}", unit="demo",
                disable=not progress, dynamic_ncols=True)
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(task, env_kwargs, expert_config, str(parts_dir))) as pool:
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                               initargs=(task, env_kwargs, expert_config, str(parts_dir)))
+    try:
         seed_iter = seeds()
         in_flight = set()
         while len(successes) < num_demos or in_flight:
@@ -161,6 +163,12 @@ def generate_dataset(
                     f"{task}: the expert failed {report.failed} of {report.attempted} episodes ({dict(reasons)}); "
                     f"finished episodes are kept in {parts_dir}"
                 )
+    except BaseException:  # Ctrl-C or an error: drop the queued episodes instead of running them all first
+        pool.shutdown(wait=False, cancel_futures=True)
+        print(f"generate {task}: stopped; {len(successes)} finished episodes are kept in {parts_dir} (the "
+              "same command continues from them)", file=sys.stderr)
+        raise
+    pool.shutdown()
     bar.close()
 
     chosen = sorted(successes)[:num_demos]

@@ -147,6 +147,40 @@ def test_generation_workers_exit_when_the_parent_is_killed(tmp_path):
     assert not out.exists()
 
 
+def test_ctrl_c_stops_generation_promptly_and_the_rerun_continues(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
+    """SIGINT to the run's process group, as Ctrl-C in a terminal sends it."""
+    out = tmp_path / "buttons.hdf5"
+    parts = parts_dir_for(out)
+    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=8", "workers=2", f"out={out}",
+           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(parts.glob("seed_*.hdf5")):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        time.sleep(0.2)
+    everyone = _descendants(proc.pid) | {proc.pid}
+    interrupted_at = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise AssertionError("generate.py did not stop within 30 s of Ctrl-C") from None
+    stderr = proc.stderr.read().decode()
+    assert proc.returncode != 0 and time.monotonic() - interrupted_at < 30
+    assert "interrupted" in stderr and "Traceback" not in stderr, stderr[-2000:]
+    time.sleep(1.0)
+    assert not [p for p in everyone if _alive(p)]
+    assert not out.exists()  # nothing half-written is readable as a dataset
+    done, _ = store.scan_parts(parts)
+    assert done and len(done) < 8  # it stopped early, and every part left is complete
+
+    report = generate_dataset(task="buttons", out=out, num_demos=8, env_kwargs=buttons_env_kwargs,
+                              expert_config=buttons_expert_cfg, workers=2, progress=False)
+    assert report.resumed_parts >= len(done) and store.validate_dataset(out)["num_demos"] == 8
+
+
 def test_rerendered_images_equal_live_rendered(buttons_env_kwargs):
     kwargs = render_env_kwargs(dict(buttons_env_kwargs, horizon_s=0.6), height=48, width=48)
     env = make_env("buttons", **kwargs)
