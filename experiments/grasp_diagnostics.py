@@ -47,7 +47,8 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
     log, done = [], False
     while not done:
         chunk = policy.act(obs)
-        for k, action in enumerate(chunk[:execute_steps]):
+        for k, row in enumerate(chunk[:execute_steps]):
+            action = policy.env_action(row, obs)
             offset = hand_pos(env, "right") - _target_pos(env, obs)
             log.append((env.episode_time, *offset, action[RIGHT_GRIPPER], obs["joint_state"][RIGHT_OPENING]))
             obs, _, done, _ = env.step(action)

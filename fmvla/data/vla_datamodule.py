@@ -74,7 +74,8 @@ class VLADataModule(L.LightningDataModule):
                  horizon: int = 30, data_dir: str = "data", tasks=("buttons",), files=None,
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
-                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None):
+                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None,
+                 action_repr: str = "delta"):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
@@ -86,7 +87,7 @@ class VLADataModule(L.LightningDataModule):
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
-                                    lowdim_hand_relative=bool(lowdim_hand_relative))
+                                    lowdim_hand_relative=bool(lowdim_hand_relative), action_repr=str(action_repr))
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
         self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)
         self.num_workers, self.seed = int(num_workers), int(seed)

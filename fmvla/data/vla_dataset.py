@@ -15,7 +15,10 @@ C = 6 x number of arms):
     visual_history  object_state / images gain a leading K axis            pi_mem
 
 Actions. The stored actions are OSC_POSE deltas relative to the current end-effector pose (+ the gripper
-command), i.e. already pi0.5's "delta actions relative to the current state": nothing is subtracted here.
+command), i.e. already pi0.5's "delta actions relative to the current state": with the default
+`action_repr="delta"` nothing is subtracted here. `action_repr="chunk_relative"` expresses each step's
+position command as the goal it set relative to the hand's position at the chunk's start
+(fmvla.data.action_repr), normalised per chunk step (the statistics are (H, 14)).
 Past the episode end a chunk is padded with the hold action (zero motion, the last gripper command: what
 the robot does once the task is over) and `action_pad_mask` is True on the real steps only.
 
@@ -45,6 +48,7 @@ import torch
 from torch.utils.data import Dataset, WeightedRandomSampler
 
 from fmvla.data import store
+from fmvla.data.action_repr import check_action_repr, commanded_goals, hand_positions, to_chunk_relative
 from fmvla.data.history_dataset import _stream, pad_collate, task_weights
 from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
 
@@ -88,6 +92,7 @@ class WindowConfig:
     ema_alpha: float = 0.3
     prepad_max_frames: int = 1000  # noise pre-pad length ~ U{0..max} frames at history_rate (~10 s)
     prepad_sigma: float = 0.05
+    action_repr: str = "delta"  # or "chunk_relative" (fmvla.data.action_repr)
 
     def __post_init__(self):
         # Hydra hands over ListConfigs: normalise to plain immutable containers first.
@@ -101,6 +106,7 @@ class WindowConfig:
         if self.obs == "rgb" and not self.cams:
             raise ValueError("WindowConfig.cams: obs=rgb needs at least one camera")
         self.lowdim_hand_relative = bool(self.lowdim_hand_relative)
+        self.action_repr = check_action_repr(str(self.action_repr))
         if self.lowdim_hand_relative and self.obs != "lowdim":
             raise ValueError(f"WindowConfig.lowdim_hand_relative is an obs=lowdim feature, but obs={self.obs!r}")
         if not self.arms or set(self.arms) - set(store.ARMS):
@@ -211,7 +217,9 @@ class _Demo:
     object_state: np.ndarray | None = None  # (T, D)
     wrench: np.ndarray | None = None  # (M, C) processed 30 Hz frames of cfg.arms
     joint_history: np.ndarray | None = None  # (M', 16) processed 30 Hz joint_state
-    hold: np.ndarray | None = None  # (14,) normalised hold action, set by _normalise
+    hold: np.ndarray | None = None  # (14,) normalised hold action, set by _normalise (raw for chunk_relative)
+    hand_pos: np.ndarray | None = None  # (T, 2, 3) both hands' positions at each obs (chunk_relative)
+    goals: np.ndarray | None = None  # (T, 2, 3) the position goal each step commanded (chunk_relative)
 
     @property
     def T(self) -> int:
@@ -303,7 +311,20 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
         d.joint_history = process_stream(joint_state, control_rate, cfg.history_rate, cfg.ema_alpha)
     if object_state:
         d.object_state = _object_state(f, path, demo, cfg.lowdim_hand_relative)
+    if cfg.action_repr == "chunk_relative":
+        if "obs/eef_pose" not in g:
+            raise store.DatasetError(f"{path}: {demo} has no 'obs/eef_pose' (needed by action_repr=chunk_relative)")
+        d.hand_pos = hand_positions(g["obs/eef_pose"][()])
+        d.goals = commanded_goals(actions, d.hand_pos)
     return d
+
+
+def relative_chunk(d: _Demo, t: int, horizon: int) -> np.ndarray:
+    """The raw chunk_relative chunk (H, 14) from obs t: padded past the end with the hold action, whose goal
+    is the last commanded one (the hand stays where the demo left it)."""
+    idx, real = chunk_indices(t, horizon, d.T)
+    actions = np.where(real[:, None], d.actions[idx], hold_action(d.actions[-1]))
+    return to_chunk_relative(actions, d.goals[idx], d.hand_pos[t])
 
 
 def _load_file(path, split: str, cfg: WindowConfig, *, check_cams: bool, **needs) -> tuple[list[_Demo], dict]:
@@ -350,8 +371,19 @@ def _load(paths, split: str, cfg: WindowConfig, *, everything: bool) -> list[_De
 # ----------------------------------------------------------------------------- normalisers
 
 
-def _fit(demos: list[_Demo], keys: Sequence[str]) -> dict[str, QuantileNormalizer]:
-    return {k: QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos])) for k in keys}
+RELATIVE_FIT_STRIDE = 3  # obs steps between the chunks the chunk_relative statistics are fitted on
+
+
+def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str, QuantileNormalizer]:
+    out = {}
+    for k in keys:
+        if k == "action" and cfg.action_repr == "chunk_relative":  # per chunk step: (H, 14) statistics
+            chunks = [relative_chunk(d, t, cfg.action_horizon) for d in demos
+                      for t in range(0, d.T, RELATIVE_FIT_STRIDE)]
+            out[k] = QuantileNormalizer.fit(np.stack(chunks))
+        else:
+            out[k] = QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos]))
+    return out
 
 
 def fit_vla_normalizers(paths, cfg: WindowConfig | None = None) -> dict[str, QuantileNormalizer]:
@@ -360,7 +392,7 @@ def fit_vla_normalizers(paths, cfg: WindowConfig | None = None) -> dict[str, Qua
     obs=lowdim."""
     cfg = cfg or WindowConfig()
     keys = ["state", "action", "wrench", "joint_history"] + ["object_state"] * (cfg.obs == "lowdim")
-    return _fit(_load(paths, "train", cfg, everything=True), keys)
+    return _fit(_load(paths, "train", cfg, everything=True), keys, cfg)
 
 
 def normalizers_state_dict(normalizers: dict[str, QuantileNormalizer]) -> dict[str, dict]:
@@ -380,19 +412,22 @@ def denormalize_actions(actions, normalizers):
     return norm.denormalize(actions)
 
 
-def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer]) -> _Demo:
-    """A copy of the demo with every array the model sees normalised (float32), done once at load."""
+def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer], cfg: WindowConfig) -> _Demo:
+    """A copy of the demo with every array the model sees normalised (float32), done once at load
+    (chunk_relative actions depend on the chunk's start: they are normalised per item)."""
     out = {}
+    relative = cfg.action_repr == "chunk_relative"
     for key, attr in NORM_SOURCES.items():
         x = getattr(d, attr)
-        if x is None:
+        if x is None or (relative and key == "action"):
             continue
         q = np.asarray(norms[key].q01)
         if q.shape != x.shape[1:]:
             raise ValueError(f"normalizer '{key}' has {q.shape} channels, {d.path}: {d.name} '{attr}' has "
                              f"{x.shape[1:]} (e.g. a 1-arm Stage-1 wrench normaliser with two arms)")
         out[attr] = norms[key].normalize(x).astype(np.float32)
-    out["hold"] = norms["action"].normalize(hold_action(d.actions[-1])).astype(np.float32)
+    if not relative:
+        out["hold"] = norms["action"].normalize(hold_action(d.actions[-1])).astype(np.float32)
     return dataclasses.replace(d, **out)
 
 
@@ -413,7 +448,7 @@ class VLAWindowDataset(Dataset):
         self.seed = seed
         raw = _load(paths, split, self.cfg, everything=False)
         self.normalizers = self._normalizers(paths, split, raw, normalizers)
-        self.demos = [_normalise(d, self.normalizers) for d in raw]
+        self.demos = [_normalise(d, self.normalizers, self.cfg) for d in raw]
         self._ends = np.cumsum([d.T for d in self.demos])
         self._handles: dict[str, h5py.File] = {}
         self._handles_pid = os.getpid()
@@ -422,7 +457,7 @@ class VLAWindowDataset(Dataset):
     def _normalizers(self, paths, split, raw, given) -> dict[str, QuantileNormalizer]:
         keys = self.cfg.normalizer_keys()
         if given is None:  # the training split's stats, never the split being served
-            return _fit(raw, keys) if split == "train" else fit_vla_normalizers(paths, self.cfg)
+            return _fit(raw, keys, self.cfg) if split == "train" else fit_vla_normalizers(paths, self.cfg)
         missing = [k for k in keys if k not in given]
         if missing:
             raise ValueError(f"normalizers lack {missing}, needed by fields {sorted(self.cfg.fields)} and "
@@ -475,7 +510,10 @@ class VLAWindowDataset(Dataset):
 
     def _base(self, d: _Demo, t: int) -> dict:
         idx, real = chunk_indices(t, self.cfg.action_horizon, d.T)
-        actions = np.where(real[:, None], d.actions[idx], d.hold)
+        if self.cfg.action_repr == "chunk_relative":
+            actions = self.normalizers["action"].normalize(relative_chunk(d, t, self.cfg.action_horizon))
+        else:
+            actions = np.where(real[:, None], d.actions[idx], d.hold)
         return {
             "actions": _t(actions),
             "action_pad_mask": torch.from_numpy(real),

@@ -189,8 +189,8 @@ def _episode(policy, env, job: dict, execute_steps: int, horizon: int, frames: l
     done = False
     while not done:
         chunk = _policy_call(lambda o: check_chunk(policy.act(o), horizon), obs)
-        for k, action in enumerate(chunk[:execute_steps]):
-            obs, _, done, _ = env.step(action)
+        for k, row in enumerate(chunk[:execute_steps]):
+            obs, _, done, _ = env.step(_policy_call(policy.env_action, row, obs))
             if frames is not None:
                 frames.append(_video_frame(env, obs))
             if done:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fmvla.data.action_repr import hand_positions, to_env_action
 from fmvla.data.online_wrench import OnlineWrenchProcessor
 from fmvla.data.vla_dataset import (
     denormalize_actions,
@@ -71,11 +72,15 @@ class Policy:
         self._needs_force = m.long_history == "force" or m.force_window
         self._events: dict[str, int] | None = None
         self._steps = 0
+        self._hands: np.ndarray | None = None  # the newest observed hand positions (2, 3)
+        self._chunk_start: np.ndarray | None = None  # the hand positions the current chunk is relative to
 
     def observe(self, obs: dict) -> None:
         """Take one control step's observation into the history buffers (call it every step)."""
         state = check_history(np.asarray(obs["joint_state"])[None], self.cfg.state_dim, "obs['joint_state']")[0]
         self._states.append(state)
+        if "eef_pose" in obs:
+            self._hands = hand_positions(obs["eef_pose"])
         if self.cfg.obs == "rgb":
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
@@ -142,18 +147,39 @@ class Policy:
     def _tensor(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=self.device)
 
+    @property
+    def action_repr(self) -> str:
+        return self.window.get("action_repr", "delta")  # checkpoints from before the option: delta
+
     @torch.no_grad()
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
-        """The next chunk from the buffered history: (H, action_dim) env actions (denormalised, clipped)."""
+        """The next chunk from the buffered history, (H, action_dim), denormalised: env actions (clipped to
+        the action space) for action_repr=delta; for chunk_relative, rows that `env_action` converts."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
         actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
+        if self.action_repr == "chunk_relative":
+            if self._hands is None:
+                raise ValueError("action_repr=chunk_relative needs obs['eef_pose'] (the hands' poses)")
+            self._chunk_start = self._hands
+            return actions
         return np.clip(actions, -1.0, 1.0)  # the env's action space
 
     def act(self, obs: dict) -> np.ndarray:
+        """Observe `obs` and return the next chunk; execute row k of it with `env_action(chunk[k], obs_k)`,
+        obs_k being the newest observation (for action_repr=delta that returns the row as it is)."""
         self.observe(obs)
         return self.predict(str(obs["instruction"]))
+
+    def env_action(self, row, obs: dict) -> np.ndarray:
+        """The env action for one chunk row at the newest observation `obs` (training and execution share
+        fmvla.data.action_repr, so both read a chunk the same way)."""
+        if self.action_repr == "delta":
+            return np.asarray(row, dtype=np.float64)
+        if self._chunk_start is None:
+            raise RuntimeError("env_action() before a chunk: call act(obs) first")
+        return to_env_action(row, self._chunk_start, hand_positions(obs["eef_pose"]))
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
