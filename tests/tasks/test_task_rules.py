@@ -156,10 +156,11 @@ def test_a_hard_push_stops_at_the_end_stop_and_trips_the_force_limit(buttons):
         env.reset(seed=15, target=1)
         right_rot, left_rot = start_rotations(env)
         left = HandTarget(hand_pos(env, "left"), left_rot)
-        cap = env.cap_top()
-        drive(env, lambda k: HandTarget(cap + (0.0, 0.0, 0.02), right_rot, GRIP_CLOSE), lambda k: left, 50)
+        above = HandTarget(env.cap_top() + (0.0, 0.0, 0.02), right_rot, GRIP_CLOSE)
+        for _ in range(50):
+            env.step(bimanual_action(env, above, left))
         for _ in range(60):  # full-scale "down" commands on the cap
-            action = bimanual_action(env, HandTarget(cap + (0.0, 0.0, 0.02), right_rot, GRIP_CLOSE), left)
+            action = bimanual_action(env, above, left)
             action[2] = -1.0
             _, _, done, _ = env.step(action)
             if done:
