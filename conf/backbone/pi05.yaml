@@ -29,3 +29,12 @@ expert:  # Gemma 300M
   rms_eps: 1.0e-6
   rope_theta: 10000.0
   vocab_size: 0
+
+# how the backbone starts and trains (fmvla/policy/pretrained.py). The paper fine-tunes pi0.5: give the local
+# LeRobot pi05_base weights (model.safetensors or its folder) and PaliGemma's tokenizer.model; nothing downloads.
+# Unset (???) refuses to start; backbone.pretrained=null trains from scratch on purpose (with a warning).
+pretrained: ???
+pretrained_expected: true
+tokenizer: null  # path to PaliGemma's SentencePiece tokenizer.model (null: the byte tokenizer, vocab 259)
+freeze_vision: false  # LeRobot's freeze_vision_encoder
+train_expert_only: false  # LeRobot's train_expert_only: the language model and vision tower stay fixed

@@ -29,3 +29,10 @@ expert:  # the action expert (the suffix stream): same depth/heads/kv_heads/head
   rms_eps: 1.0e-6
   rope_theta: 10000.0
   vocab_size: 0  # the expert has no token embedding
+
+# how the backbone starts and trains (fmvla/policy/pretrained.py): the sim preset trains from scratch
+pretrained: null
+pretrained_expected: false
+tokenizer: null  # the byte tokenizer (vocab_size 259 above)
+freeze_vision: false
+train_expert_only: false

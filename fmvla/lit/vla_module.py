@@ -7,6 +7,7 @@ state dict) the frozen VAE's weights with its pipeline, so a policy runs from it
 
 from __future__ import annotations
 
+import logging
 from dataclasses import asdict
 
 import lightning as L
@@ -18,9 +19,18 @@ from fmvla.modules.history_encoder import FrozenHistoryEncoder, encoder_from_con
 from fmvla.modules.pi05.config import backbone_config
 from fmvla.policy.config import PolicyConfig
 from fmvla.policy.model import VLAPolicy
+from fmvla.policy.pretrained import (
+    UNSET,
+    apply_freezing,
+    check_weights_given,
+    load_pretrained,
+    make_tokenizer,
+    split_backbone,
+)
 from fmvla.utils import dataclass_from_dict
 
 CHECKPOINT_KEY = "fmvla_policy"
+log = logging.getLogger(__name__)
 
 
 def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
@@ -28,13 +38,14 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
     """The policy from its configs. A VAE memory loads its checkpoint, or (from a Stage-2 checkpoint,
     whose state dict holds the VAE weights) is rebuilt from the stored net config and pipeline."""
     cfg = PolicyConfig.from_dict(policy)
+    arch, opts = split_backbone(backbone)
     vae = None
     if cfg.memory.encoder == "vae":
         if vae_net is not None:  # its weights come with the Stage-2 state dict
             vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
         else:
             vae = load_history_encoder(cfg.memory.vae_checkpoint)
-    return VLAPolicy(cfg, backbone_config(backbone), vae)
+    return VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts))
 
 
 class VLAModule(L.LightningModule):
@@ -49,7 +60,15 @@ class VLAModule(L.LightningModule):
             if key in self.data_meta:
                 policy[key] = self.data_meta[key]
         self.policy_dict = policy
+        _, opts = split_backbone(backbone)
+        check_weights_given(opts)
         self.policy = build_policy(policy, backbone, vae_pipeline, vae_net)
+        if opts.pretrained and opts.pretrained != UNSET:
+            report = load_pretrained(self.policy, opts.pretrained)
+            self.hparams["pretrained_report"] = report  # saved with the checkpoint's hyperparameters
+            log.info("backbone.pretrained: %d tensors from %s (sha256 %s), %d skipped, new: %s", report["loaded"],
+                     report["path"], report["sha256"][:12], len(report["ignored"]), report["new"])
+        self.frozen = apply_freezing(self.policy, opts)
         vae = self.policy.memory.encoder if self.policy.memory is not None else None
         if isinstance(vae, FrozenHistoryEncoder):  # stored so a checkpoint rebuilds it without the file
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
@@ -113,4 +132,5 @@ class VLAModule(L.LightningModule):
         checkpoint[CHECKPOINT_KEY] = {"policy": self.policy_dict, "backbone": self.hparams.backbone,
                                       "data_meta": self.data_meta, "vae_net": self.hparams.get("vae_net"),
                                       "vae_pipeline": self.hparams.get("vae_pipeline"),
-                                      "run_config": self.hparams.run_config}
+                                      "run_config": self.hparams.run_config,
+                                      "pretrained": self.hparams.get("pretrained_report")}

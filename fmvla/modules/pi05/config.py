@@ -116,11 +116,15 @@ def _build(cls, d: Mapping, where: str):
     return cls(**d)
 
 
+# how the backbone starts and trains, beside its sizes (fmvla.policy.pretrained reads them)
+OPTION_KEYS = ("pretrained", "pretrained_expected", "tokenizer", "freeze_vision", "train_expert_only")
+
+
 def backbone_config(d: Mapping | DictConfig, where: str = "backbone") -> BackboneConfig:
     """A BackboneConfig from a mapping {vision: {...}, lm: {...}, expert: {...}} (dict or DictConfig)."""
     if isinstance(d, DictConfig):
         d = OmegaConf.to_container(d, resolve=True)
-    d = {k: v for k, v in d.items() if k != "_target_"}
+    d = {k: v for k, v in d.items() if k != "_target_" and k not in OPTION_KEYS}
     unknown = sorted(set(d) - {"vision", "lm", "expert"})
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; expected vision, lm, expert")
