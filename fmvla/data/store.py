@@ -451,7 +451,7 @@ def check_finite(path: Path, demo: str, key: str, ds) -> None:
     bad = ~np.isfinite(arr.reshape(arr.shape[0], -1)).all(axis=1)
     if bad.any():
         idx = int(np.flatnonzero(bad)[0])
-        raise DatasetError(f"{path}: {demo} '{key}' has a non-finite value at sample {idx}: {arr[idx]}")
+        raise DatasetError(f"{path}: {demo} '{key}' has NaN/inf at sample {idx}: {arr[idx]}")
 
 
 def _check_wrench(path: Path, demo: str, g: h5py.Group, T: int) -> int:

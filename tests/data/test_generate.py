@@ -235,9 +235,9 @@ def test_corrupt_and_incomplete_files_get_clear_errors(tiny_dataset, tmp_path, c
     ("actions", lambda a: a.astype(np.int64), r"'actions' has dtype int64, expected floating point"),
     ("wrench/right", lambda a: a.astype(np.int32), r"'wrench/right' has dtype int32"),
     ("obs/joint_state", lambda a: np.where(np.arange(len(a))[:, None] == 4, np.nan, a),
-     r"'obs/joint_state' has a non-finite value at sample 4"),
+     r"'obs/joint_state' has NaN/inf at sample 4"),
     ("obs/object_state", lambda a: np.where(np.arange(len(a))[:, None] == 2, np.inf, a),
-     r"'obs/object_state' has a non-finite value at sample 2"),
+     r"'obs/object_state' has NaN/inf at sample 2"),
 ])
 def test_wrong_dtypes_and_non_finite_observations_are_named(tiny_dataset, tmp_path, capsys, key, value, error):
     """A string array used to crash the validator with a raw TypeError; NaN observations passed inspect

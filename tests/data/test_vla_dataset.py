@@ -293,7 +293,7 @@ def test_bad_input_names_file_demo_key_and_index(tiny_dataset, norms, tmp_path):
     with pytest.raises(store.DatasetError, match=re.escape(f"nan_js.hdf5: {demo} 'obs/joint_state' has NaN/inf at sample 7")):
         make(bad, norms, {"state_window"})
     bad = broken("inf_wrench.hdf5", lambda g: g["wrench/right"].__setitem__((100, 2), np.inf))
-    with pytest.raises(store.DatasetError, match=re.escape(f"{demo} 'wrench/right' has a non-finite value at sample 100")):
+    with pytest.raises(store.DatasetError, match=re.escape(f"{demo} 'wrench/right' has NaN/inf at sample 100")):
         make(bad, norms, {"force_history"})
     bad = broken("no_wrench.hdf5", lambda g: g["wrench"].__delitem__("right"))
     with pytest.raises(store.DatasetError, match=re.escape(f"no_wrench.hdf5: {demo} is missing 'wrench/right'")):
