@@ -38,3 +38,4 @@ pretrained_expected: true
 tokenizer: null  # path to PaliGemma's SentencePiece tokenizer.model (null: the byte tokenizer, vocab 259)
 freeze_vision: false  # LeRobot's freeze_vision_encoder
 train_expert_only: false  # LeRobot's train_expert_only: the language model and vision tower stay fixed
+gradient_checkpointing: false  # recompute the joint transformer's layers in the backward pass: less activation memory, more compute

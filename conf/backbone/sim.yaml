@@ -36,3 +36,4 @@ pretrained_expected: false
 tokenizer: null  # the byte tokenizer (vocab_size 259 above)
 freeze_vision: false
 train_expert_only: false
+gradient_checkpointing: false  # recompute the joint transformer's layers in the backward pass: less activation memory, more compute

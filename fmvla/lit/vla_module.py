@@ -45,7 +45,9 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
             vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
         else:
             vae = load_history_encoder(cfg.memory.vae_checkpoint)
-    return VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts))
+    model = VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts))
+    model.joint.gradient_checkpointing = opts.gradient_checkpointing
+    return model
 
 
 class VLAModule(L.LightningModule):

@@ -8,6 +8,7 @@
     freeze_vision       keep the vision tower (and its projector) fixed (LeRobot's freeze_vision_encoder)
     train_expert_only   also keep the language model fixed: only the action expert, the flow heads and
                         the new memory modules train (LeRobot's train_expert_only)
+    gradient_checkpointing  recompute each joint-transformer layer in the backward pass (less memory)
 
 Nothing downloads: every path is a local file. Loading reports what came from the file, what the file
 had that was skipped, and which of our weights are new (the memory projectors for the memory rows); the
@@ -42,6 +43,7 @@ class BackboneOptions:
     tokenizer: str | None = None
     freeze_vision: bool = False
     train_expert_only: bool = False
+    gradient_checkpointing: bool = False
 
 
 def split_backbone(backbone: dict) -> tuple[dict, BackboneOptions]:

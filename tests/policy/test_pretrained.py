@@ -133,3 +133,24 @@ def test_a_sentencepiece_tokenizer_from_a_local_file_is_used_in_training_and_by_
                "data.steps_per_epoch=1")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert isinstance(policy.model.tokenizer, SentencePieceTokenizer) and policy.model.tokenizer.vocab_size == 60
+
+
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_rgb_dataset, tmp_path):
+    torch.manual_seed(0)
+    module, datamodule = _module(_cfg(tiny_rgb_dataset, tmp_path, "backbone.gradient_checkpointing=true"))
+    policy = module.policy.train()
+    assert policy.joint.gradient_checkpointing
+    batch = next(iter(datamodule.train_dataloader()))
+    grads = {}
+    for on in (True, False):
+        policy.joint.gradient_checkpointing = on
+        policy.zero_grad()
+        torch.manual_seed(5)  # image dropout draws from the global stream
+        loss = policy.loss(batch, generator=torch.Generator().manual_seed(3))[0]
+        loss.backward()
+        grads[on] = (loss.detach(), {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+    torch.testing.assert_close(grads[True][0], grads[False][0], rtol=0, atol=0)
+    assert grads[True][1].keys() == grads[False][1].keys() and len(grads[True][1]) > 10
+    for name, g in grads[True][1].items():
+        diff = (g - grads[False][1][name]).abs().max().item()
+        assert diff <= 1e-4 * grads[False][1][name].abs().max().item() + 1e-8, (name, diff)

@@ -117,7 +117,8 @@ def _build(cls, d: Mapping, where: str):
 
 
 # how the backbone starts and trains, beside its sizes (fmvla.policy.pretrained reads them)
-OPTION_KEYS = ("pretrained", "pretrained_expected", "tokenizer", "freeze_vision", "train_expert_only")
+OPTION_KEYS = ("pretrained", "pretrained_expected", "tokenizer", "freeze_vision", "train_expert_only",
+               "gradient_checkpointing")
 
 
 def backbone_config(d: Mapping | DictConfig, where: str = "backbone") -> BackboneConfig:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from fmvla.modules.pi05.config import GemmaConfig, check_streams_compatible
@@ -186,6 +187,7 @@ class JointTransformer(nn.Module):
         self.prefix_norm = RMSNorm(lm.width, lm.rms_eps)
         self.suffix_norm = AdaRMSNorm(expert.width, cond_dim, expert.rms_eps)
         self.rotary = Rotary(lm.head_dim, lm.rope_theta)
+        self.gradient_checkpointing = False  # set by the policy from backbone.gradient_checkpointing
         self.apply(_init_weights)
 
     def embed_tokens(self, ids: Tensor) -> Tensor:
@@ -211,24 +213,36 @@ class JointTransformer(nn.Module):
         mask = mask.to(torch.bool)
         xs = [x for x, _, _ in streams]
         new_cache: KVCache = []
+        # recompute each layer's activations in the backward pass instead of storing them (training only)
+        recompute = self.gradient_checkpointing and self.training and torch.is_grad_enabled()
         for i in range(self.lm_cfg.depth):
-            parts = [layers[i].qkv(x, c) for x, (_, layers, c) in zip(xs, streams)]
-            q = torch.cat([p[0] for p in parts], dim=2)
-            k = torch.cat([p[1] for p in parts], dim=2)
-            v = torch.cat([p[2] for p in parts], dim=2)
-            q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
-            if kv_cache:
-                k = torch.cat([kv_cache[i][0], k], dim=2)
-                v = torch.cat([kv_cache[i][1], v], dim=2)
+            past = kv_cache[i] if kv_cache else None
+            if recompute and not use_cache:
+                xs = list(torch.utils.checkpoint.checkpoint(
+                    lambda *x, i=i, past=past: self._layer(i, streams, lengths, cos, sin, mask, past, x)[0],
+                    *xs, use_reentrant=False))
+                continue
+            xs, kv = self._layer(i, streams, lengths, cos, sin, mask, past, xs)
             if use_cache:
-                new_cache.append((k, v))
-            out = attention(q, k, v, mask).split(lengths, dim=1)
-            xs = [layers[i].finish(x, o, p[3], c) for x, o, p, (_, layers, c) in zip(xs, out, parts, streams)]
+                new_cache.append(kv)
 
         outs = iter(xs)
         prefix_out = self.prefix_norm(next(outs))[0] if prefix is not None else None
         suffix_out = self.suffix_norm(next(outs), cond)[0] if suffix is not None else None
         return prefix_out, suffix_out, (new_cache if use_cache else None)
+
+    def _layer(self, i, streams, lengths, cos, sin, mask, past, xs):
+        """Layer i of both streams: their tokens attend jointly. -> (new xs, this layer's (k, v))."""
+        parts = [layers[i].qkv(x, c) for x, (_, layers, c) in zip(xs, streams)]
+        q = torch.cat([p[0] for p in parts], dim=2)
+        k = torch.cat([p[1] for p in parts], dim=2)
+        v = torch.cat([p[2] for p in parts], dim=2)
+        q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+        if past is not None:
+            k = torch.cat([past[0], k], dim=2)
+            v = torch.cat([past[1], v], dim=2)
+        out = attention(q, k, v, mask).split(lengths, dim=1)
+        return tuple(layers[i].finish(x, o, p[3], c) for x, o, p, (_, layers, c) in zip(xs, out, parts, streams)), (k, v)
 
     def _check_inputs(self, prefix, suffix, mask, positions, cond, kv_cache, B, L, cached) -> None:
         if prefix is not None and prefix.shape[-1] != self.lm_cfg.width:
