@@ -125,3 +125,15 @@ def test_a_row_over_its_budget_sits_out_the_remaining_rounds():
     assert [len(times["slow"]), len(times["fast"])] == [3, 3] and calls == {"slow": 4, "fast": 4}
     times = bench.take_turns({"fast": bump("fast")}, repeats=5, warmup=0, device=torch.device("cpu"))
     assert len(times["fast"]) == 5
+
+
+def test_the_gpu_check_runs_at_tiny_size_on_cpu(capsys):
+    """experiments/gpu_check.py is what a session with a GPU runs first: its code path is checked here."""
+    sys.path.insert(0, str(BENCH.parent))
+    import gpu_check
+
+    assert gpu_check.main(["--tiny", "--device", "cpu"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith(("| none |", "| fm_vae |"))]
+    assert len(rows) == 4 and all(float(row.split("|")[3]) > 0 for row in rows)  # samples/s of each setting
+    assert "inference latency, preset sim" in out and "fm_vae overhead by part" in out
