@@ -67,17 +67,26 @@ def test_existing_complete_dataset_is_not_regenerated(tiny_dataset, buttons_env_
         generate_dataset(task="buttons", out=out, num_demos=5, env_kwargs=buttons_env_kwargs, progress=False)
 
 
-def test_resume_after_killed_run_keeps_finished_episodes(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
+def _start_generation(tmp_path, num_demos: int, workers: int):
+    """`generate.py` in its own session (a process group of its own), as a user starts it: (proc, out, parts)."""
     out = tmp_path / "buttons.hdf5"
-    parts = parts_dir_for(out)
-    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=3", "workers=1", f"out={out}",
-           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), f"num_demos={num_demos}", f"workers={workers}",
+           f"out={out}", "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 240
+    return proc, out, parts_dir_for(out)
+
+
+def _wait_for_a_part(proc, parts, timeout_s: float = 240) -> None:
+    deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not list(parts.glob("seed_*.hdf5")):
         assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.5)
+        time.sleep(0.2)
+
+
+def test_resume_after_killed_run_keeps_finished_episodes(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
+    proc, out, parts = _start_generation(tmp_path, num_demos=3, workers=1)
+    _wait_for_a_part(proc, parts)
     os.killpg(proc.pid, signal.SIGKILL)  # the whole group: the spawned worker dies too
     proc.wait()
     finished_before = sorted(parts.glob("seed_*.hdf5"))
@@ -120,11 +129,7 @@ def _alive(pid: int) -> bool:
 
 def test_generation_workers_exit_when_the_parent_is_killed(tmp_path):
     """kill -9 of generate.py alone (not its group): its pool workers must not live on."""
-    out = tmp_path / "buttons.hdf5"
-    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=6", "workers=2", f"out={out}",
-           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc, out, _ = _start_generation(tmp_path, num_demos=6, workers=2)
     deadline = time.monotonic() + 120
     workers: set[int] = set()
     while time.monotonic() < deadline and len(workers) < 2:
@@ -149,16 +154,8 @@ def test_generation_workers_exit_when_the_parent_is_killed(tmp_path):
 
 def test_ctrl_c_stops_generation_promptly_and_the_rerun_continues(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
     """SIGINT to the run's process group, as Ctrl-C in a terminal sends it."""
-    out = tmp_path / "buttons.hdf5"
-    parts = parts_dir_for(out)
-    cmd = [sys.executable, str(REPO_ROOT / "generate.py"), "num_demos=8", "workers=2", f"out={out}",
-           "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list(parts.glob("seed_*.hdf5")):
-        assert proc.poll() is None, proc.stderr.read().decode()
-        time.sleep(0.2)
+    proc, out, parts = _start_generation(tmp_path, num_demos=8, workers=2)
+    _wait_for_a_part(proc, parts)
     everyone = _descendants(proc.pid) | {proc.pid}
     interrupted_at = time.monotonic()
     os.killpg(proc.pid, signal.SIGINT)

@@ -27,20 +27,21 @@ def kwargs_of(task):
     return env_kwargs, {**expert_cfg, **FAST_EXPERT[task]}
 
 
-@pytest.fixture(scope="module")
-def buttons():
-    env_kwargs, expert_cfg = kwargs_of("buttons")
-    env = make_env("buttons", **env_kwargs)
+def _env_with_kwargs(task):
+    env_kwargs, expert_cfg = kwargs_of(task)
+    env = make_env(task, **env_kwargs)
     yield env, env_kwargs, expert_cfg
     env.close()
+
+
+@pytest.fixture(scope="module")
+def buttons():
+    yield from _env_with_kwargs("buttons")
 
 
 @pytest.fixture(scope="module")
 def wipe():
-    env_kwargs, expert_cfg = kwargs_of("wipe")
-    env = make_env("wipe", **env_kwargs)
-    yield env, env_kwargs, expert_cfg
-    env.close()
+    yield from _env_with_kwargs("wipe")
 
 
 def start_rotations(env):
