@@ -50,6 +50,20 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
     return model
 
 
+def out_of_memory_message(batch_size: int, backbone: dict) -> str:
+    """What to change when a Stage-2 batch does not fit on the GPU (instead of CUDA's allocator dump)."""
+    _, opts = split_backbone(backbone)
+    used = torch.cuda.max_memory_allocated() / 2**30 if torch.cuda.is_available() else float("nan")
+    total = torch.cuda.get_device_properties(0).total_memory / 2**30 if torch.cuda.is_available() else float("nan")
+    tips = [f"a smaller data.batch_size (now {batch_size}; trainer.accumulate_grad_batches keeps the effective batch)"]
+    if not opts.gradient_checkpointing:
+        tips.append("backbone.gradient_checkpointing=true")
+    if not opts.train_expert_only:
+        tips.append("backbone.freeze_vision=true or backbone.train_expert_only=true")
+    return (f"Stage 2: a batch of {batch_size} does not fit on the GPU (peak {used:.1f} of {total:.1f} GiB); "
+            f"try {', or '.join(tips)}; trainer.precision=bf16-mixed if not set (README: Fine-tune pi0.5 on a GPU)")
+
+
 class VLAModule(L.LightningModule):
     def __init__(self, *, policy: dict, backbone: dict, lr: float = 5e-5, betas=(0.9, 0.95),
                  weight_decay: float = 1e-10, warmup_steps: int = 1000, data_meta: dict | None = None,
@@ -77,7 +91,10 @@ class VLAModule(L.LightningModule):
             self.hparams["vae_pipeline"] = vae.pipeline
 
     def training_step(self, batch, batch_idx):
-        loss, info = self.policy.loss(batch)
+        try:
+            loss, info = self.policy.loss(batch)
+        except torch.cuda.OutOfMemoryError as e:
+            raise RuntimeError(out_of_memory_message(batch["state"].shape[0], self.hparams.backbone)) from e
         if not torch.isfinite(loss):
             raise FloatingPointError(f"train loss is {loss.item()} at step {self.global_step}")
         bs = batch["state"].shape[0]

@@ -154,3 +154,11 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_rgb_datas
     for name, g in grads[True][1].items():
         diff = (g - grads[False][1][name]).abs().max().item()
         assert diff <= 1e-4 * grads[False][1][name].abs().max().item() + 1e-8, (name, diff)
+
+
+def test_the_out_of_memory_message_says_what_to_change():
+    from fmvla.lit.vla_module import out_of_memory_message
+
+    message = out_of_memory_message(32, {"vision": {}, "lm": {}, "expert": {}, "gradient_checkpointing": False})
+    assert "a batch of 32 does not fit" in message and "data.batch_size (now 32" in message
+    assert "backbone.gradient_checkpointing=true" in message and "backbone.train_expert_only=true" in message
