@@ -3,6 +3,7 @@
     fmvla inspect data/buttons.hdf5            validate a dataset and print a summary
     fmvla plot data/buttons.hdf5 --demo 3      one demo's wrench with its events, to PNG
     fmvla rerender data/buttons.hdf5 --out data/buttons_128.hdf5 --size 128
+    fmvla serve ckpt=outputs/.../best.ckpt port=8000   serve a policy over websockets (openpi's protocol)
 """
 
 from __future__ import annotations
@@ -36,6 +37,29 @@ def _rerender(args) -> None:
                            render_geoms=args.geoms))
 
 
+SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu"}
+
+
+def _serve(args) -> None:
+    from fmvla.serve.server import serve
+
+    opts = dict(SERVE_KEYS)
+    for item in args.settings:
+        key, sep, value = item.partition("=")
+        if not sep or key not in SERVE_KEYS:
+            raise ValueError(f"serve: expected key=value with key one of {sorted(SERVE_KEYS)}, got {item!r}")
+        opts[key] = value
+    if not opts["ckpt"]:
+        raise ValueError("serve: ckpt=<Stage-2 checkpoint> is required")
+    if not opts["port"].isdigit():
+        raise ValueError(f"serve: port={opts['port']!r}: expected an integer")
+    print(f"serving {opts['ckpt']} on ws://{opts['host']}:{opts['port']} (health: /healthz); Ctrl-C stops", flush=True)
+    try:
+        serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"])
+    except KeyboardInterrupt:
+        print("stopped")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fmvla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -62,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", nargs="+", default=None, help="subset of: head right_wrist left_wrist")
     p.add_argument("--geoms", default=None, choices=["visual", "collision"], help="which geoms to render")
     p.set_defaults(func=_rerender)
+
+    p = sub.add_parser("serve", help="serve a Stage-2 checkpoint over websockets (openpi's wire format)")
+    p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu]")
+    p.set_defaults(func=_serve)
     return parser
 
 

@@ -204,11 +204,17 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
     # tiny policy on a busy 2-core machine measured 15x slower per chunk than a 1-thread one)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # subnormals are slow on CPU (fmvla.training) and change no rollout
-    from fmvla.policy.runtime import load_policy
     from fmvla.tasks.registry import make_env
 
-    return {"policy": load_policy(checkpoint, device), "env": make_env(task, **env_kwargs), "task": task,
-            "env_kwargs": env_kwargs, **settings}
+    if settings.get("policy_server"):  # the same trials, with the policy behind a server (one connection each)
+        from fmvla.serve.client import RemotePolicy
+
+        policy = RemotePolicy(settings["policy_server"])
+    else:
+        from fmvla.policy.runtime import load_policy
+
+        policy = load_policy(checkpoint, device)
+    return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
 
 
 def _run_eval_trial(state: dict, job: dict) -> dict:
@@ -491,8 +497,9 @@ def _check_targets(task: str, env_kwargs: dict, trials: dict[int, int]) -> None:
 
 def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int | None = None,
              execute_steps: int = 10, workers: int = 2, videos: int = 3, max_episode_s: float | None = None,
-             device: str = "cpu", progress: bool = True) -> dict:
-    """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics."""
+             device: str = "cpu", progress: bool = True, policy_server: str | None = None) -> dict:
+    """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
+    `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network."""
     checkpoint = Path(checkpoint).resolve()
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
@@ -508,7 +515,8 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     trials_path = out_dir / TRIALS_FILE
     trials_path.unlink(missing_ok=True)  # a fresh evaluation: older lines would mix two runs
     (out_dir / METRICS_FILE).unlink(missing_ok=True)
-    settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir)}
+    settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
+                "policy_server": policy_server}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],

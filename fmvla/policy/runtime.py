@@ -148,6 +148,21 @@ class Policy:
         return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=self.device)
 
     @property
+    def needs_wrench(self) -> bool:
+        """Whether observations must carry `wrench_new` (force memories and TA-VLA's window)."""
+        return bool(self._needs_force)
+
+    @property
+    def observed(self) -> bool:
+        """Whether this episode has any observation yet."""
+        return bool(self._states)
+
+    @property
+    def chunk_start(self) -> np.ndarray | None:
+        """The hand positions (2, 3) the latest chunk_relative chunk is relative to."""
+        return self._chunk_start
+
+    @property
     def action_repr(self) -> str:
         return self.window.get("action_repr", "delta")  # checkpoints from before the option: delta
 

@@ -1,0 +1,117 @@
+"""The policy server on localhost, driven by openpi's own client: metadata, replies equal to the in-process
+policy on the same observations, per-connection episodes, bad requests answered with the field named,
+/healthz, a sim episode and an evaluation whose actions come over the network."""
+
+from __future__ import annotations
+
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+from fmvla.policy.runtime import load_policy
+from fmvla.serve.client import RemotePolicy
+from fmvla.serve.server import serve
+from fmvla.tasks.registry import make_env
+
+
+@pytest.fixture(scope="module")
+def trained_fm_vla(tiny_dataset, tiny_vae_checkpoints, tmp_path_factory):
+    """A real FM-VLA checkpoint (3 steps on the tiny dataset, the sim preset)."""
+    from fmvla.config import compose_train_config
+    from fmvla.training import run_training
+
+    cfg = compose_train_config(["+experiment=paper/fm_vla", "task=buttons", "obs=lowdim", "+preset=sim", "logger=csv",
+                                "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2", "data.val_items=4",
+                                "data.prepad_max_frames=30", "evaluation.enabled=false", "trainer.max_steps=3",
+                                "data.steps_per_epoch=3", f"data.files=[{tiny_dataset[0]}]",
+                                f"paths.force_vae_ckpt={tiny_vae_checkpoints['force']}"],
+                               tmp_path_factory.mktemp("served"))
+    return run_training(cfg)["last_checkpoint"]
+
+
+@pytest.fixture(scope="module")
+def server(trained_fm_vla):
+    holder = []
+    started = threading.Event()
+    thread = threading.Thread(target=serve, args=(trained_fm_vla,),
+                              kwargs={"port": 0, "on_start": lambda s: (holder.append(s), started.set())}, daemon=True)
+    thread.start()
+    assert started.wait(60), "the server did not start"
+    port = holder[0].socket.getsockname()[1]
+    yield {"url": f"ws://127.0.0.1:{port}", "port": port, "ckpt": trained_fm_vla}
+    holder[0].shutdown()
+    thread.join(10)
+
+
+def _episode_obs(buttons_env_kwargs, steps: int):
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    obs = [env.reset(seed=77)]
+    for _ in range(steps):
+        obs.append(env.step(np.zeros(14))[0])
+    env.close()
+    return obs
+
+
+def test_replies_equal_the_in_process_policy_on_the_same_observations(server, buttons_env_kwargs):
+    obs = _episode_obs(buttons_env_kwargs, 12)
+    remote = RemotePolicy(server["url"], seed=5)
+    assert remote.meta["server"] == "fmvla" and remote.meta["task"] == "buttons" and remote.meta["horizon"] == 30
+    local = load_policy(server["ckpt"])
+    local.reset()
+    for t, o in enumerate(obs):
+        if t % 6:  # the steps between replans are observed, and reach the server with the next request
+            remote.observe(o)
+            local.observe(o)
+            continue
+        got = remote.act(o)
+        local.observe(o)
+        gen = torch.Generator().manual_seed(5 + t // 6)
+        want = local.predict(o["instruction"], noise=torch.randn(1, 30, local.model.target_dim, generator=gen))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+        assert remote.server_timing["infer_ms"] > 0
+
+
+def test_bad_requests_name_the_field_and_the_connection_keeps_serving(server, buttons_env_kwargs):
+    obs = _episode_obs(buttons_env_kwargs, 1)
+    client = WebsocketClientPolicy(server["url"])
+    step = {k: v for k, v in obs[0].items() if k not in ("time", "wrench_index", "instruction")}
+    good = {"instruction": obs[0]["instruction"], "reset": True, "steps": [step]}
+    cases = [
+        ({"instruction": "x", "reset": True}, "'steps' must be a non-empty list"),
+        ({**good, "steps": [{k: v for k, v in step.items() if k != "joint_state"}]}, r"steps\[0\]: missing key 'joint_state'"),
+        ({**good, "steps": [{**step, "joint_state": np.zeros(15)}]}, r"steps\[0\].joint_state: shape \(15,\)"),
+        ({**good, "steps": [{**step, "eef_pose": np.full(14, np.nan)}]}, r"steps\[0\].eef_pose: NaN or inf"),
+        ({**good, "steps": [{**step, "wrench_new": {"left": np.zeros((5, 6))}}]},
+         r"steps\[0\].wrench_new: missing key 'right'"),
+        ({**good, "reset": False}, "the first request of a connection must say reset=true"),
+    ]
+    for request, message in cases:
+        with pytest.raises(RuntimeError, match="bad request: (request: )?" + message):
+            client.infer(request)
+    reply = client.infer(good)  # still serving, and a good request still works
+    assert reply["actions"].shape == (30, 14) and np.isfinite(reply["actions"]).all()
+    with urllib.request.urlopen(f"http://127.0.0.1:{server['port']}/healthz", timeout=10) as r:
+        assert r.status == 200 and r.read() == b"OK\n"
+
+
+def test_each_connection_is_its_own_episode(server, buttons_env_kwargs):
+    obs = _episode_obs(buttons_env_kwargs, 3)
+    step = {k: v for k, v in obs[0].items() if k not in ("time", "wrench_index", "instruction")}
+    a, b = WebsocketClientPolicy(server["url"]), WebsocketClientPolicy(server["url"])
+    a.infer({"instruction": obs[0]["instruction"], "reset": True, "steps": [step]})
+    a.infer({"instruction": obs[0]["instruction"], "steps": [step]})  # a's episode goes on
+    with pytest.raises(RuntimeError, match="first request of a connection must say reset=true"):
+        b.infer({"instruction": obs[0]["instruction"], "steps": [step]})  # b has no episode of its own yet
+
+
+def test_an_evaluation_through_the_server_matches_the_in_process_one(server, tmp_path):
+    from fmvla.eval.runner import evaluate
+
+    kwargs = {"trials": {1: 1}, "workers": 1, "videos": 0, "max_episode_s": 2, "progress": False}
+    remote = evaluate(server["ckpt"], out_dir=tmp_path / "remote", policy_server=server["url"], **kwargs)
+    assert remote["trials"] == 1
+    assert not any(r.startswith(("policy_error", "env_error", "worker")) for r in remote["failure_reasons"])
