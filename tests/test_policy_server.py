@@ -115,3 +115,16 @@ def test_an_evaluation_through_the_server_matches_the_in_process_one(server, tmp
     remote = evaluate(server["ckpt"], out_dir=tmp_path / "remote", policy_server=server["url"], **kwargs)
     assert remote["trials"] == 1
     assert not any(r.startswith(("policy_error", "env_error", "worker")) for r in remote["failure_reasons"])
+
+
+def test_the_round_trip_benchmark_times_both_paths(trained_fm_vla, capsys):
+    import sys as _sys
+
+    from fmvla.paths import REPO_ROOT
+
+    _sys.path.insert(0, str(REPO_ROOT / "experiments"))
+    import bench_policy_server
+
+    result = bench_policy_server.main(["--ckpt", str(trained_fm_vla), "--calls", "3"])
+    assert all(len(v) == 3 and min(v) > 0 for v in result["times_ms"].values())
+    assert "| through the server |" in capsys.readouterr().out
