@@ -98,7 +98,7 @@ def check_seeds_disjoint(seeds: list[int], data_files) -> None:
 # ----------------------------------------------------------------------------- checkpoint facts
 def checkpoint_meta(path) -> dict:
     """The checkpoint's policy metadata (run config, data meta) without materialising its weights."""
-    from fmvla.lit.vla_module import CHECKPOINT_KEY
+    from fmvla.policy.checkpoint import CHECKPOINT_KEY
 
     ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
     return ckpt.get(CHECKPOINT_KEY) or {}

@@ -15,39 +15,18 @@ import torch
 
 from fmvla.lit.schedules import adamw_with_warmup
 from fmvla.modules.force_vae import ForceVAEConfig
-from fmvla.modules.history_encoder import FrozenHistoryEncoder, encoder_from_config, load_history_encoder
-from fmvla.modules.pi05.config import backbone_config
-from fmvla.policy.config import PolicyConfig
-from fmvla.policy.model import VLAPolicy
+from fmvla.modules.history_encoder import FrozenHistoryEncoder
+from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.pretrained import (
     UNSET,
     apply_freezing,
     check_weights_given,
     load_pretrained,
-    make_tokenizer,
     split_backbone,
 )
 from fmvla.utils import dataclass_from_dict
 
-CHECKPOINT_KEY = "fmvla_policy"
 log = logging.getLogger(__name__)
-
-
-def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
-                 vae_net: dict | None = None) -> VLAPolicy:
-    """The policy from its configs. A VAE memory loads its checkpoint, or (from a Stage-2 checkpoint,
-    whose state dict holds the VAE weights) is rebuilt from the stored net config and pipeline."""
-    cfg = PolicyConfig.from_dict(policy)
-    arch, opts = split_backbone(backbone)
-    vae = None
-    if cfg.memory.encoder == "vae":
-        if vae_net is not None:  # its weights come with the Stage-2 state dict
-            vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
-        else:
-            vae = load_history_encoder(cfg.memory.vae_checkpoint)
-    model = VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts))
-    model.joint.gradient_checkpointing = opts.gradient_checkpointing
-    return model
 
 
 def out_of_memory_message(batch_size: int, backbone: dict) -> str:

@@ -27,9 +27,9 @@ from fmvla.data.vla_dataset import (
     tap_offsets,
     window_indices,
 )
-from fmvla.lit.vla_module import CHECKPOINT_KEY, build_policy
 from fmvla.modules.history_encoder import CheckpointError, FrozenHistoryEncoder, check_history, read_checkpoint
 from fmvla.modules.memory_encoders import GRUHistoryEncoder
+from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.model import VLAPolicy
 
 
