@@ -47,9 +47,26 @@ def test_known_errors_print_one_line_and_exit_2(tmp_path):
     error_lines = [line for line in bad_value.stderr.splitlines() if line.startswith("error: ")]
     assert error_lines == ["error: trainer.max_steps='-5x': expected an integer  (traceback: HYDRA_FULL_ERROR=1)"]
 
-    missing = _train(tmp_path)
-    assert missing.returncode == 2 and "Traceback" not in missing.stderr
-    assert f"error: data: dataset file {tmp_path / 'nodata' / 'buttons.hdf5'} does not exist" in missing.stderr
-
-    full = _train(tmp_path, env={"HYDRA_FULL_ERROR": "1"})
+    full = _train(tmp_path, env={"HYDRA_FULL_ERROR": "1"})  # a missing data file, with the traceback asked for
     assert full.returncode != 0 and "Traceback" in full.stderr and "FileNotFoundError" in full.stderr
+
+
+def test_the_wrapper_turns_known_errors_and_ctrl_c_into_one_line(capsys, monkeypatch):
+    from fmvla.entry import EXIT_INTERRUPTED, EXIT_KNOWN_ERROR, report_known_errors
+
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+
+    def fail(error):
+        raise error
+
+    for error, code, line in ((FileNotFoundError("data: x.hdf5 does not exist"), EXIT_KNOWN_ERROR,
+                               "error: data: x.hdf5 does not exist"),
+                              (KeyError("memory.name"), EXIT_KNOWN_ERROR, "error: memory.name"),
+                              (KeyboardInterrupt(), EXIT_INTERRUPTED, "interrupted (Ctrl-C)")):
+        with pytest.raises(SystemExit) as exit_info:
+            report_known_errors(fail)(error)
+        assert exit_info.value.code == code
+        err = capsys.readouterr().err
+        assert err.startswith(line) and err.count("\n") == 1
+    with pytest.raises(RuntimeError):  # an unexpected error keeps its traceback
+        report_known_errors(fail)(RuntimeError("bug"))

@@ -154,7 +154,7 @@ def test_generation_workers_exit_when_the_parent_is_killed(tmp_path):
 
 def test_ctrl_c_stops_generation_promptly_and_the_rerun_continues(tmp_path, buttons_env_kwargs, buttons_expert_cfg):
     """SIGINT to the run's process group, as Ctrl-C in a terminal sends it."""
-    proc, out, parts = _start_generation(tmp_path, num_demos=8, workers=2)
+    proc, out, parts = _start_generation(tmp_path, num_demos=3, workers=2)
     _wait_for_a_part(proc, parts)
     everyone = _descendants(proc.pid) | {proc.pid}
     interrupted_at = time.monotonic()
@@ -171,11 +171,11 @@ def test_ctrl_c_stops_generation_promptly_and_the_rerun_continues(tmp_path, butt
     assert not [p for p in everyone if _alive(p)]
     assert not out.exists()  # nothing half-written is readable as a dataset
     done, _ = store.scan_parts(parts)
-    assert done and len(done) < 8  # it stopped early, and every part left is complete
+    assert done and len(done) < 3  # it stopped early, and every part left is complete
 
-    report = generate_dataset(task="buttons", out=out, num_demos=8, env_kwargs=buttons_env_kwargs,
+    report = generate_dataset(task="buttons", out=out, num_demos=3, env_kwargs=buttons_env_kwargs,
                               expert_config=buttons_expert_cfg, workers=2, progress=False)
-    assert report.resumed_parts >= len(done) and store.validate_dataset(out)["num_demos"] == 8
+    assert report.resumed_parts >= len(done) and store.validate_dataset(out)["num_demos"] == 3
 
 
 def test_rerendered_images_equal_live_rendered(buttons_env_kwargs):

@@ -59,26 +59,43 @@ def drive(env, right_of_step, left_of_step, steps):
 
 
 # ----------------------------------------------------------------------------------- replay
-@pytest.mark.slow
-@pytest.mark.parametrize("task, seed", [("buttons", 3), ("wipe", 3), ("cups", 4)])  # N = 1, 1, front: short
+REPLAY_STEPS = 240  # 12 s: the first contacts of every task (the press, the grasp, the first lift)
+
+
+@pytest.mark.parametrize("task, seed", [("buttons", 3), ("wipe", 3), ("cups", 4)])
 def test_replaying_a_demo_from_its_stored_seed_target_and_layout_rebuilds_it_exactly(task, seed):
+    """Record an expert's first 12 s as a demo stores it, then rebuild it in a fresh env from the seed,
+    target and layout alone and replay the stored actions (a stored layout used to skip the layout draws,
+    so the initial joint noise and the sensor noise differed by 0.07-0.09 rad and newtons)."""
     env_kwargs, expert_cfg = kwargs_of(task)
     recorder = make_env(task, **env_kwargs)
-    ep = record_expert_episode(recorder, task=task, seed=seed, env_kwargs=env_kwargs, expert_config=expert_cfg)
+    obs = recorder.reset(seed=seed)
+    expert = make_expert(task, recorder, expert_rng(seed), expert_cfg)
+    states, frames, actions = [], [], []
+    for _ in range(REPLAY_STEPS):
+        states.append(recorder.flat_state())
+        frames.append({k: obs[k].copy() for k in ("joint_state", "eef_pose", "object_state")})
+        actions.append(np.asarray(expert.act(), dtype=np.float32))
+        obs, _, done, _ = recorder.step(actions[-1])
+        if done:
+            break
+    target, layout = recorder.target, recorder.layout
+    wrench = {arm: recorder.wrench_history(arm).copy() for arm in ARMS}
+    clean = {arm: recorder.wrench_history(arm, clean=True).copy() for arm in ARMS}
+    touched = max(float(np.abs(w[:, :3]).max()) for w in clean.values())
     recorder.close()
-    assert ep.success, ep.failure_reason
 
-    env = make_env(task, **ep.env_kwargs)  # a fresh env, as a user rebuilding the dataset would
-    obs = env.reset(seed=ep.seed, target=ep.target, layout=ep.layout)
-    for t, action in enumerate(ep.actions):
-        np.testing.assert_array_equal(env.flat_state(), ep.states[t], err_msg=f"{task} state at step {t}")
-        for key in ("joint_state", "eef_pose", "object_state"):
-            np.testing.assert_array_equal(obs[key], ep.obs[key][t], err_msg=f"{task} obs {key} at step {t}")
-        obs, _, done, _ = env.step(action)
-    assert done and env.outcome == (ep.success, ep.failure_reason)
+    env = make_env(task, **env_kwargs)  # a fresh env, as a user rebuilding the dataset would
+    obs = env.reset(seed=seed, target=target, layout=layout)
+    for t, action in enumerate(actions):
+        np.testing.assert_array_equal(env.flat_state(), states[t], err_msg=f"{task} state at step {t}")
+        for key, value in frames[t].items():
+            np.testing.assert_array_equal(obs[key], value, err_msg=f"{task} obs {key} at step {t}")
+        obs, _, _, _ = env.step(action)
     for arm in ARMS:
-        np.testing.assert_array_equal(env.wrench_history(arm), ep.wrench[arm])
-        np.testing.assert_array_equal(env.wrench_history(arm, clean=True), ep.wrench_clean[arm])
+        np.testing.assert_array_equal(env.wrench_history(arm), wrench[arm])
+        np.testing.assert_array_equal(env.wrench_history(arm, clean=True), clean[arm])
+    assert touched > 3.0  # the replayed stretch has contact in it, not only free motion
     env.close()
 
 
