@@ -75,7 +75,9 @@ class BimanualWrenchEnv(TwoArmEnv):
         **task_kwargs,
     ):
         if task_kwargs:
-            raise TypeError(f"{type(self).__name__}: unknown env options {sorted(task_kwargs)}")
+            hint = ("; 'still_speed' became 'still_radius' when the task rules were tightened (2026-12-16): data "
+                    "and checkpoints made before then were recorded under the old rules") if "still_speed" in task_kwargs else ""
+            raise TypeError(f"{type(self).__name__}: unknown env options {sorted(task_kwargs)}{hint}")
         substeps = 1.0 / (control_freq * 0.002)
         per_sample = 1.0 / (wrench_freq * 0.002)
         if abs(substeps - round(substeps)) > 1e-9 or abs(per_sample - round(per_sample)) > 1e-9:
