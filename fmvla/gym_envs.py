@@ -40,6 +40,8 @@ class FmvlaGymEnv(gym.Env):
         defaults, _ = task_env_and_expert_kwargs(task)
         self.task = task
         self.render_mode = render_mode
+        if render_mode == "rgb_array":  # render() needs the cameras on
+            env_kwargs.setdefault("render", True)
         self.env = make_env(task, **{**defaults, **env_kwargs})
         self._per_step = int(round(self.env.wrench_freq / self.env.control_freq))
         obs = self.env.reset(seed=0)
@@ -80,7 +82,7 @@ class FmvlaGymEnv(gym.Env):
             raise ValueError(f"action: shape {action.shape}, expected ({ACTION_DIM},)")
         native, reward, done, info = self.env.step(action)
         reason = info.get("failure_reason")
-        truncated = bool(done and reason == "timeout")
+        truncated = bool(done and self.env.timestep >= self.env.horizon)  # the time limit, whatever the reason
         terminated = bool(done and not truncated)
         out = {"task": self.instruction, "events": info["events"], "time": info["time"],
                "is_success": bool(info["success"]), "success": bool(info["success"]), "failure_reason": reason}

@@ -78,12 +78,12 @@ def check_value_types(node) -> None:
     except Exception:  # unresolvable annotations: nothing to check against
         return
     for key in node:
+        value = node[key]
+        if OmegaConf.is_dict(value):
+            check_value_types(value)  # a nested `_target_` node, whatever its key's annotation
         kind = _plain_type(hints.get(key))
         if kind is None:
             continue
-        value = node[key]
-        if OmegaConf.is_dict(value):
-            check_value_types(value)
         if OmegaConf.is_config(value) or _fits(value, kind):
             continue
         raise ValueError(f"{node._get_full_key(key)}={value!r}: expected {_CONVERTIBLE[kind]}")
@@ -143,7 +143,7 @@ def run_training(cfg: DictConfig) -> dict:
     # (Ctrl-C never gets here: Lightning shuts the fit down and exits 1, so nothing is evaluated or published)
     if cfg.get("publish_to") and not cfg.trainer.get("fast_dev_run"):
         result.update(publish_checkpoint(result["best_checkpoint"] or result["last_checkpoint"], cfg.publish_to,
-                                         force=bool(cfg.get("publish_force", False))))
+                                         trained_steps=result["global_step"], force=bool(cfg.get("publish_force", False))))
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -162,34 +162,41 @@ def _fill_from_spawned_run(result: dict, out_dir: Path) -> None:
     result["global_step"] = int(torch.load(last, map_location="cpu", weights_only=False).get("global_step", 0))
 
 
-def _trained_steps(path: Path) -> int:
+def _trained_steps(path: Path) -> int | None:
+    """The global step stored in a checkpoint (memory-mapped: only the entry is read); None if unreadable."""
     import torch
 
-    return int(torch.load(path, map_location="cpu", weights_only=False).get("global_step", 0))
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=False, mmap=True).get("global_step", 0))
+    except Exception:
+        return None
 
 
-def publish_checkpoint(src: str | None, dest: str | Path, *, force: bool = False) -> dict:
+def publish_checkpoint(src: str | None, dest: str | Path, *, trained_steps: int, force: bool = False) -> dict:
     """Copy a run's checkpoint to a fixed path (e.g. checkpoints/force_vae.ckpt) via a temp file + rename,
-    so a reader never sees half a file. The shared encoder is never replaced silently: a checkpoint
-    trained fewer steps than the one there is not published unless `force` (publish_force=true), and a
-    replaced one is kept beside it as <name>.replaced-<time>.ckpt. Returns {published, replaced, kept_as}
-    or {published: None, publish_skipped: why}; each outcome is also printed."""
+    so a reader never sees half a file nor a missing one. The shared encoder is never replaced silently:
+    a run that trained fewer steps (`trained_steps`) than the checkpoint there holds is not published unless
+    `force` (publish_force=true), and a replaced one is kept beside it as <name>.replaced-<time>-<pid>.ckpt.
+    Returns {published, replaced, kept_as} or {published: None, publish_skipped: why}; each is printed."""
     if not src:
         raise FileNotFoundError("publish_to: the run wrote no checkpoint to publish (fast_dev_run?)")
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    kept_as = None
-    if dest.is_file():
-        new_steps, old_steps = _trained_steps(Path(src)), _trained_steps(dest)
-        if new_steps < old_steps and not force:
-            why = (f"{dest} holds a checkpoint trained {old_steps} steps and this run trained {new_steps}: kept it "
-                   f"(publish_force=true replaces it; this run's checkpoint is {src})")
-            print(f"publish_to: not published: {why}")
-            return {"published": None, "publish_skipped": why}
-        kept_as = dest.with_name(f"{dest.stem}.replaced-{time.strftime('%Y%m%d-%H%M%S')}{dest.suffix}")
-        os.replace(dest, kept_as)
+    old_steps = _trained_steps(dest) if dest.is_file() else None
+    if old_steps is not None and trained_steps < old_steps and not force:
+        why = (f"{dest} holds a checkpoint trained {old_steps} steps and this run trained {trained_steps}: kept it "
+               f"(publish_force=true replaces it; this run's checkpoint is {src})")
+        print(f"publish_to: not published: {why}")
+        return {"published": None, "publish_skipped": why}
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
     shutil.copyfile(src, tmp)
+    kept_as = None
+    if dest.is_file():  # keep the one being replaced (a hard link: dest itself is never missing)
+        kept_as = dest.with_name(f"{dest.stem}.replaced-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}{dest.suffix}")
+        try:
+            os.link(dest, kept_as)
+        except OSError:
+            shutil.copy2(dest, kept_as)
     os.replace(tmp, dest)
     print(f"publish_to: published {src} -> {dest}" + (f" (the checkpoint it replaced is kept as {kept_as})"
                                                       if kept_as else ""))

@@ -21,11 +21,15 @@ def exit_with_parent(poll_s: float = 0.5) -> None:
     """Make this worker process exit as soon as the process that started it dies (e.g. `kill -9` of
     the parent): a daemon thread watches the parent pid. Without it a pool worker keeps running, writes
     more files and then blocks for good on a pipe nobody reads."""
+    import multiprocessing
     import os
     import threading
     import time
 
-    parent = os.getppid()
+    spawner = multiprocessing.parent_process()  # the pool's process, known even if it already died
+    parent = spawner.pid if spawner is not None else os.getppid()
+    if os.getppid() != parent:
+        os._exit(1)
 
     def watch():
         while os.getppid() == parent:

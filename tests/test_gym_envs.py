@@ -49,3 +49,7 @@ def test_rendered_observations_and_the_time_limit_truncates():
             break
     assert truncated and not terminated and info["failure_reason"] == "timeout" and not info["is_success"]
     env.close()
+    shown = gymnasium.make("fmvla/Buttons-v0", render_mode="rgb_array", cameras=["head"])
+    shown.reset(seed=2)
+    assert shown.render().shape == (64, 64, 3)  # render_mode turns the cameras on
+    shown.close()

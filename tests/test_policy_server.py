@@ -87,6 +87,7 @@ def test_bad_requests_name_the_field_and_the_connection_keeps_serving(server, bu
         ({**good, "steps": [{**step, "eef_pose": np.full(14, np.nan)}]}, r"steps\[0\].eef_pose: NaN or inf"),
         ({**good, "steps": [{**step, "wrench_new": {"left": np.zeros((5, 6))}}]},
          r"steps\[0\].wrench_new: missing key 'right'"),
+        ({**good, "seed": "x"}, "'seed' must be an integer"),
         ({**good, "reset": False}, "the first request of a connection must say reset=true"),
     ]
     for request, message in cases:

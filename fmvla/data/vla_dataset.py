@@ -378,7 +378,7 @@ def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str
     out = {}
     for k in keys:
         if k == "action" and cfg.action_repr == "chunk_relative":  # per chunk step: (H, 14) statistics
-            chunks = [relative_chunk(d, t, cfg.action_horizon) for d in demos
+            chunks = [relative_chunk(d, t, cfg.action_horizon).astype(np.float32) for d in demos
                       for t in range(0, d.T, RELATIVE_FIT_STRIDE)]
             out[k] = QuantileNormalizer.fit(np.stack(chunks))
         else:
@@ -417,6 +417,9 @@ def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer], cfg: WindowConfig
     (chunk_relative actions depend on the chunk's start: they are normalised per item)."""
     out = {}
     relative = cfg.action_repr == "chunk_relative"
+    if relative and np.asarray(norms["action"].q01).shape != (cfg.action_horizon, ACTION_DIM):
+        raise ValueError(f"action_repr=chunk_relative needs per-step action statistics of shape "
+                         f"{(cfg.action_horizon, ACTION_DIM)}, got {np.asarray(norms['action'].q01).shape} (a delta run's?)")
     for key, attr in NORM_SOURCES.items():
         x = getattr(d, attr)
         if x is None or (relative and key == "action"):

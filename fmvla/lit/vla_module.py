@@ -64,6 +64,8 @@ class VLAModule(L.LightningModule):
             log.info("backbone.pretrained: %d tensors from %s (sha256 %s), %d skipped, new: %s", report["loaded"],
                      report["path"], report["sha256"][:12], len(report["ignored"]), report["new"])
         self.frozen = apply_freezing(self.policy, opts)
+        # the checkpoint carries the tokenizer itself: a robot loading it needs no tokenizer.model path
+        self.tokenizer_model = self.policy.tokenizer.sp.serialized_model_proto() if opts.tokenizer else None
         vae = self.policy.memory.encoder if self.policy.memory is not None else None
         if isinstance(vae, FrozenHistoryEncoder):  # stored so a checkpoint rebuilds it without the file
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
@@ -131,4 +133,5 @@ class VLAModule(L.LightningModule):
                                       "data_meta": self.data_meta, "vae_net": self.hparams.get("vae_net"),
                                       "vae_pipeline": self.hparams.get("vae_pipeline"),
                                       "run_config": self.hparams.run_config,
-                                      "pretrained": self.hparams.get("pretrained_report")}
+                                      "pretrained": self.hparams.get("pretrained_report"),
+                                      "tokenizer_model": self.tokenizer_model}

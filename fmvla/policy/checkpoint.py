@@ -2,7 +2,8 @@
 
 A Stage-2 checkpoint is a Lightning checkpoint whose `CHECKPOINT_KEY` entry holds everything needed to
 rebuild the policy: its config, the backbone config and options, the data facts (normalisers, window),
-the frozen VAE's net config and pipeline, the run config and the pre-trained weights' load report. The
+the frozen VAE's net config and pipeline, the run config, the pre-trained weights' load report and the
+SentencePiece tokenizer's bytes (`tokenizer_model`, so the file alone runs the policy). The
 weights are the state dict's `policy.*` entries (the VAE's among them). `fmvla.lit.vla_module` writes it;
 `fmvla.policy.runtime.load_policy` reads it.
 """
@@ -19,9 +20,10 @@ CHECKPOINT_KEY = "fmvla_policy"
 
 
 def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
-                 vae_net: dict | None = None) -> VLAPolicy:
+                 vae_net: dict | None = None, tokenizer_model: bytes | None = None) -> VLAPolicy:
     """The policy from its configs. A VAE memory loads its checkpoint, or (from a Stage-2 checkpoint,
-    whose state dict holds the VAE weights) is rebuilt from the stored net config and pipeline."""
+    whose state dict holds the VAE weights) is rebuilt from the stored net config and pipeline; a
+    SentencePiece tokenizer comes from the checkpoint's copy of it (`tokenizer_model`) when there is one."""
     cfg = PolicyConfig.from_dict(policy)
     arch, opts = split_backbone(backbone)
     vae = None
@@ -30,6 +32,6 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
             vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
         else:
             vae = load_history_encoder(cfg.memory.vae_checkpoint)
-    model = VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts))
+    model = VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts, tokenizer_model))
     model.joint.gradient_checkpointing = opts.gradient_checkpointing
     return model

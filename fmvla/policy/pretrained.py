@@ -63,7 +63,11 @@ def weights_path(path: str | Path) -> Path:
     return path
 
 
-def make_tokenizer(opts: BackboneOptions):
+def make_tokenizer(opts: BackboneOptions, model_proto: bytes | None = None):
+    """The byte tokenizer, or the SentencePiece model: from `model_proto` (a checkpoint's copy) if given,
+    else from the local file `opts.tokenizer`."""
+    if model_proto is not None:
+        return SentencePieceTokenizer(opts.tokenizer, model_proto=model_proto)
     return SentencePieceTokenizer(Path(opts.tokenizer).expanduser()) if opts.tokenizer else ByteTokenizer()
 
 

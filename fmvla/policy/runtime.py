@@ -203,7 +203,8 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     meta = ckpt.get(CHECKPOINT_KEY)
     if meta is None:
         raise CheckpointError(f"checkpoint {path} is not a Stage-2 policy (no '{CHECKPOINT_KEY}' entry)")
-    model = build_policy(meta["policy"], meta["backbone"], meta.get("vae_pipeline"), meta.get("vae_net"))
+    model = build_policy(meta["policy"], meta["backbone"], meta.get("vae_pipeline"), meta.get("vae_net"),
+                         meta.get("tokenizer_model"))
     state = {k[len("policy."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("policy.")}
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:

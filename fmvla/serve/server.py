@@ -21,7 +21,9 @@ the memory sees the steps between replans:
             fmvla.data.action_repr.to_env_action), "server_timing": {"infer_ms": ..., "total_ms": ...}}
 
 A bad request (not a map, a missing key, a wrong shape, NaN) is answered with a text message that names
-the field, and the connection goes on serving.
+the field, before anything of it reaches the policy, and the connection goes on serving. If the policy
+itself fails on a request, the reply says so and the connection's episode is reset (the next request
+must say reset=true), so no half-taken request stays in the history.
 """
 
 from __future__ import annotations
@@ -101,6 +103,9 @@ def handle_request(policy: Policy, request) -> dict:
         raise RequestError("request: 'instruction' must be a non-empty string")
     for i, step in enumerate(steps):
         check_step(step, i, policy)
+    seed = request.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+        raise RequestError(f"request: 'seed' must be an integer, got {seed!r}")
     if request.get("reset"):
         policy.reset()
     elif not policy.observed:
@@ -108,8 +113,8 @@ def handle_request(policy: Policy, request) -> dict:
     for step in steps:
         policy.observe(step)
     noise = None
-    if request.get("seed") is not None:
-        gen = torch.Generator().manual_seed(int(request["seed"]))
+    if seed is not None:
+        gen = torch.Generator().manual_seed(int(seed))
         noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=gen).to(policy.device)
     infer_start = time.perf_counter()
     actions = policy.predict(instruction, noise=noise)
@@ -153,7 +158,8 @@ def serve(ckpt, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu", 
                 connection.send(f"bad request: {e}")
             except Exception as e:  # the policy failed on an accepted request: say so, keep serving
                 log.exception("policy error")
-                connection.send(f"policy error: {type(e).__name__}: {e}")
+                policy.reset()  # its history may hold part of the request: the next one must start an episode
+                connection.send(f"policy error: {type(e).__name__}: {e} (the episode was reset: send reset=true)")
 
     with ws_serve(handler, host, port, process_request=_health, compression=None, max_size=None) as server:
         if on_start is not None:

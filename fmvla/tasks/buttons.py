@@ -23,6 +23,7 @@ from fmvla.tasks.base import TABLE_TOP_Z, BimanualWrenchEnv
 ASSETS = Path(__file__).parent / "assets"
 COUNT_WORDS = {1: "once", 2: "twice", 3: "three times"}
 CAP_TOP_HEIGHT = 0.058  # m above the button base: the cap's top surface at rest
+PRESS_STARTED = 0.001  # m of cap travel: a press is under way (and over once the cap is back above it)
 
 
 def button_instruction(target: int) -> str:
@@ -81,6 +82,7 @@ class ButtonsEnv(BimanualWrenchEnv):
         self.click_times: list[float] = []
         self.other_clicks = 0  # clicks without the right hand on the cap
         self._right_pressed = False  # the right hand has pushed the cap past the re-arm depth
+        self._right_on_press = False  # the right hand touched the cap during the press now under way
         self._armed = True
         self.max_depth = 0.0
 
@@ -95,16 +97,23 @@ class ButtonsEnv(BimanualWrenchEnv):
     def _task_substep(self):
         depth = self.button_depth()
         self.max_depth = max(self.max_depth, depth)
+        # Who presses is latched over the press (contacts lag a substep, and a light cap can part from a fast
+        # fingertip at the very substep it clicks): a click counts if the right hand touched the cap since
+        # it last rose to rest.
+        if depth > PRESS_STARTED and not self._right_on_press:
+            self._right_on_press = self._right_hand_on_cap()
         if self._armed and depth >= self.click_depth:
-            if self._right_hand_on_cap():
+            if self._right_on_press:
                 self.click_times.append(self.episode_time)
             else:
                 self.other_clicks += 1
             self._armed = False
         elif not self._armed and depth <= self.rearm_depth:
             self._armed = True
+        if depth <= PRESS_STARTED:
+            self._right_on_press = False
         if not self._right_pressed and depth > self.rearm_depth:
-            self._right_pressed = self._right_hand_on_cap()
+            self._right_pressed = self._right_on_press
 
     def _right_hand_on_cap(self) -> bool:
         contact = self.sim.data.contact

@@ -131,8 +131,12 @@ def test_a_sentencepiece_tokenizer_from_a_local_file_is_used_in_training_and_by_
                                              bos_id=2, eos_id=1, pad_id=0, unk_id=3)
     cfg = _cfg(tiny_rgb_dataset, tmp_path, f"backbone.tokenizer={tmp_path / 'sp.model'}", "trainer.max_steps=1",
                "data.steps_per_epoch=1")
-    policy = load_policy(run_training(cfg)["last_checkpoint"])
+    ckpt = run_training(cfg)["last_checkpoint"]
+    (tmp_path / "sp.model").unlink()  # the robot has only the checkpoint: it carries the tokenizer
+    policy = load_policy(ckpt)
     assert isinstance(policy.model.tokenizer, SentencePieceTokenizer) and policy.model.tokenizer.vocab_size == 60
+    ids, _ = policy.model.tokenizer.encode("Press the blue button twice.", 16)
+    assert ids[0] == policy.model.tokenizer.bos_id and (ids > 3).sum() >= 3
 
 
 def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_rgb_dataset, tmp_path):

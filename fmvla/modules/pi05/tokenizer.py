@@ -62,14 +62,19 @@ class ByteTokenizer(_PaddedEncoder):
 class SentencePieceTokenizer(_PaddedEncoder):
     """A local SentencePiece model (PaliGemma's `tokenizer.model`: pad 0, eos 1, bos 2, 257152 pieces)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path | None = None, *, model_proto: bytes | None = None):
+        """From a local `tokenizer.model` file, or from its bytes (as a Stage-2 checkpoint stores them)."""
         import sentencepiece
 
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"SentencePiece model not found: {path}")
-        self.path = path
-        self.sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
+        if model_proto is not None:
+            self.path = path
+            self.sp = sentencepiece.SentencePieceProcessor(model_proto=model_proto)
+        else:
+            path = Path(path)
+            if not path.is_file():
+                raise FileNotFoundError(f"SentencePiece model not found: {path}")
+            self.path = path
+            self.sp = sentencepiece.SentencePieceProcessor(model_file=str(path))
         self.vocab_size = self.sp.get_piece_size()
         self.bos_id = self.sp.bos_id()
         self.eos_id = self.sp.eos_id()
