@@ -33,6 +33,13 @@ def evaluate_run(cfg: DictConfig, result: dict) -> dict | None:
         return None
     from fmvla.eval.runner import evaluate, summary_table
 
-    metrics = evaluate(ckpt, out_dir=Path(cfg.paths.output_dir) / "eval", **evaluation_settings(cfg))
+    out_dir = Path(cfg.paths.output_dir) / "eval"
+    settings = evaluation_settings(cfg)
+    metrics = evaluate(ckpt, out_dir=out_dir, **settings)
     print(summary_table(metrics))
+    wandb_logger = (cfg.get("logger") or {}).get("wandb")
+    if wandb_logger:  # the run logs to wandb: its evaluation does too, in the run's group
+        from fmvla.eval.wandb_log import log_to_wandb
+
+        log_to_wandb(metrics, out_dir, wandb_logger.get("group"), settings)
     return metrics

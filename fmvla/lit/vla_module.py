@@ -71,6 +71,13 @@ class VLAModule(L.LightningModule):
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
             self.hparams["vae_pipeline"] = vae.pipeline
 
+    def on_fit_start(self) -> None:
+        # the parameter counts beside the hyperparameters (wandb config, CSV hparams.yaml): rows compare by them
+        counts = {"params_total": sum(p.numel() for p in self.policy.parameters()),
+                  "params_trainable": sum(p.numel() for p in self.policy.parameters() if p.requires_grad)}
+        for logger in self.loggers:
+            logger.log_hyperparams(counts)
+
     def training_step(self, batch, batch_idx):
         try:
             loss, info = self.policy.loss(batch)

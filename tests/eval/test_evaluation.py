@@ -197,8 +197,8 @@ def test_evaluate_run_follows_the_evaluation_block(tmp_path, monkeypatch):
     from fmvla.eval.after_training import evaluate_run
 
     assert compose_train_config(["+experiment=paper/fm_vla"], tmp_path).evaluation.enabled  # Stage 2 evaluates
-    cfg = compose_train_config(["+experiment=paper/pi05", "evaluation.trials={2: 3}", "evaluation.videos=0"],
-                               tmp_path)
+    cfg = compose_train_config(["+experiment=paper/pi05", "evaluation.trials={2: 3}", "evaluation.videos=0",
+                                "logger=csv"], tmp_path)
     calls = []
     monkeypatch.setattr(runner, "evaluate", lambda ckpt, **kw: calls.append((ckpt, kw)) or {"success_rate": 0.5,
                         **dict.fromkeys(SCHEMA - {"success_rate", "by_target", "failure_reasons"}, 0),
@@ -210,3 +210,26 @@ def test_evaluate_run_follows_the_evaluation_block(tmp_path, monkeypatch):
     assert kw["trials"] == {2: 3} and kw["videos"] == 0 and kw["execute_steps"] == 10
     cfg.evaluation.enabled = False
     assert evaluate_run(cfg, result) is None and len(calls) == 1
+
+
+def test_a_stage2_run_logs_its_evaluation_and_parameter_counts_to_wandb_offline(tiny_dataset, tmp_path):
+    """The after-training evaluation (not only eval.py) logs its trial table, a video and the wrench plot into
+    the run's wandb group; the run's hyperparameters carry its parameter counts."""
+    import yaml
+
+    from fmvla.training import run_training
+
+    cfg = compose_train_config(["+experiment=paper/pi05", "task=buttons", "obs=lowdim", "+preset=sim",
+                                "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2", "data.val_items=4",
+                                "trainer.max_steps=2", "data.steps_per_epoch=2", f"data.files=[{tiny_dataset[0]}]",
+                                "evaluation.trials={1: 1}", "evaluation.videos=1", "evaluation.workers=1",
+                                "evaluation.max_episode_s=2"], tmp_path)
+    run_training(cfg)
+    runs = list((tmp_path / "eval" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1
+    files = [p.name for p in runs[0].rglob("*")]
+    assert any(n.endswith(".mp4") for n in files) and any(n.endswith(".png") for n in files)
+    assert any(n.startswith("trials_table") and n.endswith(".table.json") for n in files)  # the trials table
+    assert any(n.endswith(".wandb") for n in files)  # the run record `wandb sync` uploads
+    hparams = yaml.safe_load(next((tmp_path / "csv").rglob("hparams.yaml")).read_text())
+    assert hparams["params_trainable"] == hparams["params_total"] > 100_000
