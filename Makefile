@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml requirements.txt
 
 install: $(STAMP) ## create .venv with torch (CPU), the pinned stack and fmvla (idempotent)
 
-test: install ## run the whole test suite (real MuJoCo physics, real files, a real server; ~11 min on 2 cores)
+test: install ## run the whole test suite (real MuJoCo physics, real files, a real server; ~11-14 min on 2 cores)
 	$(PY) -m pytest -q
 
 test-fast: install ## the tests not marked slow
