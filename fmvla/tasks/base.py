@@ -346,6 +346,16 @@ class BimanualWrenchEnv(TwoArmEnv):
         )
         return float(success) if over else 0.0, self.done, info
 
+    def geoms_touch(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
+        """Whether any geom of `geoms_a` is in contact with any of `geoms_b` now (arrays of geom ids)."""
+        n = self.sim.data.ncon
+        if n == 0:
+            return False
+        contact = self.sim.data.contact
+        g1, g2 = contact.geom1[:n], contact.geom2[:n]
+        a1, a2 = np.isin(g1, geoms_a), np.isin(g2, geoms_a)
+        return bool(np.any((a1 & np.isin(g2, geoms_b)) | (a2 & np.isin(g1, geoms_b))))
+
     def _hand_positions(self) -> np.ndarray:
         return np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])
 

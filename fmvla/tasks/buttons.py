@@ -116,11 +116,7 @@ class ButtonsEnv(BimanualWrenchEnv):
             self._right_pressed = self._right_on_press
 
     def _right_hand_on_cap(self) -> bool:
-        contact = self.sim.data.contact
-        n = self.sim.data.ncon
-        g1, g2 = contact.geom1[:n], contact.geom2[:n]
-        cap1, cap2 = np.isin(g1, self._cap_geoms), np.isin(g2, self._cap_geoms)
-        return bool(np.any((cap1 & np.isin(g2, self._right_geoms)) | (cap2 & np.isin(g1, self._right_geoms))))
+        return self.geoms_touch(self._cap_geoms, self._right_geoms)
 
     def task_event_counts(self):
         return {"click": len(self.click_times)}

@@ -121,18 +121,9 @@ class CupsEnv(BimanualWrenchEnv):
         """Height of the block's bottom above the table top."""
         return float(self.block_pos()[2] - BLOCK_HALF - TABLE_TOP_Z)
 
-    def _touching(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
-        contact = self.sim.data.contact
-        ncon = self.sim.data.ncon
-        if ncon == 0:
-            return False
-        g1, g2 = contact.geom1[:ncon], contact.geom2[:ncon]
-        a1, a2 = np.isin(g1, geoms_a), np.isin(g2, geoms_a)
-        return bool(np.any((a1 & np.isin(g2, geoms_b)) | (a2 & np.isin(g1, geoms_b))))
-
     def holds(self, arm: int, geoms: np.ndarray) -> bool:
         """Whether robot `arm` (0 right, 1 left) grasps the object: both finger pads touch it."""
-        return all(self._touching(pad, geoms) for pad in self._pads[arm])
+        return all(self.geoms_touch(pad, geoms) for pad in self._pads[arm])
 
     def block_held(self) -> bool:
         return self.block_height() > self.grasp_height and self.holds(1, self._block_geoms)

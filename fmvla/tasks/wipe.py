@@ -192,14 +192,7 @@ class WipeEnv(BimanualWrenchEnv):
         return float(self.sponge_pos()[1] - self.bowl_center()[1])
 
     def sponge_touches_bowl(self) -> bool:
-        contact = self.sim.data._data.contact
-        n = self.sim.data.ncon
-        if n == 0:
-            return False
-        g1, g2 = contact.geom1[:n], contact.geom2[:n]
-        hit = (np.isin(g1, self._sponge_geoms) & np.isin(g2, self._bowl_geoms)) | (
-            np.isin(g2, self._sponge_geoms) & np.isin(g1, self._bowl_geoms))
-        return bool(hit.any())
+        return self.geoms_touch(self._sponge_geoms, self._bowl_geoms)
 
     def sponge_grasped(self) -> bool:
         return bool(self._check_grasp(gripper=self._gripper, object_geoms=self.sponge))
