@@ -31,9 +31,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fmvla.data.history_datamodule import memory_event_frames  # noqa: E402
 from fmvla.data.history_dataset import pad_collate  # noqa: E402
 from fmvla.data.vla_dataset import frames_at  # noqa: E402
+from fmvla.lit.history_datamodule import memory_event_frames  # noqa: E402
 from fmvla.lit.recon_metrics import event_recon_scores  # noqa: E402
 from fmvla.modules.force_vae import ForceVAE  # noqa: E402
 from fmvla.modules.history_encoder import FrozenHistoryEncoder, load_history_encoder  # noqa: E402

@@ -1,5 +1,5 @@
 # Stage 1: long histories from episode start to a random cut, pooled over task files (inverse-frequency sampling)
-_target_: fmvla.data.history_datamodule.HistoryDataModule
+_target_: fmvla.lit.history_datamodule.HistoryDataModule
 data_dir: ${paths.data_dir}
 tasks: [buttons, wipe, cups]  # files <data_dir>/<task>.hdf5; or give `files: [a.hdf5, ...]`
 files: null

@@ -1,5 +1,5 @@
 # Stage 2: training windows of the task's dataset; the memory variant picks what an item carries
-_target_: fmvla.data.vla_datamodule.VLADataModule
+_target_: fmvla.lit.vla_datamodule.VLADataModule
 memory: ${memory}
 obs: ${obs.kind}
 lowdim_hand_relative: ${oc.select:obs.hand_relative,false}  # obs=lowdim only (conf/obs/lowdim.yaml)

@@ -29,7 +29,7 @@ class History:
     path: str = ""  # the file it came from
 
 
-def _stream(f: h5py.File, path: str, demo: str, stream: str, arm: str) -> tuple[np.ndarray, float]:
+def read_stream(f: h5py.File, path: str, demo: str, stream: str, arm: str) -> tuple[np.ndarray, float]:
     g = f["data"][demo]
     if stream == "wrench":
         key = f"wrench/{arm}"
@@ -60,7 +60,7 @@ def load_histories(paths, *, stream: str = "wrench", arm: str = "right", rate: f
             task = str(f["data"].attrs["task"])
             demos = [d.decode() for d in f[f"mask/{split}"][()]]
             for demo in demos:
-                x, in_rate = _stream(f, str(path), demo, stream, arm)
+                x, in_rate = read_stream(f, str(path), demo, stream, arm)
                 out.append(History(task, demo, ema(resample_causal(x, in_rate, rate), ema_alpha), str(path)))
     if not out:
         raise ValueError(f"no '{split}' demos in {list(map(str, paths))}")

@@ -30,7 +30,7 @@ import h5py
 import numpy as np
 
 import fmvla
-from fmvla.data.episode import Episode
+from fmvla.tasks.episode import Episode
 
 ROOT_REQUIRED = ("task", "control_freq", "wrench_freq", "env_kwargs")
 ROOT_COMPUTED = ("fmvla_version", "total", "num_demos", "created")

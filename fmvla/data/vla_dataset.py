@@ -49,7 +49,7 @@ from torch.utils.data import Dataset, WeightedRandomSampler
 
 from fmvla.data import store
 from fmvla.data.action_repr import check_action_repr, commanded_goals, hand_positions, to_chunk_relative
-from fmvla.data.history_dataset import _stream, pad_collate, task_weights
+from fmvla.data.history_dataset import pad_collate, read_stream, task_weights
 from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
 
 FIELDS = ("force_history", "state_history", "state_window", "ta_vla", "visual_history")
@@ -288,7 +288,7 @@ def _object_state(f: h5py.File, path: str, demo: str, hand_relative: bool) -> np
 
 
 def _wrench_frames(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.ndarray:
-    streams = [process_stream(*_stream(f, path, demo, "wrench", arm), cfg.history_rate, cfg.ema_alpha)
+    streams = [process_stream(*read_stream(f, path, demo, "wrench", arm), cfg.history_rate, cfg.ema_alpha)
                for arm in cfg.arms]
     return np.concatenate(streams, axis=1)
 
@@ -299,7 +299,7 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
     actions = g["actions"][()].astype(np.float64)
     if actions.shape[1] != ACTION_DIM:
         raise store.DatasetError(f"{path}: {demo} 'actions' has shape {actions.shape}, expected (T, {ACTION_DIM})")
-    joint_state, control_rate = _stream(f, path, demo, "joint_state", "right")  # checks NaN/inf per sample
+    joint_state, control_rate = read_stream(f, path, demo, "joint_state", "right")  # checks NaN/inf per sample
     d = _Demo(path=path, name=demo, task=str(attrs["task"]), instruction=str(g.attrs["instruction"]),
               target=int(g.attrs["target"]), control_rate=control_rate, wrench_rate=float(attrs["wrench_freq"]),
               actions=actions, joint_state=joint_state, obs_index=g["wrench/obs_index"][()].astype(np.int64),

@@ -289,7 +289,7 @@ def plot_trial_wrench(env, task: str, path: Path, title: str) -> Path:
     from matplotlib.figure import Figure
 
     from fmvla.tasks.registry import MEMORY_EVENT
-    from fmvla.viz.wrench_plot import _draw_events
+    from fmvla.viz.wrench_plot import draw_events
 
     force, times = env.wrench_history("right")[:, :3], env.wrench_times()
     event = MEMORY_EVENT.get(task)
@@ -298,7 +298,7 @@ def plot_trial_wrench(env, task: str, path: Path, title: str) -> Path:
     ax = fig.subplots()
     for i, axis in enumerate("xyz"):
         ax.plot(times, force[:, i], lw=0.8, label=f"F{axis}")
-    _draw_events(ax, events, label=True)
+    draw_events(ax, events, label=True)
     ax.set(xlabel="time [s]", ylabel="right wrist force [N]", title=title)
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)

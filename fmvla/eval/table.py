@@ -37,7 +37,6 @@ from pathlib import Path
 from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
-import fmvla.sweep  # noqa: F401  (registers the sweep folder resolver in launcher workers that unpickle this)
 from fmvla.eval.stats import fisher_one_sided, wilson_interval
 
 DASH = "–"

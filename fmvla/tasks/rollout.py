@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from fmvla.data.episode import Episode
 from fmvla.tasks.base import BimanualWrenchEnv
+from fmvla.tasks.episode import Episode
 from fmvla.tasks.registry import make_expert
 from fmvla.tasks.wrench import ARMS
 

@@ -34,7 +34,7 @@ def _pick_events(event_times: dict[str, np.ndarray], events) -> dict[str, np.nda
     return {name: event_times[name] for name in events}
 
 
-def _draw_events(ax, event_times: dict[str, np.ndarray], *, label: bool) -> None:
+def draw_events(ax, event_times: dict[str, np.ndarray], *, label: bool) -> None:
     for i, (name, times) in enumerate(event_times.items()):
         color = f"C{(i + 2) % 10}"  # C0/C1 are the data lines
         for k, t in enumerate(np.asarray(times, dtype=float)):
@@ -90,7 +90,7 @@ def plot_demo_wrench(path, demo, *, channel="fnorm", arm="right", out=None, even
             color="C0",
             label="noise-free",
         )
-    _draw_events(ax, picked, label=True)
+    draw_events(ax, picked, label=True)
     ax.set_ylabel(f"{arm} {channel} [{unit}]")
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
@@ -99,7 +99,7 @@ def plot_demo_wrench(path, demo, *, channel="fnorm", arm="right", out=None, even
         ax = axes[1]
         obs_time = ep.obs.get("time", np.arange(ep.num_steps, dtype=float))
         ax.plot(obs_time, eef[:, EEF_Z_COLUMN[arm]], color="C1", lw=1.2)
-        _draw_events(ax, picked, label=False)
+        draw_events(ax, picked, label=False)
         ax.set_ylabel(f"{arm} eef height z [m]")
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("time [s]")

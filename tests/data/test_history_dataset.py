@@ -100,7 +100,7 @@ def test_length_grouped_batches_regroup_the_same_items_with_less_padding(tiny_da
 
 
 def test_datamodule_rejects_a_length_grouping_of_one(tiny_dataset):
-    from fmvla.data.history_datamodule import HistoryDataModule
+    from fmvla.lit.history_datamodule import HistoryDataModule
 
     path, _ = tiny_dataset
     with pytest.raises(ValueError, match="data.length_grouping"):

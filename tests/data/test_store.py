@@ -9,7 +9,6 @@ import h5py
 import numpy as np
 import pytest
 
-from fmvla.data.episode import Episode
 from fmvla.data.store import (
     DatasetError,
     format_summary,
@@ -20,6 +19,7 @@ from fmvla.data.store import (
     validate_dataset,
     write_part,
 )
+from fmvla.tasks.episode import Episode
 from fmvla.viz.wrench_plot import plot_demo_wrench
 
 T = 40

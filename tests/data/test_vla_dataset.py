@@ -313,7 +313,7 @@ def test_config_and_normaliser_mismatches_are_refused(tiny_dataset, norms):
 
 def test_stage2_data_of_another_task_is_refused_at_start(tiny_dataset):
     """task=wipe with buttons data used to train, then evaluate every trial in a broken env (0%)."""
-    from fmvla.data.vla_datamodule import VLADataModule
+    from fmvla.lit.vla_datamodule import VLADataModule
 
     memory = {"name": "none", "encoder": "none"}
     with pytest.raises(ValueError, match=r"buttons.hdf5 holds task 'buttons' but the run's task=wipe"):

@@ -205,8 +205,8 @@ def _louder_copy(path, tmp_path, task="cups", gain=5.0):
 
 
 def test_per_task_normalisation_gives_each_task_its_own_scale_through_stage1_and_stage2(tiny_dataset, tmp_path):
-    from fmvla.data.history_datamodule import HistoryDataModule
-    from fmvla.data.vla_datamodule import VLADataModule
+    from fmvla.lit.history_datamodule import HistoryDataModule
+    from fmvla.lit.vla_datamodule import VLADataModule
 
     path, _ = tiny_dataset
     loud = _louder_copy(path, tmp_path)

@@ -596,8 +596,8 @@ def test_memory_config_rejects_a_count_encoder_on_another_history():
 
 
 def test_stage2_pads_histories_as_the_frozen_vae_was_trained(trained_fm_vla, tiny_vae_checkpoints):
-    from fmvla.data.vla_datamodule import vae_prepad
     from fmvla.data.vla_dataset import WindowConfig
+    from fmvla.lit.vla_datamodule import vae_prepad
     from fmvla.modules.history_encoder import load_history_encoder
     from fmvla.policy.runtime import load_policy
 

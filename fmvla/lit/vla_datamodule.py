@@ -15,7 +15,6 @@ import lightning as L
 from torch.utils.data import DataLoader, Subset
 
 from fmvla.data import store
-from fmvla.data.history_datamodule import dataset_files
 from fmvla.data.vla_dataset import (
     VLAWindowDataset,
     WindowConfig,
@@ -24,6 +23,7 @@ from fmvla.data.vla_dataset import (
     vla_collate,
 )
 from fmvla.data.wrench_pipeline import QuantileNormalizer
+from fmvla.lit.history_datamodule import dataset_files
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
 from fmvla.utils import dataclass_from_dict
