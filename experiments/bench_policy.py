@@ -57,7 +57,8 @@ from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.modules.pi05.config import BackboneConfig, backbone_preset
 from fmvla.modules.pi05.gemma import RMSNorm, Rotary
 from fmvla.policy.config import PolicyConfig
-from fmvla.policy.model import FORCE_DIM, VLAPolicy
+from fmvla.policy.model import VLAPolicy
+from fmvla.shapes import WRENCH_DIM
 
 HISTORY_RATE = 30.0  # Hz of the processed histories (Stage 1 and Stage 2)
 CONTROL_HZ, STEPS_PER_CALL = 20.0, 2
@@ -169,7 +170,7 @@ def random_vae(cfg: PolicyConfig, net: dict) -> FrozenHistoryEncoder | None:
     if m.encoder != "vae":
         return None
     force = m.long_history == "force"
-    channels = FORCE_DIM if force else cfg.state_dim
+    channels = WRENCH_DIM if force else cfg.state_dim
     pipeline = {"stream": "wrench" if force else "joint_state", "arm": "right",
                 "in_rate": 100.0 if force else cfg.control_freq, "rate": HISTORY_RATE, "ema_alpha": 0.3,
                 "channels": channels, "normalizer": {"q01": [-1.0] * channels, "q99": [1.0] * channels}}
@@ -263,8 +264,8 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
              "action_pad_mask": torch.ones(B, H, dtype=torch.bool, device=device),
              # the window projectors do not cast their input: give them the model dtype
              "state_window": rand(B, cfg.memory.state_taps, STATE_DIM, dt=dtype),
-             "wrench_window": rand(B, cfg.memory.force_taps, FORCE_DIM, dt=dtype),
-             "future_wrench": rand(B, H, FORCE_DIM)}
+             "wrench_window": rand(B, cfg.memory.force_taps, WRENCH_DIM, dt=dtype),
+             "future_wrench": rand(B, H, WRENCH_DIM)}
     if cfg.obs == "rgb":
         views = len(cfg.cameras)
         shape = (B, views, 3, size, size) if frames is None else (B, frames, views, 3, size, size)
@@ -272,7 +273,7 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
     else:
         batch["object_state"] = rand(B, cfg.lowdim_dim)
     if cfg.memory.long_history != "none":
-        key, channels = ("force_history", FORCE_DIM) if cfg.memory.long_history == "force" else ("state_history",
+        key, channels = ("force_history", WRENCH_DIM) if cfg.memory.long_history == "force" else ("state_history",
                                                                                                  STATE_DIM)
         batch[key] = rand(B, history, channels)
         batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
@@ -396,8 +397,8 @@ def streaming_fm_vla(base: VLAPolicy, backbone: BackboneConfig, setup: Setup, pr
     naive_batch = make_batch(1, fm_cfg, backbone, sizes.reencode_frames, device, setup.weights_dtype(preset))
     fm_batch = {k: v for k, v in naive_batch.items() if k not in ("force_history", "force_history_mask")}
     stream = fm.memory.encoder.streaming()
-    stream.append(torch.randn(sizes.reencode_frames, FORCE_DIM, generator=gen))
-    new_frames = torch.randn(FRAMES_PER_CALL, FORCE_DIM, generator=gen)  # on the host, as a robot's are
+    stream.append(torch.randn(sizes.reencode_frames, WRENCH_DIM, generator=gen))
+    new_frames = torch.randn(FRAMES_PER_CALL, WRENCH_DIM, generator=gen)  # on the host, as a robot's are
     limit = fm.memory.encoder.vae.cfg.max_frames
     if calls is not None and sizes.reencode_frames + calls * FRAMES_PER_CALL > limit:
         raise ValueError(f"{calls} fm_vla calls would grow the stream past the VAE's max_frames={limit}: "

@@ -23,8 +23,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from fmvla.tasks.base import ACTION_DIM, JOINT_STATE_DIM
-from fmvla.tasks.wrench import ARMS
+from fmvla.shapes import ACTION_DIM, ARMS, EEF_POSE_DIM, JOINT_STATE_DIM
 
 TASK_IDS = {"buttons": "fmvla/Buttons-v0", "wipe": "fmvla/Wipe-v0", "cups": "fmvla/Cups-v0"}
 WRENCH_NAMES = [f"{arm}_{axis}" for arm in ARMS for axis in ("fx", "fy", "fz", "mx", "my", "mz")]
@@ -46,7 +45,7 @@ class FmvlaGymEnv(gym.Env):
         self._per_step = int(round(self.env.wrench_freq / self.env.control_freq))
         obs = self.env.reset(seed=0)
         box = lambda n: spaces.Box(-np.inf, np.inf, (n,), np.float32)  # noqa: E731
-        fields = {"joint_state": box(JOINT_STATE_DIM), "eef_pose": box(14), "object_state": box(len(obs["object_state"])),
+        fields = {"joint_state": box(JOINT_STATE_DIM), "eef_pose": box(EEF_POSE_DIM), "object_state": box(len(obs["object_state"])),
                   "wrench": spaces.Box(-np.inf, np.inf, (self._per_step, 12), np.float32)}
         for cam in self.env.camera_keys:
             fields[f"{cam}_rgb"] = spaces.Box(0, 255, obs[f"{cam}_rgb"].shape, np.uint8)

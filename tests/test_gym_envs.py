@@ -10,8 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 import fmvla.gym_envs  # noqa: F401  (registers the ids)
 from fmvla.config import task_env_and_expert_kwargs
+from fmvla.shapes import ARMS
 from fmvla.tasks.registry import make_env
-from fmvla.tasks.wrench import ARMS
 
 
 @pytest.mark.parametrize("task, env_id", [("buttons", "fmvla/Buttons-v0"), ("wipe", "fmvla/Wipe-v0"),

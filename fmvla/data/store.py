@@ -30,6 +30,7 @@ import h5py
 import numpy as np
 
 import fmvla
+from fmvla.shapes import ARMS, JOINT_STATE_DIM, WRENCH_DIM
 from fmvla.tasks.episode import Episode
 
 ROOT_REQUIRED = ("task", "control_freq", "wrench_freq", "env_kwargs")
@@ -45,9 +46,6 @@ DEMO_REQUIRED_KEYS = (
     "wrench/obs_index",
 )
 DEMO_REQUIRED_ATTRS = ("instruction", "target", "seed")
-JOINT_STATE_DIM = 16
-WRENCH_DIM = 6
-ARMS = ("right", "left")
 IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 4}
 
 _PART_RE = re.compile(r"^seed_(\d+)\.hdf5$")

@@ -51,10 +51,10 @@ from fmvla.data import store
 from fmvla.data.action_repr import check_action_repr, commanded_goals, hand_positions, to_chunk_relative
 from fmvla.data.history_dataset import pad_collate, read_stream, task_weights
 from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+from fmvla.shapes import ACTION_DIM, ARMS, EEF_POSE_DIM
 
 FIELDS = ("force_history", "state_history", "state_window", "ta_vla", "visual_history")
 OBS_MODES = ("lowdim", "rgb")
-ACTION_DIM = 14
 GRIPPER_DIMS = (6, 13)  # per arm [dx, dy, dz, drx, dry, drz, gripper], right arm first
 VARIABLE_KEYS = ("force_history", "state_history")  # padded by vla_collate, with a <key>_mask
 SPLITS = ("train", "valid")
@@ -109,8 +109,8 @@ class WindowConfig:
         self.action_repr = check_action_repr(str(self.action_repr))
         if self.lowdim_hand_relative and self.obs != "lowdim":
             raise ValueError(f"WindowConfig.lowdim_hand_relative is an obs=lowdim feature, but obs={self.obs!r}")
-        if not self.arms or set(self.arms) - set(store.ARMS):
-            raise ValueError(f"WindowConfig.arms must be a non-empty subset of {store.ARMS}, got {self.arms}")
+        if not self.arms or set(self.arms) - set(ARMS):
+            raise ValueError(f"WindowConfig.arms must be a non-empty subset of {ARMS}, got {self.arms}")
         for name in ("action_horizon", "state_taps", "wrench_taps", "visual_history_frames"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -250,8 +250,8 @@ def hand_relative_positions(object_state, eef_pose) -> np.ndarray:
     if object_state.shape[-1] % OBJECT_BLOCK:
         raise ValueError(f"object_state has {object_state.shape[-1]} values per step, not a multiple of "
                          f"{OBJECT_BLOCK} ([pos(3), quat(4)] per object): hand-relative positions need that layout")
-    if eef_pose.shape[-1] != 14:
-        raise ValueError(f"eef_pose has {eef_pose.shape[-1]} values per step, expected 14 (both hands' pos + quat)")
+    if eef_pose.shape[-1] != EEF_POSE_DIM:
+        raise ValueError(f"eef_pose has {eef_pose.shape[-1]} values per step, expected {EEF_POSE_DIM} (both hands' pos + quat)")
     objects = object_state.reshape(*object_state.shape[:-1], -1, OBJECT_BLOCK)[..., :3]  # (..., n, 3)
     hands = np.stack([eef_pose[..., s] for s in HAND_POS_SLICES], axis=-2)  # (..., 2, 3)
     rel = objects[..., :, None, :] - hands[..., None, :, :]  # (..., n, 2, 3)

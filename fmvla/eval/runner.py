@@ -32,12 +32,12 @@ from torchmetrics import Metric
 from torchmetrics.aggregation import MeanMetric, SumMetric
 from tqdm.auto import tqdm
 
+from fmvla.shapes import ACTION_DIM
 from fmvla.utils import exit_with_parent
 
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
 VIDEO_CAMERA = "head"
 VIDEO_SIZE = 128  # px; lowdim policies render no camera themselves, so videos need not be as small as rgb inputs
-ACTION_DIM = 14
 METRICS_FILE, TRIALS_FILE = "metrics.json", "trials.jsonl"
 
 

@@ -33,8 +33,7 @@ from fmvla.modules.pi05.gemma import JointTransformer, KVCache
 from fmvla.modules.pi05.siglip import VisionTower
 from fmvla.modules.pi05.tokenizer import ByteTokenizer
 from fmvla.policy.config import PolicyConfig
-
-FORCE_DIM = 6
+from fmvla.shapes import WRENCH_DIM
 
 
 class FourierBinEmbedding(nn.Module):
@@ -63,7 +62,7 @@ class MemoryBranch(nn.Module):
         m = cfg.memory
         self.key = "force_history" if m.long_history == "force" else "state_history"
         if m.encoder == "vae":
-            expect = FORCE_DIM if m.long_history == "force" else cfg.state_dim
+            expect = WRENCH_DIM if m.long_history == "force" else cfg.state_dim
             if vae is None:
                 raise ValueError(f"memory ({m.name}): the VAE encoder was not loaded")
             if vae.channels != expect:
@@ -76,10 +75,10 @@ class MemoryBranch(nn.Module):
             self.encoder = EventCountOracle(m.max_events)
             out_dim, self.num_tokens = self.encoder.out_dim, 1
         elif m.encoder == "gru":
-            self.encoder = GRUHistoryEncoder(FORCE_DIM, m.gru_hidden)
+            self.encoder = GRUHistoryEncoder(WRENCH_DIM, m.gru_hidden)
             out_dim, self.num_tokens = m.gru_hidden, 1
         else:
-            self.encoder = QFormerHistoryEncoder(FORCE_DIM, m.qformer_queries, m.qformer_layers, m.qformer_heads,
+            self.encoder = QFormerHistoryEncoder(WRENCH_DIM, m.qformer_queries, m.qformer_layers, m.qformer_heads,
                                                  m.qformer_width)
             out_dim, self.num_tokens = m.qformer_width, m.qformer_queries
         self.proj = zero_linear(out_dim, width)
@@ -119,13 +118,13 @@ class VLAPolicy(nn.Module):
             self.state_dim_embed = nn.Parameter(torch.randn(cfg.state_dim, lm_w) * 0.02)
         # flow-matching heads (pi0.5: action_in_proj, time_mlp_in/out -> adaRMS condition, action_out_proj)
         m = cfg.memory
-        self.target_dim = cfg.action_pad_dim + (FORCE_DIM if m.force_window else 0)
+        self.target_dim = cfg.action_pad_dim + (WRENCH_DIM if m.force_window else 0)
         self.action_in_proj = nn.Linear(self.target_dim, exp_w)
         self.time_mlp_in, self.time_mlp_out = nn.Linear(exp_w, exp_w), nn.Linear(exp_w, exp_w)
         self.action_out_proj = nn.Linear(exp_w, self.target_dim)
         self.memory = MemoryBranch(cfg, exp_w, vae) if m.encoder != "none" else None
         self.state_window_proj = zero_linear(m.state_taps * cfg.state_dim, exp_w) if m.state_window else None
-        self.force_window_proj = zero_linear(m.force_taps * FORCE_DIM, exp_w) if m.force_window else None
+        self.force_window_proj = zero_linear(m.force_taps * WRENCH_DIM, exp_w) if m.force_window else None
 
     # ----------------------------------------------------------------- prefix
     def _prompts(self, batch: dict) -> list[str]:

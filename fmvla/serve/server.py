@@ -38,6 +38,7 @@ import torch
 
 from fmvla.policy.runtime import Policy, load_policy
 from fmvla.serve import wire
+from fmvla.shapes import EEF_POSE_DIM
 
 log = logging.getLogger(__name__)
 HEALTH_PATH = "/healthz"
@@ -67,7 +68,7 @@ def check_step(step, i: int, policy: Policy) -> None:
     cfg = policy.cfg
     _array(step, "joint_state", where, (cfg.state_dim,))
     if cfg.obs == "lowdim" or policy.action_repr == "chunk_relative":
-        _array(step, "eef_pose", where, (14,))
+        _array(step, "eef_pose", where, (EEF_POSE_DIM,))
     if cfg.obs == "lowdim":
         _array(step, "object_state", where, (None,))
     else:

@@ -27,16 +27,15 @@ from robosuite.environments.manipulation.two_arm_env import TwoArmEnv
 from robosuite.models.arenas import TableArena
 from robosuite.models.tasks import ManipulationTask
 
+from fmvla.shapes import ARMS
 from fmvla.tasks.rendering import (
     disable_expensive_flags,
     fast_render_xml,
     look_at_quat,
     paint_collision_geoms_like_visuals,
 )
-from fmvla.tasks.wrench import ARMS, WrenchNoise, WrenchRecorder
+from fmvla.tasks.wrench import WrenchNoise, WrenchRecorder
 
-ACTION_DIM = 14
-JOINT_STATE_DIM = 16
 CAMERAS = {"head": "head", "right_wrist": "robot0_eye_in_hand", "left_wrist": "robot1_eye_in_hand"}
 PANDA_FINGER_SPAN = 0.08  # m between fingers when fully open (two 0.04 m finger joints)
 TABLE_TOP_Z = 0.8

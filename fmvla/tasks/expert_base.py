@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import robosuite.utils.transform_utils as T
 
-from fmvla.tasks.base import ACTION_DIM
+from fmvla.shapes import ACTION_DIM
 
 POS_SCALE = 0.05  # m per unit of action (robosuite OSC_POSE default output range)
 ROT_SCALE = 0.5  # rad per unit of action

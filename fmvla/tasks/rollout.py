@@ -6,10 +6,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from fmvla.shapes import ARMS
 from fmvla.tasks.base import BimanualWrenchEnv
 from fmvla.tasks.episode import Episode
 from fmvla.tasks.registry import make_expert
-from fmvla.tasks.wrench import ARMS
 
 PER_STEP_OBS = ("joint_state", "eef_pose", "object_state", "time")
 

@@ -13,9 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from fmvla.shapes import ARMS
 from fmvla.utils import dataclass_from_dict
-
-ARMS = ("right", "left")
 
 
 @dataclass(frozen=True)

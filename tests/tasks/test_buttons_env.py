@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmvla.tasks.base import ACTION_DIM, JOINT_STATE_DIM
+from fmvla.shapes import ACTION_DIM, JOINT_STATE_DIM
 from fmvla.tasks.buttons import button_instruction
 from fmvla.tasks.registry import make_env
 from fmvla.tasks.rollout import record_expert_episode

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmvla.tasks.base import ACTION_DIM, JOINT_STATE_DIM
+from fmvla.shapes import ACTION_DIM, JOINT_STATE_DIM
 from fmvla.tasks.cups import INSTRUCTION
 from fmvla.tasks.registry import make_env, make_expert
 from fmvla.tasks.rollout import expert_rng, record_expert_episode

@@ -8,11 +8,10 @@ import pytest
 import robosuite.utils.transform_utils as T
 
 from fmvla.config import task_env_and_expert_kwargs
-from fmvla.tasks.base import ACTION_DIM
+from fmvla.shapes import ACTION_DIM, ARMS
 from fmvla.tasks.expert_base import GRIP_CLOSE, GRIP_OPEN, HandTarget, bimanual_action, hand_pos
 from fmvla.tasks.registry import make_env, make_expert
 from fmvla.tasks.rollout import expert_rng, record_expert_episode
-from fmvla.tasks.wrench import ARMS
 
 # short pauses: the same rules, shorter episodes
 FAST_EXPERT = {
