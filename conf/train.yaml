@@ -16,7 +16,7 @@ defaults:
   - hydra: default
   - _self_
 
-row: null  # Stage-2 paper experiments set their Table-1 row id
+row: null  # Stage 2 (conf/experiment/stage2.yaml): the memory's Table-1 row id
 name: train  # run name: output folder, wandb run name and group (experiments set it)
 stage: stage1  # wandb job_type
 seed: 0

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import platform
 import statistics
@@ -52,11 +53,15 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from fmvla.config import memory_config, memory_names, memory_rows
+from fmvla.data.vla_dataset import LONG_HISTORY_FIELDS
+from fmvla.eval.table import ROW_BY_ID
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.modules.pi05.config import BackboneConfig, backbone_preset
 from fmvla.modules.pi05.gemma import RMSNorm, Rotary
 from fmvla.policy.config import PolicyConfig
+from fmvla.policy.memories import kind_class, memory_kind
 from fmvla.policy.model import VLAPolicy
 from fmvla.shapes import WRENCH_DIM
 
@@ -70,18 +75,23 @@ TINY_VAE_NET = dict(width=32, self_blocks=1, self_heads=2, self_head_dim=16, enc
                     latent_dim=8)
 TINY_MEMORY = dict(qformer_layers=1, qformer_width=32, qformer_heads=2, gru_hidden=16)
 
-# Table-1 rows: (memory name, paper row id of conf/experiment/paper, MemoryConfig fields)
-MEMORIES = {
-    "none": ("pi05", {}),
-    "fm_vae": ("fm_vla", dict(long_history="force", encoder="vae", state_window=True)),
-    "force_only": ("force_only", dict(long_history="force", encoder="vae")),
-    "state_only": ("state_only", dict(long_history="joint_state", encoder="vae", state_window=True)),
-    "gru": ("fm_gru", dict(long_history="force", encoder="gru", state_window=True)),
-    "qformer": ("fm_qformer", dict(long_history="force", encoder="qformer", state_window=True)),
-    "ta_vla": ("ta_vla", dict(force_window=True)),
-    "pi_mem": ("pi_mem", dict(visual_frames=5)),
-}
-TRAIN_ROWS = [(m, "lowdim") for m in MEMORIES if m != "pi_mem"] + [("none", "rgb"), ("pi_mem", "rgb")]
+
+
+@functools.cache
+def memories() -> dict[str, dict]:
+    """The Table-1 rows' memories: every conf/memory/*.yaml whose `row` is a Table-1 row (so not the
+    diagnostic oracle), composed: name -> MemoryConfig fields (with its `row`)."""
+    rows = memory_rows()
+    return {name: memory_config(name) for name in memory_names() if rows[name] in ROW_BY_ID}
+
+
+def train_rows() -> list[tuple[str, str]]:
+    """(memory, obs) pairs the training benchmark times: every row on lowdim, pi0.5 and pi-MEM on rgb."""
+    lowdim = sorted(((m, "lowdim") for m, f in memories().items() if f["visual_frames"] == 1),
+                    key=lambda row: row[0] != "none")  # pi0.5 first: the others' base
+    return lowdim + [("none", "rgb")] + [(m, "rgb") for m, f in memories().items() if f["visual_frames"] > 1]
+
+
 PI_MEM_KS = (5, 16)
 VARIANTS = ("pi05", "fm_vla", "fm_vla_full_reencode") + tuple(f"pi_mem_k{k}" for k in PI_MEM_KS)
 DEFAULT_REPEATS = {"train": 10, "sim": 30, "pi05": 3}
@@ -118,7 +128,7 @@ class TrainRow:
 
     @property
     def paper_row(self) -> str:
-        return MEMORIES[self.memory][0]
+        return memories()[self.memory]["row"]
 
 
 @dataclass
@@ -152,10 +162,10 @@ class LatencyRow:
 # ---------------------------------------------------------------------------------------------- building
 def policy_config(memory: str, obs: str, sizes: Sizes, visual_frames: int | None = None,
                   attention: str = "joint") -> PolicyConfig:
-    fields = dict(MEMORIES[memory][1], name=memory, **sizes.memory)
+    fields = dict(memories()[memory], **sizes.memory)
     if attention != "joint":
         fields["attention"] = attention
-    if fields.get("encoder") == "vae":
+    if fields["encoder"] != "none" and kind_class(fields["encoder"]).uses_vae_checkpoint:
         fields["vae_checkpoint"] = "random-init"  # the VAE object is passed in, nothing is loaded
     if visual_frames is not None:
         fields["visual_frames"] = visual_frames
@@ -167,7 +177,8 @@ def policy_config(memory: str, obs: str, sizes: Sizes, visual_frames: int | None
 def random_vae(cfg: PolicyConfig, net: dict) -> FrozenHistoryEncoder | None:
     """A random-init Force-VAE (or State-VAE) behind the frozen-encoder interface, with a unit normaliser."""
     m = cfg.memory
-    if m.encoder != "vae":
+    kind = memory_kind(m)
+    if kind is None or not kind.uses_vae_checkpoint:
         return None
     force = m.long_history == "force"
     channels = WRENCH_DIM if force else cfg.state_dim
@@ -272,9 +283,9 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
         batch["images"] = (torch.rand(*shape, generator=g) * 2 - 1).to(device)
     else:
         batch["object_state"] = rand(B, cfg.lowdim_dim)
-    if cfg.memory.long_history != "none":
-        key, channels = ("force_history", WRENCH_DIM) if cfg.memory.long_history == "force" else ("state_history",
-                                                                                                 STATE_DIM)
+    if cfg.memory.long_history in LONG_HISTORY_FIELDS:
+        key = LONG_HISTORY_FIELDS[cfg.memory.long_history]
+        channels = WRENCH_DIM if cfg.memory.long_history == "force" else STATE_DIM
         batch[key] = rand(B, history, channels)
         batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
     return batch
@@ -369,9 +380,9 @@ def train_step_fn(memory: str, obs: str, setup: Setup):
 
 def run_train(setup: Setup, repeats: int, warmup: int) -> list[TrainRow]:
     torch.manual_seed(0)
-    fns = {row: train_step_fn(*row, setup) for row in TRAIN_ROWS}
+    fns = {row: train_step_fn(*row, setup) for row in train_rows()}
     times = take_turns(fns, repeats, warmup, setup.device, setup.budget_s)
-    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)])) for m, obs in TRAIN_ROWS]
+    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)])) for m, obs in train_rows()]
     base = {r.obs: r.ms for r in rows if r.memory == "none"}
     for r in rows:
         r.ratio = r.ms / base[r.obs]

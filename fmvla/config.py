@@ -23,6 +23,29 @@ def task_env_and_expert_kwargs(task: str) -> tuple[dict, dict]:
     return OmegaConf.to_container(cfg.env, resolve=True), OmegaConf.to_container(cfg.expert, resolve=True)
 
 
+def memory_names() -> list[str]:
+    """Every memory variant: one YAML each in conf/memory/."""
+    return sorted(f.stem for f in (CONF_DIR / "memory").glob("*.yaml"))
+
+
+def memory_rows() -> dict[str, str]:
+    """Memory name -> the Table-1 row id its YAML names (read as plain YAML: no Hydra compose, so this
+    works inside a running Hydra app, e.g. the sweep's table callback)."""
+    rows = {}
+    for name in memory_names():
+        row = OmegaConf.load(CONF_DIR / "memory" / f"{name}.yaml").get("row")
+        if row is None:
+            raise ValueError(f"{CONF_DIR / 'memory' / name}.yaml: no `row` (the Table-1 row id it reports as)")
+        rows[name] = str(row)
+    return rows
+
+
+def memory_config(name: str, overrides=()) -> dict:
+    """conf/memory/<name>.yaml composed (its defaults applied, interpolations resolved) as a plain dict."""
+    cfg = compose_train_config([f"memory={name}", *overrides])
+    return OmegaConf.to_container(cfg.memory, resolve=True)
+
+
 def compose_train_config(overrides=(), output_dir=None) -> DictConfig:
     """`train.yaml` + overrides as `python train.py ...` would compose it, usable outside a Hydra run.
 

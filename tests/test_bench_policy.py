@@ -49,7 +49,8 @@ def test_quick_run_times_every_row_and_variant(restore_threads, tmp_path, capsys
     assert "pi05 preset is skipped" in text
 
     train = _table_rows(text, "| memory |")
-    assert [(r[0], r[2]) for r in train] == bench.TRAIN_ROWS
+    assert [(r[0], r[2]) for r in train] == bench.train_rows()
+    assert {r[1] for r in train} == {"pi05", "ta_vla", "pi_mem", "force_only", "state_only", "fm_gru", "fm_qformer", "fm_vla"}
     assert all(int(r[3]) >= 1 and float(r[4]) > 0 for r in train)
     assert {r[0]: r[5] for r in train if r[0] == "none"} == {"none": "1.00x"}  # both none rows are the reference
     assert all(r.ms > 0 and r.ratio > 0 for r in out["train"])

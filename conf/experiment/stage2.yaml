@@ -8,6 +8,7 @@ defaults:
   - override /backbone: pi05
   - override /obs: rgb
 
+row: ${memory.row}  # the Table-1 row id (fmvla.eval.table): each conf/memory/*.yaml names its row
 name: ${memory.name}_${task.name}
 stage: stage2
 optimized_metric: valid/loss

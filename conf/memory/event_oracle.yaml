@@ -5,6 +5,7 @@
 defaults:
   - none
 name: event_oracle
+row: event_oracle
 long_history: events
 encoder: count
 max_events: 4  # counts >= 4 share one code (every paper task stops by 3)

@@ -2,6 +2,7 @@
 defaults:
   - none
 name: fm_vae
+row: fm_vla
 long_history: force
 encoder: vae
 vae_checkpoint: ${paths.force_vae_ckpt}

@@ -2,4 +2,5 @@
 defaults:
   - fm_vae
 name: force_only
+row: force_only
 state_window: false

@@ -2,6 +2,7 @@
 defaults:
   - none
 name: gru
+row: fm_gru
 long_history: force
 encoder: gru
 state_window: true

@@ -1,5 +1,6 @@
 # pi0.5: the current observation only (Table 1 "pi0.5")
 name: none
+row: pi05  # the Table-1 row it reports as (fmvla.eval.table)
 long_history: none
 encoder: none
 vae_checkpoint: null

@@ -2,4 +2,5 @@
 defaults:
   - none
 name: pi_mem
+row: pi_mem
 visual_frames: 5

@@ -2,6 +2,7 @@
 defaults:
   - none
 name: qformer
+row: fm_qformer
 long_history: force
 encoder: qformer
 state_window: true

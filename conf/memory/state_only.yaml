@@ -2,5 +2,6 @@
 defaults:
   - fm_vae
 name: state_only
+row: state_only
 long_history: joint_state
 vae_checkpoint: ${paths.state_vae_ckpt}

@@ -2,4 +2,5 @@
 defaults:
   - none
 name: ta_vla
+row: ta_vla
 force_window: true

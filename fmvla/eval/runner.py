@@ -143,7 +143,7 @@ def _facts(checkpoint: Path) -> dict:
     memory = policy.model.memory
     return {"policy": policy, "task": policy.task, "env_kwargs": env_kwargs, "protocol": protocol,
             "horizon": int(policy.cfg.horizon), "memory": policy.cfg.memory.name,
-            "row": policy.run_config.get("row") or policy.cfg.memory.name,
+            "row": policy.run_config.get("row") or policy.cfg.memory.row or policy.cfg.memory.name,
             "num_memory_tokens": int(getattr(memory, "num_tokens", 0)) if memory is not None else 0,
             "data_files": policy.meta["data_meta"].get("files")}
 

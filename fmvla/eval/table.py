@@ -7,7 +7,7 @@ sweeps; --out is then required. Every folder under each SWEEP_DIR (at any depth)
 {"task", "row", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint"} and,
 for VAE memories, "num_memory_tokens" (K). What is read, in order:
   row   metrics "row", else the job's `.hydra/config.yaml` `row` (the Table-1 row id, conf/experiment/paper/);
-        a memory name in its place maps to its row (none -> pi05, fm_vae -> fm_vla, gru, qformer -> fm_*)
+        a memory name in its place maps to the row its conf/memory/*.yaml names (none -> pi05, fm_vae -> fm_vla)
   task  metrics "task", else the job config's `task.name`
   K     metrics "num_memory_tokens", else a top-level `vae_k` in the job config (e.g. `+vae_k=16` beside
         `memory.vae_checkpoint=...`), else unknown
@@ -37,6 +37,7 @@ from pathlib import Path
 from hydra.experimental.callback import Callback
 from omegaconf import OmegaConf
 
+from fmvla.config import memory_rows
 from fmvla.eval.stats import fisher_one_sided, wilson_interval
 
 DASH = "–"
@@ -64,8 +65,6 @@ ROWS = [
     Row("fm_vla", "FM-VLA (VAE, ours)", "FM-VLA (VAE, ours)", ARCHITECTURE),
 ]
 ROW_BY_ID = {r.id: r for r in ROWS}
-# a run without a `row` is reported under its memory's name (fmvla/eval/runner.py falls back to it)
-ROW_OF_MEMORY = {"none": "pi05", "fm_vae": "fm_vla", "gru": "fm_gru", "qformer": "fm_qformer"}
 PAPER_K = 8  # the VAE's K in Table 1
 VAE_ROWS = {"fm_vla", "force_only"}  # rows whose K the token ablation varies
 ABLATION_ROW, ABLATION_TASK, ABLATION_KS = "fm_vla", "wipe", (4, 8, 16, 32)
@@ -122,7 +121,8 @@ def load_job(metrics_path: Path) -> JobResult:
     k = _optional_int(m.get("num_memory_tokens"))
     if k is None:
         k = _optional_int(_select(cfg, "vae_k"))
-    row = None if row is None else ROW_OF_MEMORY.get(str(row), str(row))
+    # runs from before memories named their rows reported a memory name in its place
+    row = None if row is None else memory_rows().get(str(row), str(row))
     return JobResult(job_dir=job_dir, row=row, task=None if task is None else str(task),
                      trials=int(m["trials"]), successes=int(m["successes"]), k=k,
                      mtime=metrics_path.stat().st_mtime)

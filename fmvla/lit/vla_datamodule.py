@@ -16,6 +16,7 @@ from torch.utils.data import DataLoader, Subset
 
 from fmvla.data import store
 from fmvla.data.vla_dataset import (
+    LONG_HISTORY_NORMALIZERS,
     VLAWindowDataset,
     WindowConfig,
     fit_vla_normalizers,
@@ -26,17 +27,16 @@ from fmvla.data.wrench_pipeline import QuantileNormalizer
 from fmvla.lit.history_datamodule import dataset_files
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
+from fmvla.policy.memories import memory_kind
 from fmvla.utils import dataclass_from_dict
 
 log = logging.getLogger(__name__)
 
 
 def window_fields(memory: MemoryConfig) -> set[str]:
-    fields = set()
-    if memory.long_history == "force":
-        fields.add("force_history")
-    if memory.long_history == "joint_state":
-        fields.add("state_history")
+    """The dataset fields an item needs: what the memory kind reads, plus the features it switches on."""
+    kind = memory_kind(memory)
+    fields = kind.item_fields() if kind is not None else set()
     if memory.state_window:
         fields.add("state_window")
     if memory.force_window:
@@ -98,9 +98,10 @@ class VLADataModule(L.LightningDataModule):
         if self.normalizers is not None:
             return
         norms = fit_vla_normalizers(self.paths, self.window)
-        if self.memory.encoder == "vae":  # the frozen VAE's own statistics for the stream it reads
+        kind = memory_kind(self.memory)
+        if kind is not None and kind.uses_vae_checkpoint:  # the frozen VAE's own statistics for its stream
             vae = load_history_encoder(self.memory.vae_checkpoint)
-            key = "wrench" if self.memory.long_history == "force" else "joint_history"
+            key = LONG_HISTORY_NORMALIZERS[self.memory.long_history]
             norms[key] = vae.normalizer_for(self._single_task()) if vae.task_normalizers else vae.normalizer
             self.window = vae_prepad(self.window, vae.pipeline, self.memory.vae_checkpoint)
         self.normalizers = norms

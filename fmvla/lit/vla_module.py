@@ -15,7 +15,6 @@ import torch
 
 from fmvla.lit.schedules import adamw_with_warmup
 from fmvla.modules.force_vae import ForceVAEConfig
-from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.pretrained import (
     UNSET,
@@ -66,8 +65,9 @@ class VLAModule(L.LightningModule):
         self.frozen = apply_freezing(self.policy, opts)
         # the checkpoint carries the tokenizer itself: a robot loading it needs no tokenizer.model path
         self.tokenizer_model = self.policy.tokenizer.sp.serialized_model_proto() if opts.tokenizer else None
-        vae = self.policy.memory.encoder if self.policy.memory is not None else None
-        if isinstance(vae, FrozenHistoryEncoder):  # stored so a checkpoint rebuilds it without the file
+        memory = self.policy.memory
+        if memory is not None and memory.kind.uses_vae_checkpoint:  # stored: a checkpoint rebuilds it without the file
+            vae = memory.encoder
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
             self.hparams["vae_pipeline"] = vae.pipeline
 

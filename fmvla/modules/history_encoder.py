@@ -65,6 +65,10 @@ class FrozenHistoryEncoder(nn.Module):
     def channels(self) -> int:
         return self.vae.cfg.in_dim
 
+    # what every memory encoder exposes (fmvla.policy.memories): K tokens of the latent width
+    num_tokens = num_latents
+    out_dim = latent_dim
+
     def normalizer_for(self, task: str | None) -> QuantileNormalizer:
         """The statistics the encoder was trained with on `task`: the pooled ones, or the task's own when
         Stage 1 normalised per task (then the task must be one it was trained on)."""

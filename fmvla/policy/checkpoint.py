@@ -13,6 +13,7 @@ from __future__ import annotations
 from fmvla.modules.history_encoder import encoder_from_config, load_history_encoder
 from fmvla.modules.pi05.config import backbone_config
 from fmvla.policy.config import PolicyConfig
+from fmvla.policy.memories import memory_kind
 from fmvla.policy.model import VLAPolicy
 from fmvla.policy.pretrained import make_tokenizer, split_backbone
 
@@ -27,7 +28,8 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
     cfg = PolicyConfig.from_dict(policy)
     arch, opts = split_backbone(backbone)
     vae = None
-    if cfg.memory.encoder == "vae":
+    kind = memory_kind(cfg.memory)
+    if kind is not None and kind.uses_vae_checkpoint:
         if vae_net is not None:  # its weights come with the Stage-2 state dict
             vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
         else:

@@ -2,13 +2,15 @@
 
 `MemoryConfig` is what the `conf/memory/*.yaml` files set:
   long_history      none | force | joint_state | events   which long stream the memory encoder reads
-  encoder           none | vae | gru | qformer | count   how that stream becomes suffix tokens
+  encoder           none, or a memory kind (fmvla.policy.memories: vae | gru | qformer | count, or the
+                    dotted path of one defined elsewhere): how that stream becomes suffix tokens
                     (events + count: the diagnostic oracle, the env's true event count so far)
   vae_checkpoint    the frozen Stage-1 VAE (encoder = vae): its K sets the number of tokens
   state_window      one token of short-window joint-state taps after the memory tokens
   force_window      TA-VLA: one token of recent wrench taps BEFORE the noisy actions, and a
                     future-force chunk appended to the flow target
   visual_frames     pi-MEM: frames per camera (1 = current only); stride in seconds
+  row               the Table-1 row id its evaluations report as
 """
 
 from __future__ import annotations
@@ -18,13 +20,13 @@ from dataclasses import dataclass, field
 from fmvla.utils import dataclass_from_dict
 
 LONG_HISTORIES = ("none", "force", "joint_state", "events")
-ENCODERS = ("none", "vae", "gru", "qformer", "count")
 MEMORY_ATTENTIONS = ("joint", "cached")  # see conf/memory/none.yaml
 
 
 @dataclass
 class MemoryConfig:
     name: str = "none"
+    row: str | None = None  # the Table-1 row id it reports as (fmvla.eval.table); None: its name
     long_history: str = "none"
     encoder: str = "none"
     vae_checkpoint: str | None = None
@@ -53,22 +55,24 @@ class MemoryConfig:
                              "(an encoder or the state window)")
         if self.long_history not in LONG_HISTORIES:
             raise ValueError(f"memory.long_history: {self.long_history!r} not in {LONG_HISTORIES}")
-        if self.encoder not in ENCODERS:
-            raise ValueError(f"memory.encoder: {self.encoder!r} not in {ENCODERS}")
         if (self.long_history == "none") != (self.encoder == "none"):
             raise ValueError(f"memory ({self.name}): long_history={self.long_history!r} needs an encoder and "
                              f"encoder={self.encoder!r} needs a long history")
-        if self.encoder == "vae" and not self.vae_checkpoint:
-            raise ValueError(f"memory ({self.name}): encoder=vae needs memory.vae_checkpoint (a Stage-1 "
-                             "checkpoint: python train.py +experiment=vae_stage1_cpu)")
-        if self.long_history == "joint_state" and self.encoder != "vae":
-            raise ValueError(f"memory ({self.name}): a joint_state long history is read by the State-VAE only")
-        if (self.long_history == "events") != (self.encoder == "count"):
-            raise ValueError(f"memory ({self.name}): the count encoder reads the events history and nothing else")
-        if self.max_events < 1:
-            raise ValueError(f"memory.max_events must be >= 1, got {self.max_events}")
+        if self.encoder != "none":
+            self._check_kind()
         if self.visual_frames < 1:
             raise ValueError(f"memory.visual_frames must be >= 1, got {self.visual_frames}")
+
+    def _check_kind(self) -> None:
+        from fmvla.policy.memories import kind_class, registered  # lazily: the kinds load torch
+
+        kind = kind_class(self.encoder)
+        if self.long_history not in kind.histories:
+            readers = [n for n in registered() if self.long_history in kind_class(n).histories]
+            raise ValueError(f"memory ({self.name}): the {self.encoder} encoder reads long_history "
+                             f"{list(kind.histories)}, not {self.long_history!r} (read by: "
+                             f"{', '.join(f'the {r} encoder' for r in readers) or 'no encoder'})")
+        kind(self).check()
 
 
 @dataclass

@@ -26,13 +26,13 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from fmvla.modules.flow_matching import euler_sample, interpolate, masked_mse, sample_time, sinusoidal_time_embedding
-from fmvla.modules.history_encoder import FrozenHistoryEncoder
-from fmvla.modules.memory_encoders import EventCountOracle, GRUHistoryEncoder, QFormerHistoryEncoder, zero_linear
+from fmvla.modules.memory_encoders import zero_linear
 from fmvla.modules.pi05.config import BackboneConfig
 from fmvla.modules.pi05.gemma import JointTransformer, KVCache
 from fmvla.modules.pi05.siglip import VisionTower
 from fmvla.modules.pi05.tokenizer import ByteTokenizer
 from fmvla.policy.config import PolicyConfig
+from fmvla.policy.memories import memory_kind
 from fmvla.shapes import WRENCH_DIM
 
 
@@ -54,50 +54,26 @@ class FourierBinEmbedding(nn.Module):
 
 
 class MemoryBranch(nn.Module):
-    """Long history -> memory tokens in the expert width (fm_vae, force_only, state_only, gru, qformer;
-    and the diagnostic event_oracle)."""
+    """Long history -> memory tokens in the expert width: the memory kind's encoder (fmvla.policy.memories)
+    and a zero-init projector."""
 
-    def __init__(self, cfg: PolicyConfig, width: int, vae: FrozenHistoryEncoder | None):
+    def __init__(self, cfg: PolicyConfig, width: int, vae: nn.Module | None):
         super().__init__()
-        m = cfg.memory
-        self.key = "force_history" if m.long_history == "force" else "state_history"
-        if m.encoder == "vae":
-            expect = WRENCH_DIM if m.long_history == "force" else cfg.state_dim
-            if vae is None:
-                raise ValueError(f"memory ({m.name}): the VAE encoder was not loaded")
-            if vae.channels != expect:
-                raise ValueError(f"memory.vae_checkpoint {m.vae_checkpoint}: a {vae.channels}-channel "
-                                 f"{vae.pipeline.get('stream')} VAE, but memory.long_history={m.long_history} "
-                                 f"needs {expect} channels")
-            self.encoder, out_dim, self.num_tokens = vae, vae.latent_dim, vae.num_latents
-        elif m.encoder == "count":
-            self.key = "events_so_far"
-            self.encoder = EventCountOracle(m.max_events)
-            out_dim, self.num_tokens = self.encoder.out_dim, 1
-        elif m.encoder == "gru":
-            self.encoder = GRUHistoryEncoder(WRENCH_DIM, m.gru_hidden)
-            out_dim, self.num_tokens = m.gru_hidden, 1
-        else:
-            self.encoder = QFormerHistoryEncoder(WRENCH_DIM, m.qformer_queries, m.qformer_layers, m.qformer_heads,
-                                                 m.qformer_width)
-            out_dim, self.num_tokens = m.qformer_width, m.qformer_queries
-        self.proj = zero_linear(out_dim, width)
+        self.kind = memory_kind(cfg.memory)
+        self.encoder = self.kind.build(cfg, vae)
+        self.num_tokens = self.encoder.num_tokens
+        self.proj = zero_linear(self.encoder.out_dim, width)
 
     def forward(self, batch: dict) -> Tensor:
         if "memory_latent" in batch:  # the online policy's streaming encoder (VAE, GRU) already summarised the history
-            return self.proj(batch["memory_latent"].to(self.proj.weight.dtype))
-        if isinstance(self.encoder, EventCountOracle):
-            return self.proj(self.encoder(batch[self.key]).to(self.proj.weight.dtype))
-        frames, mask = batch[self.key], batch[f"{self.key}_mask"]
-        if isinstance(self.encoder, FrozenHistoryEncoder):
-            feats = self.encoder.encode_frames(frames, mask)  # frozen, eval, posterior mean
+            feats = batch["memory_latent"]
         else:
-            feats = self.encoder(frames.to(self.proj.weight.dtype), mask)
+            feats = self.kind.encode(self.encoder, batch)
         return self.proj(feats.to(self.proj.weight.dtype))
 
 
 class VLAPolicy(nn.Module):
-    def __init__(self, cfg: PolicyConfig, backbone: BackboneConfig, vae: FrozenHistoryEncoder | None = None,
+    def __init__(self, cfg: PolicyConfig, backbone: BackboneConfig, vae: nn.Module | None = None,
                  tokenizer=None):
         super().__init__()
         self.cfg, self.backbone_cfg = cfg, backbone

@@ -27,8 +27,7 @@ from fmvla.data.vla_dataset import (
     tap_offsets,
     window_indices,
 )
-from fmvla.modules.history_encoder import CheckpointError, FrozenHistoryEncoder, check_history, read_checkpoint
-from fmvla.modules.memory_encoders import GRUHistoryEncoder
+from fmvla.modules.history_encoder import CheckpointError, check_history, read_checkpoint
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.model import VLAPolicy
 
@@ -62,15 +61,12 @@ class Policy:
         self._frames: list[np.ndarray] = []  # images (V, h, w, 3) uint8 or object_state per step (pi-MEM history)
         self._force = OnlineWrenchProcessor(self.wrench_freq, self.window["history_rate"], self.window["ema_alpha"],
                                             self.norms.get("wrench"))
-        self._force_frames: list[np.ndarray] = []
+        self._force_frames: list[np.ndarray] = []  # TA-VLA's window taps read them
         self._joint = OnlineWrenchProcessor(self.control_freq, self.window["history_rate"], self.window["ema_alpha"],
                                             self.norms.get("joint_history"))
-        self._joint_frames: list[np.ndarray] = []
-        encoder = self.model.memory.encoder if self.model.memory is not None else None
-        # encoders whose summary can be advanced frame by frame (the frozen VAE, the GRU) keep one online
-        self._stream = encoder.streaming() if isinstance(encoder, (FrozenHistoryEncoder, GRUHistoryEncoder)) else None
+        memory = self.model.memory
+        self._memory = memory.kind.online(memory.encoder, self.device) if memory is not None else None
         self._needs_force = m.long_history == "force" or m.force_window
-        self._events: dict[str, int] | None = None
         self._steps = 0
         self._hands: np.ndarray | None = None  # the newest observed hand positions (2, 3)
         self._chunk_start: np.ndarray | None = None  # the hand positions the current chunk is relative to
@@ -86,27 +82,17 @@ class Policy:
         else:
             # checkpoints from before the option have no key: they were trained on absolute poses only
             self._frames.append(lowdim_observation(obs, self.window.get("lowdim_hand_relative", False)))
+        new_frames = {}  # this step's processed frames of each long history
         if self._needs_force:
             arms = self.window.get("arms", ["right"])
             raw = np.concatenate([np.asarray(obs["wrench_new"][a], dtype=np.float64).reshape(-1, 6) for a in arms], 1)
-            if len(raw):
-                frames = self._force.push(raw)
-                self._add_history(frames, self._force_frames, long=self.cfg.memory.long_history == "force")
+            new_frames["force"] = self._force.push(raw) if len(raw) else np.zeros((0, raw.shape[1]))
+            self._force_frames.extend(new_frames["force"])
         if self.cfg.memory.long_history == "joint_state":
-            self._add_history(self._joint.push(state[None]), self._joint_frames, long=True)
-        if self.cfg.memory.long_history == "events":
-            if "events_so_far" not in obs:
-                raise ValueError(f"memory {self.cfg.memory.name}: obs has no 'events_so_far' (the simulator's "
-                                 "ground-truth event counts, which only the diagnostic oracle reads)")
-            self._events = {str(k): int(v) for k, v in obs["events_so_far"].items()}
+            new_frames["joint_state"] = self._joint.push(state[None])
+        if self._memory is not None:
+            self._memory.observe(obs, new_frames)
         self._steps += 1
-
-    def _add_history(self, frames: np.ndarray, store: list, long: bool) -> None:
-        if not len(frames):
-            return
-        store.extend(frames)
-        if long and self._stream is not None:
-            self._stream.append(torch.as_tensor(frames, dtype=torch.float32, device=self.device))
 
     # ----------------------------------------------------------------- acting
     def _batch(self, instruction: str) -> dict:
@@ -130,18 +116,8 @@ class Policy:
                 raise ValueError("TA-VLA needs wrench samples: obs['wrench_new'] brought none yet")
             taps = window_indices(n - 1, tap_offsets(m.force_window_s, m.force_taps, self.window["history_rate"]), n)
             batch["wrench_window"] = self._tensor(np.stack([self._force_frames[i] for i in taps]))[None]
-        if m.encoder == "count":
-            batch["events_so_far"] = {k: torch.tensor([v], device=self.device) for k, v in self._events.items()}
-        elif m.encoder != "none":
-            frames = self._force_frames if m.long_history == "force" else self._joint_frames
-            if not frames:
-                raise ValueError(f"memory {m.name}: the {m.long_history} history is still empty")
-            if self._stream is not None:
-                batch["memory_latent"] = self._stream.features()[None]
-            else:
-                key = "force_history" if m.long_history == "force" else "state_history"
-                batch[key] = self._tensor(np.stack(frames))[None]
-                batch[f"{key}_mask"] = torch.ones(batch[key].shape[:2], dtype=torch.bool, device=self.device)
+        if self._memory is not None:
+            batch.update(self._memory.inputs(self.device))
         return batch
 
     def _tensor(self, x) -> torch.Tensor:

@@ -80,8 +80,10 @@ def check_step(step, i: int, policy: Policy) -> None:
             raise RequestError(f"{where}: missing key 'wrench_new' (a map arm -> (n, 6) samples since the last step)")
         for arm in policy.window.get("arms", ["right"]):
             _array(wrench, arm, f"{where}.wrench_new", (None, 6))
-    if cfg.memory.long_history == "events" and "events_so_far" not in step:
-        raise RequestError(f"{where}: missing key 'events_so_far' (the diagnostic oracle reads the true counts)")
+    memory = policy.model.memory
+    for key in memory.kind.obs_keys if memory is not None else ():
+        if key not in step:
+            raise RequestError(f"{where}: missing key {key!r} (memory {cfg.memory.name} reads it)")
 
 
 def metadata(policy: Policy) -> dict:

@@ -408,7 +408,7 @@ def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_data
     cfg = stage2_config("fm_gru", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=2",
                         "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
-    assert isinstance(policy._stream, StreamingGRU)  # the GRU is advanced per step, not re-run over the history
+    assert isinstance(policy._memory.stream, StreamingGRU)  # the GRU is advanced per step, not re-run over the history
     item_at = _training_items(policy, tiny_dataset[0])
     gru = policy.model.memory.encoder
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):

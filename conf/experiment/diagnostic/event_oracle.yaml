@@ -6,5 +6,4 @@ defaults:
   - /experiment/stage2
   - override /memory: event_oracle
 
-row: event_oracle
 name: event_oracle_${task.name}

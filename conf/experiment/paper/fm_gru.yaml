@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: gru
 
-row: fm_gru  # the Table-1 row (fmvla.eval.table)
 name: fm_gru_${task.name}

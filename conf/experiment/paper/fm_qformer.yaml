@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: qformer
 
-row: fm_qformer  # the Table-1 row (fmvla.eval.table)
 name: fm_qformer_${task.name}

@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: fm_vae
 
-row: fm_vla  # the Table-1 row (fmvla.eval.table)
 name: fm_vla_${task.name}

@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: force_only
 
-row: force_only  # the Table-1 row (fmvla.eval.table)
 name: force_only_${task.name}

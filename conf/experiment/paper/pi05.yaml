@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: none
 
-row: pi05  # the Table-1 row (fmvla.eval.table)
 name: pi05_${task.name}

@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: pi_mem
 
-row: pi_mem  # the Table-1 row (fmvla.eval.table)
 name: pi_mem_${task.name}

@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: state_only
 
-row: state_only  # the Table-1 row (fmvla.eval.table)
 name: state_only_${task.name}

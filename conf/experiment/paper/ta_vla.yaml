@@ -4,5 +4,4 @@ defaults:
   - /experiment/stage2
   - override /memory: ta_vla
 
-row: ta_vla  # the Table-1 row (fmvla.eval.table)
 name: ta_vla_${task.name}

@@ -1,21 +1,23 @@
 """What a memory variant is: one `MemoryKind` per long-history encoder, and the registry of them.
 
 A kind declares everything the rest of fmvla needs to know about it, so nothing else compares names:
-  histories           the `memory.long_history` values it can read ("force", "joint_state", "events")
-  item_fields(m)      the Stage-2 dataset fields an item must carry (fmvla.data.vla_dataset.FIELDS)
-  build(cfg, vae)     its encoder: an nn.Module with `out_dim` and `num_tokens` (the memory tokens it
-                      adds to the suffix, through a zero-init projector the model owns)
-  encode(enc, batch)  a training / evaluation batch -> (B, num_tokens, out_dim)
-  online(enc)         the online state of one episode (`OnlineMemory`): what the robot-side policy keeps
-                      between control steps and how one step advances it
-  uses_vae_checkpoint whether it reads a frozen Stage-1 VAE (memory.vae_checkpoint): the data then takes
-                      that VAE's normaliser and pre-pad, and the Stage-2 checkpoint carries its weights
-  obs_keys            observation keys it needs beyond the robot's own (the oracle's simulator counts)
+  histories            the `memory.long_history` values it can read ("force", "joint_state", "events")
+  check()              refuse settings it cannot run with
+  item_fields()        the Stage-2 dataset fields an item must carry (fmvla.data.vla_dataset.FIELDS)
+  build(cfg, vae)      its encoder: an nn.Module with `out_dim` and `num_tokens` (the memory tokens it adds
+                       to the suffix, through the zero-init projector the model owns)
+  encode(enc, batch)   a training / evaluation batch -> features (B, num_tokens, out_dim)
+  online(enc, device)  one episode's online state (`OnlineMemory`): what the robot-side policy keeps
+                       between control steps and how a step advances it
+  uses_vae_checkpoint  whether it reads a frozen Stage-1 VAE (memory.vae_checkpoint): the data then takes
+                       that VAE's normaliser and pre-pad, and the Stage-2 checkpoint carries its weights
+  obs_keys             observation keys it needs beyond the robot's own (the oracle's simulator counts)
 
-Register a kind with `@register` under the name `memory.encoder` uses. The kinds in this package register
-on import; a kind elsewhere is named by its dotted path (`memory.encoder: my_pkg.my_memory.MyKind`).
+A kind is bound to the memory config that selected it (`memory_kind(cfg.memory)`). Register one with
+`@register` under the name `memory.encoder` uses; the kinds in this package register when it is imported,
+and a kind defined elsewhere is named by its dotted path (`memory.encoder: my_pkg.my_memory.MyKind`).
 The model's other memory options (the state-window token, TA-VLA's force window, pi-MEM's frames) are
-features of every variant, not kinds: `fmvla.policy.config.MemoryConfig`.
+features any variant can switch on, not kinds: see fmvla.policy.config.MemoryConfig.
 """
 
 from __future__ import annotations
@@ -37,10 +39,10 @@ _KINDS: dict[str, type[MemoryKind]] = {}
 
 class OnlineMemory:
     """One episode's memory state on the robot side: `observe` once per control step, `inputs` when the
-    policy re-plans (batch entries the model's memory branch reads)."""
+    policy re-plans (the batch entries the model's memory branch reads)."""
 
     def observe(self, obs: dict, frames: dict[str, np.ndarray]) -> None:
-        """`frames`: this step's new processed frames of each long history the policy keeps ((n, C), n >= 0)."""
+        """`frames`: this step's new processed frames of the long history the memory reads ((n, C), n >= 0)."""
 
     def inputs(self, device: torch.device) -> dict:
         raise NotImplementedError
@@ -48,27 +50,28 @@ class OnlineMemory:
 
 class HistoryMemory(OnlineMemory):
     """The online state of an encoder over a processed history: every frame so far, or (encoders with a
-    `streaming()` summary, e.g. the frozen VAE and the GRU) a summary advanced frame by frame, so a call
-    costs the same at 10 s as at 10 min of history."""
+    `streaming()` summary: the frozen VAE, the GRU) a summary advanced frame by frame, so a call costs
+    the same at 10 s as at 10 min of history."""
 
-    def __init__(self, encoder: nn.Module, history: str, name: str):
-        self.history, self.name = history, name
+    def __init__(self, encoder: nn.Module, history: str, name: str, device: torch.device):
+        self.history, self.name, self.device = history, name, device
         self.key = LONG_HISTORY_FIELDS[history]
-        self.frames: list[np.ndarray] = []
         self.stream = encoder.streaming() if hasattr(encoder, "streaming") else None
-        self.device: torch.device | None = None
+        self.frames: list[np.ndarray] = []  # kept only without a stream (the encoder re-reads them all)
+        self.seen = 0
 
     def observe(self, obs: dict, frames: dict[str, np.ndarray]) -> None:
         new = frames.get(self.history)
         if new is None or not len(new):
             return
-        self.frames.extend(new)
+        self.seen += len(new)
         if self.stream is not None:
-            device = self.device or torch.device("cpu")
-            self.stream.append(torch.as_tensor(np.asarray(new), dtype=torch.float32, device=device))
+            self.stream.append(torch.as_tensor(np.asarray(new), dtype=torch.float32, device=self.device))
+        else:
+            self.frames.extend(new)
 
     def inputs(self, device: torch.device) -> dict:
-        if not self.frames:
+        if not self.seen:
             raise ValueError(f"memory {self.name}: the {self.history} history is still empty")
         if self.stream is not None:
             return {"memory_latent": self.stream.features()[None]}
@@ -77,36 +80,36 @@ class HistoryMemory(OnlineMemory):
 
 
 class MemoryKind:
+    """One long-history encoder, bound to the memory config that selected it (`self.memory`)."""
+
     name: ClassVar[str]
     histories: ClassVar[tuple[str, ...]] = ("force",)
     uses_vae_checkpoint: ClassVar[bool] = False
     obs_keys: ClassVar[tuple[str, ...]] = ()
 
-    def check(self, m: MemoryConfig) -> None:
-        """Raise ValueError for settings this kind cannot run with (beyond its `histories`)."""
+    def __init__(self, memory: MemoryConfig):
+        self.memory = memory
 
-    def item_fields(self, m: MemoryConfig) -> set[str]:
-        field = LONG_HISTORY_FIELDS.get(m.long_history)
-        return {field} if field else set()
+    def check(self) -> None:
+        """Raise ValueError for settings this kind cannot run with (its `histories` are checked already)."""
+
+    @property
+    def history_key(self) -> str:
+        """The item field and batch key of the long history it reads."""
+        return LONG_HISTORY_FIELDS[self.memory.long_history]
+
+    def item_fields(self) -> set[str]:
+        return {self.history_key}
 
     def build(self, cfg: PolicyConfig, vae: nn.Module | None) -> nn.Module:
         raise NotImplementedError
 
     def encode(self, encoder: nn.Module, batch: dict) -> Tensor:
         """Default: the encoder reads the right-padded history and its mask (True = valid frame)."""
-        key = LONG_HISTORY_FIELDS[self.history_of(batch)]
-        frames, mask = batch[key], batch[f"{key}_mask"]
-        return encoder(frames, mask)
+        return encoder(batch[self.history_key], batch[f"{self.history_key}_mask"])
 
-    def online(self, encoder: nn.Module, m: MemoryConfig) -> OnlineMemory:
-        return HistoryMemory(encoder, m.long_history, m.name)
-
-    def history_of(self, batch: dict) -> str:
-        present = [h for h in self.histories if LONG_HISTORY_FIELDS.get(h) in batch]
-        if len(present) != 1:
-            raise KeyError(f"memory encoder {self.name}: the batch must hold exactly one of "
-                           f"{[LONG_HISTORY_FIELDS.get(h) for h in self.histories]}, it has {sorted(batch)}")
-        return present[0]
+    def online(self, encoder: nn.Module, device: torch.device) -> OnlineMemory:
+        return HistoryMemory(encoder, self.memory.long_history, self.memory.name, device)
 
 
 def register(cls: type[MemoryKind]) -> type[MemoryKind]:
@@ -122,10 +125,10 @@ def registered() -> list[str]:
     return sorted(_KINDS)
 
 
-def memory_kind(name: str) -> MemoryKind:
-    """The kind `memory.encoder` names: a registered name, or the dotted path of a MemoryKind class."""
+def kind_class(name: str) -> type[MemoryKind]:
+    """The class `memory.encoder` names: a registered name, or the dotted path of a MemoryKind subclass."""
     if name in _KINDS:
-        return _KINDS[name]()
+        return _KINDS[name]
     if "." in name:
         module, _, attr = name.rpartition(".")
         try:
@@ -134,6 +137,11 @@ def memory_kind(name: str) -> MemoryKind:
             raise ValueError(f"memory.encoder: {name!r} names no importable class ({type(e).__name__}: {e})") from None
         if not (isinstance(cls, type) and issubclass(cls, MemoryKind)):
             raise ValueError(f"memory.encoder: {name!r} is not a fmvla.policy.memories.MemoryKind subclass")
-        return cls()
+        return cls
     raise ValueError(f"memory.encoder: {name!r} is not a memory kind; registered: {['none'] + registered()} "
                      "(or the dotted path of a MemoryKind subclass)")
+
+
+def memory_kind(memory: MemoryConfig) -> MemoryKind | None:
+    """The kind of a memory config, bound to it; None for a memory without a long-history encoder."""
+    return None if memory.encoder == "none" else kind_class(memory.encoder)(memory)
