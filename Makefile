@@ -39,8 +39,8 @@ test-fast: install ## the tests not marked slow
 lint: install ## ruff over the code
 	$(VENV)/bin/ruff check fmvla tests experiments generate.py
 
-run: install ## quickstart (~30 min, 2 cores): buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> evaluation table
-	$(PY) -m fmvla.quickstart
+run: install ## quickstart: buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> report (QUICK=1: shorter; RECORD=1: write experiments/tables/quickstart.json)
+	$(PY) -m fmvla.quickstart $(if $(QUICK),--quick) $(if $(RECORD),--record)
 
 bench: install ## benchmarks: env steps/s, demos/min; streaming vs full Force-VAE encode; FM-VLA's overhead by part
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups

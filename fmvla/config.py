@@ -5,6 +5,7 @@ from __future__ import annotations
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+import fmvla.resolvers  # noqa: F401  (the configs' ${fmvla.*} resolvers)
 from fmvla.paths import CONF_DIR
 
 

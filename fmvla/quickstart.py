@@ -3,16 +3,18 @@
   1. generate buttons demonstrations (real MuJoCo, scripted expert)
   2. Stage 1: train the Force-VAE (CPU preset) and publish it
   3. Stage 2: train FM-VLA and the memoryless pi0.5 baseline side by side (sim preset, low-dim
-     observations, one torch thread each), each then evaluated with the paper's protocol (6 trials
-     per N in {1, 2, 3})
-  4. the results table
+     observations, one torch thread each), each then evaluated with the paper's protocol
+  4. the report: both rows on buttons with 95% intervals and Fisher's p (quickstart.md), a figure
+     (quickstart.png), a JSON summary with the wall time per stage (quickstart.json), and Table 1
 
-Every step is the same command a user would type (printed before it runs), so the quickstart is also
-the tutorial. Everything goes under outputs/quickstart/: data/, checkpoints/ (the published VAE),
-vae_stage1/, table/<row>/ (training runs with their eval/ folders: metrics, trials, videos) and
-table/table1.md.
+Every stage is the command a user would type (printed before it runs); its output goes to
+<out>/logs/<stage>.log, and a progress line with the expected remaining time is printed while it runs.
+A failing stage stops the quickstart with its name and log file. Re-running continues: finished stages
+are skipped (the demonstrations, the published VAE, each row's evaluation) and an interrupted training
+resumes from its last checkpoint.
 
-  python -m fmvla.quickstart            # ~30 min on 2 cores
+  python -m fmvla.quickstart            # make run
+  python -m fmvla.quickstart --quick    # make run QUICK=1: a shorter run that shows the pipeline turn
   python -m fmvla.quickstart --tiny     # seconds-scale smoke version (what the tests run)
 """
 
@@ -20,58 +22,73 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import shlex
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from fmvla.paths import REPO_ROOT
 
 
-@dataclass
+@dataclass(frozen=True)
 class Budget:
-    demos: int = 100
-    vae_steps: int = 600
-    policy_steps: int = 4000
-    trials_per_target: int = 6
+    name: str
+    demos: int
+    vae_steps: int
+    policy_steps: int
+    trials_per_target: int
     workers: int = 2
     max_episode_s: float | None = None
+    # expected wall seconds per stage on 2 cores (experiments/README.md, "Quickstart end to end"): the
+    # progress line's estimate until the stage's own progress gives a better one
+    expected_s: tuple = (630.0, 210.0, 2700.0, 30.0)
     extra_stage1: tuple = ()
     extra_stage2: tuple = ()
 
 
-TINY = Budget(demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0,
+FULL = Budget("full", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=12)
+QUICK = Budget("quick", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=6,
+               expected_s=(630.0, 210.0, 2100.0, 30.0))
+TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0,
+              expected_s=(20.0, 20.0, 60.0, 5.0),
               extra_stage1=("data.batch_size=2", "data.prepad_max=50", "model.net.width=32", "model.net.self_blocks=1",
                             "data.steps_per_epoch=3", "data.num_workers=0"),
               extra_stage2=("data.batch_size=2", "data.steps_per_epoch=3", "data.num_workers=0",
                             "data.val_items=4"))
 
-ROWS = (("pi05", "pi0.5 (no memory)"), ("fm_vla", "FM-VLA (force memory)"))
+ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
+
+
+class StageFailed(RuntimeError):
+    pass
 
 
 @dataclass
-class Step:
-    title: str
+class Job:
     argv: list[str]
+    log: Path
+    progress: Callable[[], float]  # 0..1 from the job's own files
+
+
+@dataclass
+class Stage:
+    key: str
+    title: str
+    expected_s: float
+    done: Callable[[], bool]
+    jobs: Callable[[], list[Job]]
 
 
 def _show(argv: list[str]) -> str:
     return " ".join(shlex.quote(a) for a in argv)
 
 
-def run_step(step: Step, index: int, total: int) -> float:
-    print(f"\n=== [{index}/{total}] {step.title}\n$ {_show(step.argv)}", flush=True)
-    start = time.monotonic()
-    subprocess.run(step.argv, cwd=REPO_ROOT, check=True)
-    took = time.monotonic() - start
-    print(f"=== [{index}/{total}] done in {took / 60:.1f} min", flush=True)
-    return took
-
-
-def _latest_step(run_dir: Path) -> int:
-    """The last logged training step of a run (its CSV log), 0 before the first log line."""
+def latest_step(run_dir: Path) -> int:
+    """The last logged training step of a run (its CSV logs), 0 before the first log line."""
     last = 0
     for path in run_dir.glob("csv/**/metrics.csv"):
         with open(path) as f:
@@ -81,78 +98,161 @@ def _latest_step(run_dir: Path) -> int:
     return last
 
 
-def run_concurrently(steps: list[Step], run_dirs: list[Path], max_steps: int, index: int, total: int,
-                     poll_s: float = 30.0) -> float:
-    """Run independent jobs side by side (one torch thread each: the 2 cores do two sim policies at once),
-    each job's output in <run_dir>.log, with one progress line for all of them."""
-    print(f"\n=== [{index}/{total}] {' | '.join(s.title for s in steps)} (side by side)", flush=True)
-    start = time.monotonic()
-    procs = []
-    for step, run_dir in zip(steps, run_dirs):
-        log = run_dir.with_suffix(".log")
-        log.parent.mkdir(parents=True, exist_ok=True)
-        print(f"$ {_show(step.argv)}\n  (output: {log})", flush=True)
-        with open(log, "w") as f:
-            procs.append(subprocess.Popen(step.argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT))
+def _lines(path: Path) -> int:
+    return sum(1 for _ in open(path)) if path.is_file() else 0
+
+
+def _remaining(elapsed: float, fraction: float, expected: float) -> float:
+    if fraction >= 0.05:  # the stage's own pace, once there is some of it
+        return elapsed * (1 - fraction) / fraction
+    return max(expected - elapsed, 0.0)
+
+
+def run_stage(stage: Stage, index: int, total: int, poll_s: float) -> dict:
+    """Run a stage's jobs side by side, a progress line every poll_s; -> {"wall_s", "skipped"}."""
+    head = f"[{index}/{total}] {stage.title}"
+    if stage.done():
+        print(f"\n=== {head}: done before, skipped", flush=True)
+        return {"wall_s": 0.0, "skipped": True}
+    print(f"\n=== {head} (expected ~{stage.expected_s / 60:.0f} min)", flush=True)
+    jobs, procs, start = stage.jobs(), [], time.monotonic()
+    for job in jobs:
+        job.log.parent.mkdir(parents=True, exist_ok=True)
+        print(f"$ {_show(job.argv)}\n  (output: {job.log})", flush=True)
+        with open(job.log, "a") as f:
+            procs.append(subprocess.Popen(job.argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT))
     try:
         while any(p.poll() is None for p in procs):
             time.sleep(poll_s)
-            states = [f"{d.name}: {'done' if p.poll() is not None else f'step {_latest_step(d)}/{max_steps}'}"
-                      for p, d in zip(procs, run_dirs)]
-            print(f"  {(time.monotonic() - start) / 60:5.1f} min  " + " | ".join(states), flush=True)
+            elapsed = time.monotonic() - start
+            fraction = min(j.progress() for j in jobs)
+            print(f"  {head}: {elapsed / 60:5.1f} min, {100 * fraction:3.0f}%, "
+                  f"~{_remaining(elapsed, fraction, stage.expected_s) / 60:.0f} min left", flush=True)
     finally:
         for p in procs:
             if p.poll() is None:
                 p.terminate()
-    failed = [d.with_suffix(".log") for p, d in zip(procs, run_dirs) if p.returncode != 0]
+    failed = [(j, p.returncode) for j, p in zip(jobs, procs) if p.returncode != 0]
     if failed:
-        raise subprocess.CalledProcessError(1, f"see {', '.join(map(str, failed))}")
+        job, code = failed[0]
+        tail = job.log.read_text(errors="replace").splitlines()[-15:] if job.log.is_file() else []
+        raise StageFailed(f"stage {index}/{total} '{stage.title}' failed (exit {code}); its log: {job.log}\n"
+                          + "\n".join(f"  | {line}" for line in tail))
     took = time.monotonic() - start
-    print(f"=== [{index}/{total}] done in {took / 60:.1f} min", flush=True)
-    return took
+    print(f"=== {head}: done in {took / 60:.1f} min", flush=True)
+    return {"wall_s": round(took, 1), "skipped": False}
 
 
-def stage2_steps(out: Path, ckpts: Path, data: Path, b: Budget) -> tuple[list[Step], list[Path]]:
+def stages(out: Path, b: Budget) -> list[Stage]:
     py = sys.executable
+    data, ckpts, logs = out / "data" / "buttons.hdf5", out / "checkpoints", out / "logs"
+    vae_dir, vae_ckpt = out / "vae_stage1", out / "checkpoints" / "force_vae.ckpt"
+    parts = data.parent / f".{data.name}.parts"
+
+    def resume(run_dir: Path) -> list[str]:
+        last = run_dir / "checkpoints" / "last.ckpt"
+        return [f"ckpt_path={last}"] if last.is_file() else []
+
+    def data_jobs():
+        argv = [py, "generate.py", "task=buttons", f"num_demos={b.demos}", f"out={data}", f"workers={b.workers}",
+                "progress=false"]
+        return [Job(argv, logs / "1_demonstrations.log", lambda: len(list(parts.glob("seed_*.hdf5"))) / b.demos)]
+
+    def vae_jobs():
+        argv = [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]",
+                f"trainer.max_steps={b.vae_steps}", f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={vae_dir}",
+                *b.extra_stage1, *resume(vae_dir)]
+        return [Job(argv, logs / "2_force_vae.log", lambda: latest_step(vae_dir) / b.vae_steps)]
+
     trials = "{" + ",".join(f"{n}:{b.trials_per_target}" for n in (1, 2, 3)) + "}"
-    workers = max(1, b.workers // len(ROWS))  # the jobs run side by side: share the cores
-    steps, dirs = [], []
-    for row, label in ROWS:
-        run_dir = out / "table" / row
-        argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
-                f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}", f"paths.checkpoint_dir={ckpts}",
-                f"hydra.run.dir={run_dir}", "evaluation.enabled=true", f"evaluation.trials={trials}",
-                f"evaluation.workers={workers}", *b.extra_stage2]
-        if b.max_episode_s:
-            argv.append(f"evaluation.max_episode_s={b.max_episode_s}")
-        steps.append(Step(f"Stage 2: train + evaluate {label}", argv))
-        dirs.append(run_dir)
-    return steps, dirs
+    eval_trials = 3 * b.trials_per_target
+
+    def row_dir(row: str) -> Path:
+        return out / "table" / row
+
+    def row_done(row: str) -> bool:
+        return (row_dir(row) / "eval" / "metrics.json").is_file()
+
+    def policy_jobs():
+        jobs = []
+        workers = max(1, b.workers // len(ROWS))  # the two jobs run side by side: they share the cores
+        for row in ROWS:
+            if row_done(row):
+                continue
+            d = row_dir(row)
+            argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
+                    f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}", f"paths.checkpoint_dir={ckpts}",
+                    f"hydra.run.dir={d}", "evaluation.enabled=true", f"evaluation.trials={trials}",
+                    f"evaluation.workers={workers}", *b.extra_stage2, *resume(d)]
+            if b.max_episode_s:
+                argv.append(f"evaluation.max_episode_s={b.max_episode_s}")
+            jobs.append(Job(argv, logs / f"3_{row}.log",
+                            lambda d=d: 0.8 * min(latest_step(d) / b.policy_steps, 1.0)
+                            + 0.2 * _lines(d / "eval" / "trials.jsonl") / eval_trials))
+        return jobs
+
+    def report_jobs():
+        return [Job([py, "-m", "fmvla.eval.table", str(out / "table")], logs / "4_tables.log", lambda: 0.0)]
+
+    e = b.expected_s
+    return [
+        Stage("demonstrations", f"generate {b.demos} buttons demonstrations", e[0], data.is_file, data_jobs),
+        Stage("force_vae", f"Stage 1: train the Force-VAE ({b.vae_steps} steps, CPU preset)", e[1], vae_ckpt.is_file,
+              vae_jobs),
+        Stage("policies", f"Stage 2: train + evaluate {' and '.join(ROWS.values())} ({b.policy_steps} steps, "
+              f"{eval_trials} trials each)", e[2], lambda: all(row_done(r) for r in ROWS), policy_jobs),
+        Stage("tables", "Table 1 from the evaluations", e[3], lambda: False, report_jobs),
+    ]
+
+
+def last_screen(out: Path, s: dict) -> str:
+    from fmvla.eval.quickstart_report import markdown
+
+    runs = sorted(str(p) for p in (out / "table").glob("*/wandb/offline-run-*"))
+    videos = sorted(str(p) for p in (out / "table").glob("*/eval/videos"))
+    per_stage = ", ".join(f"{k} {v['wall_s'] / 60:.1f}" for k, v in s["stages"].items())
+    lines = ["", markdown(s, ROWS),
+             f"quickstart finished in {s['wall_s'] / 60:.1f} min of stages run now ({per_stage} min)",
+             f"  table:   {out / 'quickstart.md'}  (Table 1 of the runs: {out / 'table' / 'table1.md'})",
+             f"  figure:  {out / 'quickstart.png'}",
+             f"  summary: {out / 'quickstart.json'}",
+             f"  videos:  {', '.join(videos) or '(none)'}",
+             f"  wandb (offline): {', '.join(runs) or '(none)'}"]
+    if runs:
+        lines.append(f"  to upload: wandb sync {' '.join(runs)}")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every step)")
-    ap.add_argument("--out", default="outputs/quickstart", help="where runs, evaluations and the table go")
+    size = ap.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="fewer evaluation trials: see the pipeline turn")
+    size.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every stage)")
+    ap.add_argument("--out", default="outputs/quickstart", help="where runs, evaluations and the report go")
+    ap.add_argument("--record", action="store_true",
+                    help="also write the summary to experiments/tables/quickstart.json (the measured run)")
     args = ap.parse_args(argv)
-    b = TINY if args.tiny else Budget()
+    b = TINY if args.tiny else QUICK if args.quick else FULL
     out = Path(args.out)
-    ckpts = out / "checkpoints"
-    data = out / "data" / "buttons.hdf5"
-    py = sys.executable
-    total, start = 5, time.monotonic()
-    run_step(Step("generate buttons demonstrations",
-                  [py, "generate.py", "task=buttons", f"num_demos={b.demos}", f"out={data}", f"workers={b.workers}",
-                   "progress=true"]), 1, total)
-    run_step(Step("Stage 1: train the Force-VAE (CPU preset)",
-                  [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]", f"trainer.max_steps={b.vae_steps}",
-                   f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={out}/vae_stage1", *b.extra_stage1]), 2, total)
-    stage2, dirs = stage2_steps(out, ckpts, data, b)
-    run_concurrently(stage2, dirs, b.policy_steps, 3, total, poll_s=2.0 if args.tiny else 30.0)
-    run_step(Step("the results table", [py, "-m", "fmvla.eval.table", str(out / "table")]), 4, total)
-    print(f"\n=== [5/5] quickstart finished in {(time.monotonic() - start) / 60:.1f} min")
-    print(f"table: {out / 'table' / 'table1.md'}\nruns, plots, videos: {out}/  (wandb offline runs inside each)")
-    print((out / "table" / "table1.md").read_text() if (out / "table" / "table1.md").is_file() else "")
+    plan = stages(out, b)
+    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{sum(b.expected_s) / 60:.0f} min on 2 cores; "
+          f"output under {out}/", flush=True)
+    results = {}
+    try:
+        for i, stage in enumerate(plan, 1):
+            results[stage.key] = run_stage(stage, i, len(plan), poll_s=2.0 if args.tiny else 30.0)
+    except StageFailed as e:
+        print(f"\nquickstart stopped: {e}\nfix the cause and re-run: finished stages are kept", file=sys.stderr)
+        return 1
+    from fmvla.eval.quickstart_report import write_report
+
+    summary = write_report({row: out / "table" / row for row in ROWS}, ROWS, out, results,
+                           budget=dataclasses.asdict(b))
+    if args.record:
+        from fmvla.utils import write_json_atomic
+
+        write_json_atomic(REPO_ROOT / "experiments" / "tables" / "quickstart.json", summary, indent=2)
+    print(last_screen(out, summary))
     return 0
 
 

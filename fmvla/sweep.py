@@ -21,10 +21,8 @@ and launcher workers import it before any job runs.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
 import sys
 import time
 import traceback
@@ -32,30 +30,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hydra.experimental.callback import Callback
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
+
+from fmvla.resolvers import MAX_DIRNAME, job_dirname  # noqa: F401  (registers the resolvers; re-exported)
+from fmvla.utils import write_text_atomic
 
 DONE, FAILED = "DONE", "FAILED"
-MAX_DIRNAME = 128  # well under NAME_MAX (255); longer names keep a prefix plus a hash of the whole
-
-_UNSAFE = re.compile(r"[^A-Za-z0-9._=,+\-\[\]@%]")
-
-
-def job_dirname(override_dirname: str, job_num: int | str = 0) -> str:
-    """A readable, filesystem-safe folder name for a sweep job from Hydra's `override_dirname`.
-
-    `/` (paths, `+experiment=paper/fm_vla`) would nest folders and other characters trouble shells,
-    so both become `-`/`_`; a name over MAX_DIRNAME characters is cut and suffixed with a hash of the
-    full string so two jobs never share a folder. No task overrides at all: the job number."""
-    if not override_dirname:
-        return str(job_num)
-    name = _UNSAFE.sub("_", override_dirname.replace("/", "-"))
-    if len(name) > MAX_DIRNAME:
-        digest = hashlib.sha1(override_dirname.encode()).hexdigest()[:10]
-        name = f"{name[:MAX_DIRNAME - len(digest) - 1]}~{digest}"
-    return name
-
-
-OmegaConf.register_new_resolver("fmvla.job_dir", job_dirname, replace=True)
 
 
 def _hydra_job():
@@ -88,12 +68,6 @@ def _rank() -> int:
     return 0
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def completed_result(job_dir: Path) -> dict | None:
     """The stored result if `job_dir` holds a DONE written by this same job (same override_dirname)."""
     done = job_dir / DONE
@@ -114,7 +88,7 @@ def completed_result(job_dir: Path) -> dict | None:
 
 def _mark_done(job_dir: Path, result: dict) -> None:
     record = {**_job_identity(), "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "result": result}
-    _write_atomic(job_dir / DONE, json.dumps(record, indent=2, default=str))
+    write_text_atomic(job_dir / DONE, json.dumps(record, indent=2, default=str))
 
 
 def _mark_failed(job_dir: Path) -> str:
@@ -123,7 +97,7 @@ def _mark_failed(job_dir: Path) -> str:
     name = FAILED if rank == 0 else f"{FAILED}.rank{rank}"
     header = f"{time.strftime('%Y-%m-%d %H:%M:%S')} overrides: {_job_identity().get('overrides')}\n"
     job_dir.mkdir(parents=True, exist_ok=True)
-    _write_atomic(job_dir / name, header + tb)
+    write_text_atomic(job_dir / name, header + tb)
     return tb
 
 

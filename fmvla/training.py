@@ -23,6 +23,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from fmvla.eval.after_training import evaluate_run
+from fmvla.utils import atomic_path
 
 
 def build(node, **kwargs):
@@ -188,16 +189,16 @@ def publish_checkpoint(src: str | None, dest: str | Path, *, trained_steps: int,
                f"(publish_force=true replaces it; this run's checkpoint is {src})")
         print(f"publish_to: not published: {why}")
         return {"published": None, "publish_skipped": why}
-    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
-    shutil.copyfile(src, tmp)
     kept_as = None
-    if dest.is_file():  # keep the one being replaced (a hard link: dest itself is never missing)
-        kept_as = dest.with_name(f"{dest.stem}.replaced-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}{dest.suffix}")
-        try:
-            os.link(dest, kept_as)
-        except OSError:
-            shutil.copy2(dest, kept_as)
-    os.replace(tmp, dest)
+    with atomic_path(dest) as tmp:
+        shutil.copyfile(src, tmp)
+        if dest.is_file():  # keep the one being replaced (a hard link: dest itself is never missing)
+            kept_as = dest.with_name(f"{dest.stem}.replaced-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+                                     f"{dest.suffix}")
+            try:
+                os.link(dest, kept_as)
+            except OSError:
+                shutil.copy2(dest, kept_as)
     print(f"publish_to: published {src} -> {dest}" + (f" (the checkpoint it replaced is kept as {kept_as})"
                                                       if kept_as else ""))
     return {"published": str(dest), "replaced": kept_as is not None, "kept_as": str(kept_as) if kept_as else None}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "fmvla"
 LAYERS = {
-    "fmvla": 0, "fmvla.utils": 0, "fmvla.paths": 0, "fmvla.config": 0,
+    "fmvla": 0, "fmvla.utils": 0, "fmvla.paths": 0, "fmvla.config": 0, "fmvla.resolvers": 0, "fmvla.shapes": 0,
     "fmvla.tasks": 1,
     "fmvla.data": 2,
     "fmvla.modules": 3,

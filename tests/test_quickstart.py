@@ -1,5 +1,5 @@
-"""The quickstart (`make run`) runs every one of its steps at tiny scale: data -> VAE -> two policies ->
-evaluation -> table."""
+"""The quickstart (`make run`) runs every one of its stages at tiny scale: data -> VAE -> two policies ->
+evaluation -> report; a re-run continues from the finished stages; a failing stage names itself and its log."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 from fmvla.quickstart import main
 
 
-def test_quickstart_runs_every_step_at_tiny_scale(tmp_path):
+def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done(tmp_path, capsys):
     out = tmp_path / "qs"
     assert main(["--tiny", "--out", str(out)]) == 0
     assert (out / "data" / "buttons.hdf5").is_file() and (out / "checkpoints" / "force_vae.ckpt").is_file()
@@ -20,3 +20,38 @@ def test_quickstart_runs_every_step_at_tiny_scale(tmp_path):
     fm = next(v for k, v in rows.items() if "FM-VLA (VAE, ours)" in k)
     pi = next(v for k, v in rows.items() if "0.5 (no history)" in k)
     assert "/3)" in fm and "/3)" in pi  # evaluated cells, e.g. "33.3 (1/3)", not "–"
+
+    # the report: the two rows with intervals and p, a figure, a summary with the time per stage
+    summary = json.loads((out / "quickstart.json").read_text())
+    assert set(summary["rows"]) == {"pi05", "fm_vla"} and summary["rows"]["fm_vla"]["trials"] == 3
+    assert set(summary["stages"]) == {"demonstrations", "force_vae", "policies", "tables"}
+    assert all(v["wall_s"] > 0 and not v["skipped"] for v in summary["stages"].values())
+    assert 0 <= summary["fisher_p"] <= 1 and summary["budget"]["name"] == "tiny"
+    md = (out / "quickstart.md").read_text()
+    assert "FM-VLA (force memory)" in md and "pi0.5 (no memory)" in md and "p = " in md and "[" in md
+    assert (out / "quickstart.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    screen = capsys.readouterr().out
+    assert str(out / "quickstart.png") in screen and "wandb sync" in screen and "~" in screen  # progress lines
+
+    # interrupted after FM-VLA trained but before its evaluation finished: only that is redone
+    (out / "table" / "fm_vla" / "eval" / "metrics.json").unlink()
+    pi05_log = (out / "logs" / "3_pi05.log").stat().st_size
+    assert main(["--tiny", "--out", str(out)]) == 0
+    again = json.loads((out / "quickstart.json").read_text())["stages"]
+    assert again["demonstrations"]["skipped"] and again["force_vae"]["skipped"]
+    assert not again["policies"]["skipped"]
+    log = (out / "logs" / "3_fm_vla.log").read_text()
+    assert "ckpt_path" in (out / "table" / "fm_vla" / ".hydra" / "overrides.yaml").read_text()  # resumed, not restarted
+    assert "Traceback" not in log
+    assert (out / "logs" / "3_pi05.log").stat().st_size == pi05_log  # pi0.5's finished row was not run again
+
+
+def test_a_failing_stage_stops_the_quickstart_naming_the_stage_and_its_log(tmp_path, capsys):
+    out = tmp_path / "qs"
+    (out / "data").mkdir(parents=True)
+    (out / "data" / "buttons.hdf5").write_bytes(b"not an HDF5 file")  # the demonstrations stage counts as done
+    assert main(["--tiny", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "stage 2/4 'Stage 1: train the Force-VAE" in err and str(out / "logs" / "2_force_vae.log") in err
+    assert "buttons.hdf5" in err  # the log's last lines carry the cause
+    assert not (out / "table").exists()  # nothing after the failed stage ran

@@ -385,3 +385,27 @@ def test_flush_denormal_bench_on_a_real_sweep_job(sweep, capsys, monkeypatch):
         kept, flushed, ratio = float(r[2]), float(r[3]), float(r[4].strip().rstrip("x"))
         assert kept > 0 and flushed > 0 and ratio == pytest.approx(kept / flushed, rel=0.02, abs=0.01)
     assert not (sweep["ok"] / "bench_flush_denormal").exists()  # it writes nothing into the job
+
+
+def test_a_sweep_shares_one_wandb_group_and_logs_its_table1_as_a_wandb_table(tmp_path):
+    from fmvla.config import compose_train_config
+    from fmvla.resolvers import wandb_group
+
+    # every job of a multirun resolves the same group (its sweep folder); a single run keeps its own name
+    assert wandb_group("RunMode.MULTIRUN", "multirun/t1", "fm_vla_buttons") == "sweep:multirun/t1"
+    assert wandb_group("RunMode.MULTIRUN", "multirun/t1", "pi05_wipe") == "sweep:multirun/t1"
+    assert wandb_group("RunMode.RUN", "multirun/t1", "fm_vla_buttons") == "fm_vla_buttons"
+    logger = compose_train_config(["+experiment=paper/fm_vla", "+preset=sim"]).logger.wandb
+    assert logger.group == "fm_vla_buttons"  # composed outside a multirun
+
+    sweep_dir = tmp_path / "multirun"
+    _metrics(sweep_dir / "a", "pi05", "buttons", 2, trials=36)
+    _metrics(sweep_dir / "b", "fm_vla", "buttons", 18, trials=36)
+    config = OmegaConf.create({"hydra": {"sweep": {"dir": str(sweep_dir)}}, "logger": {"wandb": {"project": "fmvla"}}})
+    table.WriteTablesOnMultirunEnd().on_multirun_end(config)
+    runs = list((sweep_dir / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and any(p.suffix == ".wandb" for p in runs[0].iterdir())
+    logged = json.loads(next(runs[0].rglob("table1_*.table.json")).read_text())  # the table as wandb stored it
+    rows = {r[0]: r for r in logged["data"]}
+    assert logged["columns"][:2] == ["row", "method"] and set(rows) >= {"pi05", "fm_vla"}
+    assert rows["fm_vla"][logged["columns"].index("buttons_successes")] in ("18", 18)

@@ -4,7 +4,7 @@ wandb:
   _target_: lightning.pytorch.loggers.WandbLogger
   project: fmvla
   name: ${name}
-  group: ${name}
+  group: ${fmvla.wandb_group:${hydra:mode},${hydra:sweep.dir},${name}}  # a sweep's runs share one group
   job_type: ${stage}
   save_dir: ${paths.output_dir}
   offline: true

@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import Dataset, IterableDataset, WeightedRandomSampler, get_worker_info
 
 from fmvla.data import store
-from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+from fmvla.data.wrench_pipeline import QuantileNormalizer, noise_prepad, process_stream
 
 
 @dataclass
@@ -61,7 +61,7 @@ def load_histories(paths, *, stream: str = "wrench", arm: str = "right", rate: f
             demos = [d.decode() for d in f[f"mask/{split}"][()]]
             for demo in demos:
                 x, in_rate = read_stream(f, str(path), demo, stream, arm)
-                out.append(History(task, demo, ema(resample_causal(x, in_rate, rate), ema_alpha), str(path)))
+                out.append(History(task, demo, process_stream(x, in_rate, rate, ema_alpha), str(path)))
     if not out:
         raise ValueError(f"no '{split}' demos in {list(map(str, paths))}")
     return out

@@ -9,7 +9,6 @@ have been rendered live.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from fmvla.data import store
+from fmvla.utils import atomic_path
 
 
 def render_env_kwargs(env_kwargs: dict, *, height: int, width: int, cameras=None, render_geoms=None) -> dict:
@@ -47,9 +47,8 @@ def rerender_dataset(src, out, *, height: int, width: int, cameras=None, render_
 
     src, out = Path(src), Path(out)
     summary = store.validate_dataset(src)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    shutil.copyfile(src, tmp)
-    try:
+    with atomic_path(out) as tmp:
+        shutil.copyfile(src, tmp)
         with h5py.File(tmp, "r+") as f:
             data = f["data"]
             env_kwargs = render_env_kwargs(json.loads(data.attrs["env_kwargs"]), height=height, width=width,
@@ -66,8 +65,4 @@ def rerender_dataset(src, out, *, height: int, width: int, cameras=None, render_
                 demo.attrs["env_kwargs"] = json.dumps(env_kwargs)
             data.attrs["env_kwargs"] = json.dumps(env_kwargs)
             env.close()
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return out

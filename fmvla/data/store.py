@@ -32,6 +32,7 @@ import numpy as np
 import fmvla
 from fmvla.shapes import ARMS, JOINT_STATE_DIM, WRENCH_DIM
 from fmvla.tasks.episode import Episode
+from fmvla.utils import atomic_path, write_text_atomic
 
 ROOT_REQUIRED = ("task", "control_freq", "wrench_freq", "env_kwargs")
 ROOT_COMPUTED = ("fmvla_version", "total", "num_demos", "created")
@@ -50,7 +51,7 @@ IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 4}
 
 _PART_RE = re.compile(r"^seed_(\d+)\.hdf5$")
 _FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
-_TEMP_RE = re.compile(r"^\..+\.tmp-(\d+)$")
+_TEMP_RE = re.compile(r"^\..+\.tmp-(\d+)(\.hdf5)?$")  # fmvla.utils.temp_path_for (older: no suffix)
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 
 
@@ -103,28 +104,8 @@ def failure_name(seed: int) -> str:
     return f"failed_{int(seed):09d}.json"
 
 
-def _temp_path(final: Path) -> Path:
-    # Hidden name + pid: scan_parts never mistakes it for a part, and parallel writers never collide.
-    return final.with_name(f".{final.name}.tmp-{os.getpid()}")
-
-
-def _fsync(path: Path) -> None:
-    # Flush to disk before the rename, so a power cut cannot leave an empty file under the final name.
-    with open(path, "rb") as fh:
-        os.fsync(fh.fileno())
-
-
 def _atomic_write_json(final: Path, obj) -> None:
-    tmp = _temp_path(final)
-    try:
-        with open(tmp, "w") as fh:
-            fh.write(_dumps(obj))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_text_atomic(final, _dumps(obj))
 
 
 # ----------------------------------------------------------------------------- one episode <-> group
@@ -234,15 +215,9 @@ def write_part(parts_dir, ep: Episode) -> Path:
     parts_dir = Path(parts_dir)
     parts_dir.mkdir(parents=True, exist_ok=True)
     final = parts_dir / part_name(ep.seed)
-    tmp = _temp_path(final)
-    try:
+    with atomic_path(final) as tmp:  # readers see either no part or a complete one, never half of one
         with h5py.File(tmp, "w") as f:
             write_episode_group(f.create_group("episode"), ep)
-        _fsync(tmp)
-        os.replace(tmp, final)  # readers see either no part or a complete one, never half of one
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return final
 
 
@@ -401,8 +376,7 @@ def merge_parts(
     if not part_paths:
         raise ValueError(f"{out_path}: no parts to merge")
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_suffix(out_path.suffix + ".tmp")
-    try:
+    with atomic_path(out_path) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             total = _copy_parts(data, [Path(p) for p in part_paths], str(root_attrs["task"]))
@@ -410,11 +384,6 @@ def merge_parts(
             train, valid = split_demos(demo_names(data), valid_fraction, split_seed)
             f.create_dataset("mask/train", data=_mask_array(train))
             f.create_dataset("mask/valid", data=_mask_array(valid))
-        _fsync(tmp)
-        os.replace(tmp, out_path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return out_path
 
 

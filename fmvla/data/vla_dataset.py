@@ -50,7 +50,7 @@ from torch.utils.data import Dataset, WeightedRandomSampler
 from fmvla.data import store
 from fmvla.data.action_repr import check_action_repr, commanded_goals, hand_positions, to_chunk_relative
 from fmvla.data.history_dataset import pad_collate, read_stream, task_weights
-from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, noise_prepad, resample_causal
+from fmvla.data.wrench_pipeline import QuantileNormalizer, noise_prepad, process_stream
 from fmvla.shapes import ACTION_DIM, ARMS, EEF_POSE_DIM
 
 FIELDS = ("force_history", "state_history", "state_window", "ta_vla", "visual_history")
@@ -180,11 +180,6 @@ def future_sample_indices(obs_index: np.ndarray, t: int, horizon: int, num_sampl
     extended = obs_index[last] + (steps - last) * samples_per_step
     idx = np.where(steps <= last, obs_index[np.minimum(steps, last)], extended)
     return np.minimum(idx, num_samples - 1)
-
-
-def process_stream(x: np.ndarray, in_rate: float, out_rate: float = 30.0, alpha: float = 0.3) -> np.ndarray:
-    """(N, C) raw -> processed frames at out_rate (causal resample, causal EMA); Stage 1's processing."""
-    return ema(resample_causal(x, in_rate, out_rate), alpha)
 
 
 def images_to_tensor(images: np.ndarray) -> torch.Tensor:

@@ -10,9 +10,13 @@ robot that processes its stream online gets exactly the frames training saw.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+
+from fmvla.utils import dataclass_from_dict
 
 
 def lowpass_taps(in_rate: float, cutoff_hz: float, num_taps: int = 21) -> np.ndarray:
@@ -107,3 +111,70 @@ def noise_prepad(x: np.ndarray, rng: np.random.Generator, max_len: int = 1000, s
     """Prefix a normalised history with 0..max_len frames of N(0, sigma^2) noise (training only)."""
     n = int(rng.integers(0, max_len + 1))
     return np.concatenate([rng.normal(0.0, sigma, size=(n, x.shape[1])), x], axis=0)
+
+
+def process_stream(x: np.ndarray, in_rate: float, out_rate: float = 30.0, alpha: float = 0.3) -> np.ndarray:
+    """(N, C) raw -> processed frames at out_rate (causal resample, then causal EMA), not yet normalised:
+    the one chain Stage 1, Stage 2 and the frozen encoder all apply (online: fmvla.data.online_wrench)."""
+    return ema(resample_causal(x, in_rate, out_rate), alpha)
+
+
+STREAMS = ("wrench", "joint_state")
+
+
+@dataclass(frozen=True)
+class HistoryPipeline(Mapping):
+    """How a raw stream becomes a Stage-1 encoder's input: the contract between Stage 1 and Stage 2.
+
+    Stage 1 writes it into its checkpoint (`to_dict`); a Stage-2 run that freezes that encoder derives
+    its histories from it (rate, EMA, arm, pre-pad: fmvla.lit.vla_datamodule.vae_window) and the online
+    policy processes its stream the same way. It reads as a mapping too (`pipeline["rate"]`), as the
+    stored dict does. Checkpoints from before the pre-pad was recorded have none (None)."""
+
+    stream: str  # "wrench" (one arm's F/T) or "joint_state"
+    arm: str  # the wrench arm ("right"); joint_state reads both arms
+    in_rate: float  # Hz of the raw stream (100 wrench, 20 joint state)
+    rate: float  # Hz of the processed frames
+    ema_alpha: float
+    channels: int
+    normalizer: dict  # QuantileNormalizer state of the training split (pooled over its tasks)
+    task_normalizers: dict | None = None  # per task, when Stage 1 normalised per task
+    prepad_max_frames: int | None = None  # Stage 1's training pre-pad
+    prepad_sigma: float | None = None
+    tasks: tuple = ()
+    files: tuple = ()
+
+    def __post_init__(self):
+        if self.stream not in STREAMS:
+            raise ValueError(f"pipeline.stream must be one of {STREAMS}, got {self.stream!r}")
+        for name in ("in_rate", "rate"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"pipeline.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 < float(self.ema_alpha) <= 1:
+            raise ValueError(f"pipeline.ema_alpha must be in (0, 1], got {self.ema_alpha!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping, where: str = "pipeline") -> HistoryPipeline:
+        if isinstance(d, HistoryPipeline):
+            return d
+        return dataclass_from_dict(cls, d, where)
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["tasks"], d["files"] = list(self.tasks), list(self.files)
+        # absent, not None: as the checkpoints before these keys existed
+        return {k: v for k, v in d.items() if v is not None}
+
+    def process(self, raw: np.ndarray) -> np.ndarray:
+        """Raw stream at in_rate (N, C) -> processed frames at `rate` (T, C), not normalised."""
+        return process_stream(raw, self.in_rate, self.rate, self.ema_alpha)
+
+    # a read-only mapping over to_dict()
+    def __getitem__(self, key: str):
+        return self.to_dict()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.to_dict())
+
+    def __len__(self) -> int:
+        return len(self.to_dict())

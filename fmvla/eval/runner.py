@@ -33,7 +33,7 @@ from torchmetrics.aggregation import MeanMetric, SumMetric
 from tqdm.auto import tqdm
 
 from fmvla.shapes import ACTION_DIM
-from fmvla.utils import exit_with_parent
+from fmvla.utils import atomic_path, exit_with_parent, write_json_atomic
 
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
 VIDEO_CAMERA = "head"
@@ -260,10 +260,6 @@ def _media_name(job: dict) -> str:
     return f"trial{job['index']:03d}_seed{job['seed']}_target{job['target']}"
 
 
-def _tmp(path: Path) -> Path:
-    return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")  # keep the suffix: it picks the format
-
-
 def write_video(frames: list, path: Path, fps: float) -> Path:
     """MP4 through imageio-ffmpeg; GIF where no ffmpeg backend is installed. Written to a temp file + renamed."""
     import imageio.v2 as imageio
@@ -273,14 +269,13 @@ def write_video(frames: list, path: Path, fps: float) -> Path:
     except ImportError:
         path = path.with_suffix(".gif")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    if path.suffix == ".mp4":  # macro_block_size=1: small camera frames are not resized to multiples of 16
-        with imageio.get_writer(tmp, fps=fps, macro_block_size=1, codec="libx264", quality=7) as writer:
-            for frame in frames:
-                writer.append_data(frame)
-    else:
-        imageio.mimsave(tmp, frames, duration=1.0 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        if path.suffix == ".mp4":  # macro_block_size=1: small camera frames are not resized to multiples of 16
+            with imageio.get_writer(tmp, fps=fps, macro_block_size=1, codec="libx264", quality=7) as writer:
+                for frame in frames:
+                    writer.append_data(frame)
+        else:
+            imageio.mimsave(tmp, frames, duration=1.0 / fps, loop=0)
     return path
 
 
@@ -303,9 +298,8 @@ def plot_trial_wrench(env, task: str, path: Path, title: str) -> Path:
     ax.legend(loc="upper left", fontsize=8)
     ax.grid(alpha=0.3)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    fig.savefig(tmp, dpi=100, format="png")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     return path
 
 
@@ -457,15 +451,6 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
 
 
 # ----------------------------------------------------------------------------- files
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = _tmp(path)
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=2)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def append_jsonl(path: Path, record: dict) -> None:
     with open(path, "a") as fh:  # one line per write + fsync: a crash keeps every finished trial
         fh.write(json.dumps(record) + "\n")
@@ -522,7 +507,7 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
                         execute_steps=int(execute_steps))
-    write_json_atomic(out_dir / METRICS_FILE, metrics)
+    write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 
 

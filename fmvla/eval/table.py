@@ -27,7 +27,6 @@ import argparse
 import csv
 import io
 import json
-import os
 import re
 import sys
 import warnings
@@ -39,6 +38,7 @@ from omegaconf import OmegaConf
 
 from fmvla.config import memory_rows
 from fmvla.eval.stats import fisher_one_sided, wilson_interval
+from fmvla.utils import atomic_path, write_text_atomic
 
 DASH = "–"
 TASKS = [("cups", "Task 1: Cups"), ("buttons", "Task 2: Buttons"), ("wipe", "Task 3: Wipe")]
@@ -394,9 +394,8 @@ def _plot_ablation(points, path: Path, row: str, task: str) -> None:
     ax.set_title(f"{ROW_BY_ID.get(row, Row(row, row, row)).label}, {task}", fontsize=9)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
 
 
 # ---------------------------------------------------------------------------------------------- Table 3 (latency)
@@ -502,9 +501,7 @@ def latency_table(json_path: str | Path, out: str | Path | None = None) -> tuple
 
 
 def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")  # a reader never sees half a file
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)  # a reader never sees half a file
 
 
 def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
@@ -552,6 +549,16 @@ class WriteTablesOnMultirunEnd(Callback):
             return
         print(f"[fmvla.eval.table] {report['jobs']} evaluated jobs -> {', '.join(str(f) for f in report['files'])}")
         print(report["markdown"])
+        if (config.get("logger") or {}).get("wandb"):  # the rows log to wandb: the sweep's table goes beside them
+            try:
+                from fmvla.eval.wandb_log import log_table1_to_wandb
+                from fmvla.resolvers import wandb_group
+
+                run = log_table1_to_wandb(sweep_dir / "table1.csv", sweep_dir,
+                                          wandb_group("MULTIRUN", config.hydra.sweep.dir, ""))
+                print(f"[fmvla.eval.table] Table 1 as a wandb table (offline): {run}")
+            except Exception as e:
+                print(f"[fmvla.eval.table] could not log Table 1 to wandb: {type(e).__name__}: {e}")
 
 
 def main(argv=None) -> int:

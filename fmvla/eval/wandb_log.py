@@ -37,3 +37,19 @@ def log_to_wandb(metrics: dict, out_dir: Path, group: str | None, settings: dict
     run.log({**scalars, "eval/trials_table": table, **_media(wandb, out_dir, records)})
     run.summary.update({**scalars, "failure_reasons": metrics["failure_reasons"]})
     run.finish()
+
+
+def log_table1_to_wandb(csv_path: Path, out_dir: Path, group: str) -> Path:
+    """A sweep's Table 1 (its table1.csv) as a wandb.Table, in an offline run of the sweep's group (the rows'
+    runs share it, so the project view shows the table beside them); -> the offline run folder."""
+    import csv
+
+    import wandb
+
+    with open(csv_path, newline="") as f:
+        rows = list(csv.reader(f))
+    run = wandb.init(mode="offline", dir=str(out_dir), project="fmvla", job_type="table", group=group,
+                     name=f"table1_{Path(out_dir).name}", reinit="create_new")
+    run.log({"table1": wandb.Table(columns=rows[0], data=rows[1:])})
+    run.finish()
+    return Path(run.dir).parent

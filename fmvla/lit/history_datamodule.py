@@ -29,7 +29,7 @@ from fmvla.data.history_dataset import (
     pad_collate,
     task_balanced_sampler,
 )
-from fmvla.data.wrench_pipeline import QuantileNormalizer
+from fmvla.data.wrench_pipeline import HistoryPipeline, QuantileNormalizer
 from fmvla.tasks.registry import MEMORY_EVENT
 
 
@@ -102,15 +102,15 @@ class HistoryDataModule(L.LightningDataModule):
         self.setup()
         with h5py.File(self.paths[0], "r") as f:  # the raw stream's rate (100 Hz wrench, 20 Hz joint state)
             in_rate = float(f["data"].attrs["wrench_freq" if self.stream == "wrench" else "control_freq"])
-        return {"stream": self.stream, "arm": self.arm, "in_rate": in_rate, "rate": self.rate,
-                "ema_alpha": self.ema_alpha,
-                # the training pre-pad: a frozen encoder's Stage-2 histories must be padded the same way
-                "prepad_max_frames": self.item_kwargs["prepad_max"], "prepad_sigma": self.item_kwargs["prepad_sigma"],
-                "channels": self.channels, "normalizer": self.normalizer.state_dict(),
-                **({"task_normalizers": {t: n.state_dict() for t, n in self.task_normalizers.items()}}
-                   if self.task_normalizers else {}),
-                "tasks": sorted({h.task for h in self.train_histories}),
-                "files": [str(p) for p in self.paths]}
+        pipeline = HistoryPipeline(
+            stream=self.stream, arm=self.arm, in_rate=in_rate, rate=self.rate, ema_alpha=self.ema_alpha,
+            channels=self.channels, normalizer=self.normalizer.state_dict(),
+            task_normalizers=({t: n.state_dict() for t, n in self.task_normalizers.items()}
+                              if self.task_normalizers else None),
+            # the training pre-pad: a frozen encoder's Stage-2 histories must be padded the same way
+            prepad_max_frames=self.item_kwargs["prepad_max"], prepad_sigma=self.item_kwargs["prepad_sigma"],
+            tasks=tuple(sorted({h.task for h in self.train_histories})), files=tuple(str(p) for p in self.paths))
+        return pipeline.to_dict()
 
     def model_kwargs(self) -> dict:
         """What the model must carry in its checkpoint (see fmvla.training)."""

@@ -34,7 +34,7 @@ def random_query_index(mask: torch.Tensor, num_queries: int, generator=None) -> 
 
 class HistoryVAEModule(L.LightningModule):
     def __init__(self, *, net: dict | None = None, beta: float = 1e-3, free_bits: float = 0.5,
-                 lr: float = 3e-4, betas=(0.9, 0.95), weight_decay: float = 0.0, warmup_steps: int = 1000,
+                 lr: float = 3e-4, betas=(0.9, 0.95), weight_decay: float = 0.01, warmup_steps: int = 1000,
                  decode_frames: int | None = None, pipeline: dict | None = None, plot_every_n_epochs: int = 1,
                  kind: str = "force_vae", run_config: dict | None = None):
         super().__init__()

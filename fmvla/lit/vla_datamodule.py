@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Mapping
 
 import lightning as L
 from torch.utils.data import DataLoader, Subset
@@ -23,7 +24,7 @@ from fmvla.data.vla_dataset import (
     normalizers_state_dict,
     vla_collate,
 )
-from fmvla.data.wrench_pipeline import QuantileNormalizer
+from fmvla.data.wrench_pipeline import HistoryPipeline, QuantileNormalizer
 from fmvla.lit.history_datamodule import dataset_files
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
@@ -55,12 +56,33 @@ def window_config(memory: MemoryConfig, *, obs: str, cameras, horizon: int, **ov
                         **overrides)
 
 
-def vae_prepad(window: WindowConfig, pipeline: dict, checkpoint) -> WindowConfig:
+def vae_window(window: WindowConfig, pipeline: HistoryPipeline, long_history: str, checkpoint) -> WindowConfig:
+    """The window config whose histories are made as the frozen VAE's were: its frame rate, EMA, wrench
+    arm and training pre-pad (Stage 1's recorded pipeline is the one source; a value configured for
+    Stage 2 that differs is replaced, with a log line)."""
+    stream = VAE_STREAMS[long_history]
+    if pipeline.stream != stream:
+        raise ValueError(f"memory.vae_checkpoint {checkpoint}: a VAE over the {pipeline.stream} stream, but "
+                         f"memory.long_history={long_history} needs one over {stream}")
+    derived = {"history_rate": float(pipeline.rate), "ema_alpha": float(pipeline.ema_alpha)}
+    if stream == "wrench":
+        derived["arms"] = (pipeline.arm,)
+    changed = {k: (getattr(window, k), v) for k, v in derived.items() if getattr(window, k) != v}
+    if changed:
+        log.info("data: histories as the VAE %s was trained: %s", checkpoint,
+                 ", ".join(f"{k} {v} (configured {old})" for k, (old, v) in changed.items()))
+    return vae_prepad(dataclasses.replace(window, **derived), pipeline, checkpoint)
+
+
+VAE_STREAMS = {"force": "wrench", "joint_state": "joint_state"}  # memory.long_history -> the VAE's stream
+
+
+def vae_prepad(window: WindowConfig, pipeline: Mapping, checkpoint) -> WindowConfig:
     """The window config with the frozen VAE's own training pre-pad. Its latent moves with the padding
     (positions are absolute frame indices), so Stage-2 histories padded longer than Stage 1 ever padded
     would feed the policy latents the encoder never produced in training. Checkpoints written before the
     pipeline recorded it keep the configured pre-pad."""
-    if "prepad_max_frames" not in pipeline:
+    if pipeline.get("prepad_max_frames") is None:
         return window
     vae_max, vae_sigma = int(pipeline["prepad_max_frames"]), float(pipeline["prepad_sigma"])
     if (vae_max, vae_sigma) != (window.prepad_max_frames, window.prepad_sigma):
@@ -97,13 +119,14 @@ class VLADataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.normalizers is not None:
             return
-        norms = fit_vla_normalizers(self.paths, self.window)
-        kind = memory_kind(self.memory)
-        if kind is not None and kind.uses_vae_checkpoint:  # the frozen VAE's own statistics for its stream
+        kind, vae = memory_kind(self.memory), None
+        if kind is not None and kind.uses_vae_checkpoint:  # histories made and normalised as the VAE's were
             vae = load_history_encoder(self.memory.vae_checkpoint)
+            self.window = vae_window(self.window, vae.pipeline, self.memory.long_history, self.memory.vae_checkpoint)
+        norms = fit_vla_normalizers(self.paths, self.window)
+        if vae is not None:  # the frozen VAE's own statistics for the stream it reads
             key = LONG_HISTORY_NORMALIZERS[self.memory.long_history]
             norms[key] = vae.normalizer_for(self._single_task()) if vae.task_normalizers else vae.normalizer
-            self.window = vae_prepad(self.window, vae.pipeline, self.memory.vae_checkpoint)
         self.normalizers = norms
         self.train_set = VLAWindowDataset(self.paths, "train", self.window, norms, train=True, seed=self.seed)
         self.valid_set = VLAWindowDataset(self.paths, "valid", self.window, norms, train=False, seed=self.seed)

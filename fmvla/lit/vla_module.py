@@ -69,7 +69,7 @@ class VLAModule(L.LightningModule):
         if memory is not None and memory.kind.uses_vae_checkpoint:  # stored: a checkpoint rebuilds it without the file
             vae = memory.encoder
             self.hparams["vae_net"] = asdict(vae.vae.cfg)
-            self.hparams["vae_pipeline"] = vae.pipeline
+            self.hparams["vae_pipeline"] = vae.pipeline.to_dict()
 
     def on_fit_start(self) -> None:
         # the parameter counts beside the hyperparameters (wandb config, CSV hparams.yaml): rows compare by them

@@ -8,6 +8,7 @@ posterior MEAN (no sampling), as the paper's Stage 2 does.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ import torch
 from torch import nn
 
 from fmvla.data.history_dataset import normalizer_for
-from fmvla.data.wrench_pipeline import QuantileNormalizer, ema, resample_causal
+from fmvla.data.wrench_pipeline import HistoryPipeline, QuantileNormalizer
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.utils import dataclass_from_dict
 
@@ -40,13 +41,14 @@ def check_history(x: np.ndarray, channels: int, what: str = "history") -> np.nda
 
 
 class FrozenHistoryEncoder(nn.Module):
-    def __init__(self, vae: ForceVAE, pipeline: dict, kind: str = "force_vae"):
+    def __init__(self, vae: ForceVAE, pipeline: Mapping, kind: str = "force_vae"):
         super().__init__()
-        self.vae, self.pipeline, self.kind = vae, dict(pipeline), kind
-        self.normalizer = QuantileNormalizer.from_state_dict(pipeline["normalizer"])  # pooled over its tasks
+        self.vae, self.kind = vae, kind
+        self.pipeline = HistoryPipeline.from_dict(pipeline, f"{kind} pipeline")
+        self.normalizer = QuantileNormalizer.from_state_dict(self.pipeline.normalizer)  # pooled over its tasks
         # Stage 1 with normalize_per_task: each task's own statistics (older checkpoints have none)
         self.task_normalizers = {str(t): QuantileNormalizer.from_state_dict(s)
-                                 for t, s in (pipeline.get("task_normalizers") or {}).items()}
+                                 for t, s in (self.pipeline.task_normalizers or {}).items()}
         self.requires_grad_(False)
         self.eval()
 
@@ -76,10 +78,8 @@ class FrozenHistoryEncoder(nn.Module):
 
     def process(self, raw: np.ndarray, task: str | None = None) -> np.ndarray:
         """Raw stream at the recording rate (N, C) -> normalised encoder frames (T, C), causally."""
-        p = self.pipeline
-        raw = check_history(raw, self.channels, f"{p['stream']} history")
-        frames = ema(resample_causal(raw, p["in_rate"], p["rate"]), p["ema_alpha"])
-        return self.normalizer_for(task).normalize(frames)
+        raw = check_history(raw, self.channels, f"{self.pipeline.stream} history")
+        return self.normalizer_for(task).normalize(self.pipeline.process(raw))
 
     @torch.no_grad()
     def encode_frames(self, frames: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -120,7 +120,7 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def encoder_from_config(net: dict, pipeline: dict, kind: str = "force_vae", where: str = "net") -> FrozenHistoryEncoder:
+def encoder_from_config(net: dict, pipeline: Mapping, kind: str = "force_vae", where: str = "net") -> FrozenHistoryEncoder:
     """A frozen encoder (random weights until a state dict is loaded) from a stored net config + pipeline."""
     return FrozenHistoryEncoder(ForceVAE(dataclass_from_dict(ForceVAEConfig, net, where)), pipeline, kind)
 

@@ -89,7 +89,7 @@ class PolicyConfig:
     action_dim: int = 14  # the env's real action dims; the loss covers only these
     action_pad_dim: int = 32  # pi0.5's action width
     horizon: int = 30
-    max_text_tokens: int = 48
+    max_text_tokens: int = 80  # conf/model/vla.yaml: the byte tokenizer spells the longest instruction in ~75
     flow_steps: int = 10
     time_beta: tuple = (1.5, 1.0)
     time_min: float = 0.001

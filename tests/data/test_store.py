@@ -112,7 +112,7 @@ def test_parts_merge_round_trip(tmp_path, episodes, dataset):
     parts, failures = scan_parts(tmp_path / "parts")
     assert list(parts) == [ep.seed for ep in episodes] and failures == {}
     assert parts[7].name == "seed_000000007.hdf5"
-    assert not list(tmp_path.glob("*.tmp")) and not list((tmp_path / "parts").glob(".*"))
+    assert not list(tmp_path.glob(".*tmp-*")) and not list((tmp_path / "parts").glob(".*"))  # no temp files left
 
     for i, ep in enumerate(episodes):
         assert_episode_equal(read_episode(dataset, i), ep)

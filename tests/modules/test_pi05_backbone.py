@@ -259,7 +259,7 @@ def test_export_load_round_trip_with_extras(tmp_path):
     randomize(vision), randomize(joint)
     extra = {"action_out_proj": randomize(nn.Linear(EXPERT.width, 7))}
     path = export_pi05_safetensors(tmp_path / "model.safetensors", vision, joint, extra)
-    assert not list(tmp_path.glob("*.tmp"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.safetensors"]  # no temp file left
     vision2, joint2 = tiny_modules()
     extra2 = {"action_out_proj": nn.Linear(EXPERT.width, 7), "state_proj": nn.Linear(160, EXPERT.width)}
     nn.init.zeros_(extra2["state_proj"].weight)

@@ -15,6 +15,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from fmvla.paths import CONF_DIR
+from fmvla.utils import dataclass_from_dict
 
 BACKBONE_CONF_DIR = CONF_DIR / "backbone"
 
@@ -102,20 +103,6 @@ class BackboneConfig:
         return dataclasses.asdict(self)
 
 
-def _build(cls, d: Mapping, where: str):
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{where} must be a mapping of {cls.__name__} fields, got {type(d).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
-    if unknown:
-        raise ValueError(f"{where}: unknown {cls.__name__} field(s) {unknown}; known: {sorted(names)}")
-    missing = sorted(f.name for f in dataclasses.fields(cls)
-                     if f.name not in d and f.default is dataclasses.MISSING)
-    if missing:
-        raise ValueError(f"{where}: missing {cls.__name__} field(s) {missing}")
-    return cls(**d)
-
-
 # how the backbone starts and trains, beside its sizes (fmvla.policy.pretrained reads them)
 OPTION_KEYS = ("pretrained", "pretrained_expected", "tokenizer", "freeze_vision", "train_expert_only",
                "gradient_checkpointing")
@@ -132,9 +119,9 @@ def backbone_config(d: Mapping | DictConfig, where: str = "backbone") -> Backbon
     for key in ("vision", "lm", "expert"):
         if key not in d:
             raise ValueError(f"{where}: missing key {key!r}")
-    return BackboneConfig(vision=_build(VisionConfig, d["vision"], f"{where}.vision"),
-                          lm=_build(GemmaConfig, d["lm"], f"{where}.lm"),
-                          expert=_build(GemmaConfig, d["expert"], f"{where}.expert"))
+    return BackboneConfig(vision=dataclass_from_dict(VisionConfig, d["vision"], f"{where}.vision"),
+                          lm=dataclass_from_dict(GemmaConfig, d["lm"], f"{where}.lm"),
+                          expert=dataclass_from_dict(GemmaConfig, d["expert"], f"{where}.expert"))
 
 
 def backbone_preset(name: str) -> BackboneConfig:

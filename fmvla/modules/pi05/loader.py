@@ -15,7 +15,6 @@ All our names live in one table, NAME_TABLE; anything left over on either side f
 
 from __future__ import annotations
 
-import os
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from torch import Tensor, nn
 
 from fmvla.modules.pi05.gemma import JointTransformer
 from fmvla.modules.pi05.siglip import VisionTower
+from fmvla.utils import atomic_path
 
 POLICY = "model."
 PWE = POLICY + "paligemma_with_expert."
@@ -223,7 +223,6 @@ def export_pi05_safetensors(path: str | Path, vision: VisionTower, joint: JointT
 
     path = Path(path)
     tensors = {k: t.detach().cpu().contiguous().clone() for k, t in _expected(vision, joint, extra).items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"format": "pt", "layout": "lerobot_pi05"})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": "pt", "layout": "lerobot_pi05"})
     return path

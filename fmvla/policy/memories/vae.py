@@ -27,7 +27,7 @@ class VAEMemory(MemoryKind):
         expect = WRENCH_DIM if m.long_history == "force" else cfg.state_dim
         if vae.channels != expect:
             raise ValueError(f"memory.vae_checkpoint {m.vae_checkpoint}: a {vae.channels}-channel "
-                             f"{vae.pipeline.get('stream')} VAE, but memory.long_history={m.long_history} "
+                             f"{vae.pipeline.stream} VAE, but memory.long_history={m.long_history} "
                              f"needs {expect} channels")
         return vae
 

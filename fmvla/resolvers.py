@@ -1,0 +1,44 @@
+"""The OmegaConf resolvers fmvla's configs use, registered on import (fmvla.config and fmvla.sweep import
+this, so every way of composing a config has them):
+
+  ${fmvla.job_dir:${hydra.job.override_dirname},${hydra.job.num}}   a sweep job's folder name
+  ${fmvla.wandb_group:${hydra:mode},${hydra:sweep.dir},${name}}      a run's wandb group
+
+Light on purpose (no torch): Hydra callbacks and launcher workers import it before any job runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+
+from omegaconf import OmegaConf
+
+MAX_DIRNAME = 128  # well under NAME_MAX (255); longer names keep a prefix plus a hash of the whole
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._=,+\-\[\]@%]")
+
+
+def job_dirname(override_dirname: str, job_num: int | str = 0) -> str:
+    """A readable, filesystem-safe folder name for a sweep job from Hydra's `override_dirname`.
+
+    `/` (paths, `+experiment=paper/fm_vla`) would nest folders and other characters trouble shells,
+    so both become `-`/`_`; a name over MAX_DIRNAME characters is cut and suffixed with a hash of the
+    full string so two jobs never share a folder. No task overrides at all: the job number."""
+    if not override_dirname:
+        return str(job_num)
+    name = _UNSAFE.sub("_", override_dirname.replace("/", "-"))
+    if len(name) > MAX_DIRNAME:
+        digest = hashlib.sha1(override_dirname.encode()).hexdigest()[:10]
+        name = f"{name[:MAX_DIRNAME - len(digest) - 1]}~{digest}"
+    return name
+
+
+def wandb_group(mode, sweep_dir, run_name) -> str:
+    """A run's wandb group: in a multirun the sweep (its folder), so one project view compares every row
+    of the sweep; a single run is its own group."""
+    return f"sweep:{sweep_dir}" if str(mode).endswith("MULTIRUN") else str(run_name)
+
+
+OmegaConf.register_new_resolver("fmvla.job_dir", job_dirname, replace=True)
+OmegaConf.register_new_resolver("fmvla.wandb_group", wandb_group, replace=True)
