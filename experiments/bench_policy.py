@@ -124,7 +124,12 @@ class TrainRow:
     obs: str
     ms: float
     steps: int
+    batch: int = 0
     ratio: float = float("nan")
+
+    @property
+    def samples_per_s(self) -> float:
+        return 1000.0 * self.batch / self.ms
 
     @property
     def paper_row(self) -> str:
@@ -382,7 +387,8 @@ def run_train(setup: Setup, repeats: int, warmup: int) -> list[TrainRow]:
     torch.manual_seed(0)
     fns = {row: train_step_fn(*row, setup) for row in train_rows()}
     times = take_turns(fns, repeats, warmup, setup.device, setup.budget_s)
-    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)])) for m, obs in train_rows()]
+    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)]), batch=setup.sizes.batch)
+            for m, obs in train_rows()]
     base = {r.obs: r.ms for r in rows if r.memory == "none"}
     for r in rows:
         r.ratio = r.ms / base[r.obs]
@@ -390,9 +396,10 @@ def run_train(setup: Setup, repeats: int, warmup: int) -> list[TrainRow]:
 
 
 def format_train(rows: list[TrainRow]) -> str:
-    lines = ["| memory | paper row | obs | steps | ms/step (median) | ratio vs none (same obs) |",
-             "| --- | --- | --- | --- | --- | --- |"]
-    lines += [f"| {r.memory} | {r.paper_row} | {r.obs} | {r.steps} | {r.ms:.1f} | {r.ratio:.2f}x |" for r in rows]
+    lines = ["| memory | paper row | obs | steps | ms/step (median) | ratio vs none (same obs) | samples/s |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {r.memory} | {r.paper_row} | {r.obs} | {r.steps} | {r.ms:.1f} | {r.ratio:.2f}x | {r.samples_per_s:.1f} |"
+              for r in rows]
     return "\n".join(lines)
 
 

@@ -52,6 +52,7 @@ def test_quick_run_times_every_row_and_variant(restore_threads, tmp_path, capsys
     assert [(r[0], r[2]) for r in train] == bench.train_rows()
     assert {r[1] for r in train} == {"pi05", "ta_vla", "pi_mem", "force_only", "state_only", "fm_gru", "fm_qformer", "fm_vla"}
     assert all(int(r[3]) >= 1 and float(r[4]) > 0 for r in train)
+    assert all(abs(float(r[6]) - 1000 * 2 / float(r[4])) < 0.1 * float(r[6]) for r in train)  # samples/s, batch 2
     assert {r[0]: r[5] for r in train if r[0] == "none"} == {"none": "1.00x"}  # both none rows are the reference
     assert all(r.ms > 0 and r.ratio > 0 for r in out["train"])
 

@@ -10,7 +10,9 @@ Events are detected at every 2 ms substep from privileged state:
 - lift: a cup's rim rises above `lift_height` (re-armed once it rests on the table again),
 - grasp: the block is held by both left finger pads and lifted above `grasp_height` (counted once),
 - return: a lifted cup comes to rest upright on the table in the right hand, which then lets it go.
-The block's pose is hidden: observations carry only the two cups' poses.
+Observations carry the two cups' poses and the block's pose only while no cup covers it (zeros while one
+does): what the cameras show, so a low-dimensional policy sees the block once its cup is lifted, as an
+image policy does, and the block under a cup stays hidden.
 """
 
 from __future__ import annotations
@@ -114,7 +116,7 @@ class CupsEnv(BimanualWrenchEnv):
         return float(self.sim.data.body_xmat[self._cup_bodies[i]].reshape(3, 3)[2, 2])
 
     def block_pos(self) -> np.ndarray:
-        """Hidden: never part of the observation."""
+        """Privileged: observed only while uncovered (visible_object_state)."""
         return self.sim.data.body_xpos[self._block_body].copy()
 
     def block_height(self) -> float:
@@ -200,9 +202,20 @@ class CupsEnv(BimanualWrenchEnv):
         return f"{self.dropped} fell" if self.dropped is not None else None
 
     def visible_object_state(self):
-        """Both cups' poses, front then back: [pos(3), quat wxyz(4)] x 2. The block is hidden."""
+        """[pos(3), quat wxyz(4)] of the front cup, the back cup and the block; the block's 7 values are zeros
+        while a cup covers it (what the cameras show)."""
         data = self.sim.data
-        return np.concatenate([np.concatenate([data.body_xpos[b], data.body_xquat[b]]) for b in self._cup_bodies])
+        block = (np.zeros(7) if self.block_covered()
+                 else np.concatenate([data.body_xpos[self._block_body], data.body_xquat[self._block_body]]))
+        return np.concatenate([*(np.concatenate([data.body_xpos[b], data.body_xquat[b]]) for b in self._cup_bodies),
+                               block])
+
+    def block_covered(self) -> bool:
+        """Whether a cup stands over the block: its rim below the block's top and the block inside its rim."""
+        block = self.block_pos()
+        top = block[2] + BLOCK_HALF
+        return any(self.cup_pos(i)[2] < top and np.linalg.norm(self.cup_pos(i)[:2] - block[:2]) < CUP_RADIUS
+                   for i in range(len(self._cup_bodies)))
 
     @property
     def instruction(self):

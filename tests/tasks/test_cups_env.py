@@ -40,11 +40,11 @@ def run_expert(env, cups_kwargs, seed, target, **overrides):
                                  expert_config={**expert_cfg, **overrides})
 
 
-def test_reset_and_step_hide_the_block(cups_env):
+def test_reset_and_step_hide_the_block_under_its_cup_and_show_it_uncovered(cups_env):
     env = cups_env
     obs = env.reset(seed=3)
     assert obs["joint_state"].shape == (JOINT_STATE_DIM,) and obs["eef_pose"].shape == (14,)
-    assert obs["object_state"].shape == (14,)  # two cups x (pos 3 + quat 4), front first
+    assert obs["object_state"].shape == (21,)  # front cup, back cup, block x (pos 3 + quat 4)
     assert obs["instruction"] == INSTRUCTION == "Find the block under the cup and pick it up with left hand."
     for _ in range(3):
         obs, _, done, info = env.step(np.zeros(ACTION_DIM))
@@ -53,11 +53,19 @@ def test_reset_and_step_hide_the_block(cups_env):
     np.testing.assert_allclose(state[0:3], env.cup_pos(0), atol=1e-5)
     np.testing.assert_allclose(state[7:10], env.cup_pos(1), atol=1e-5)
     assert state[0] < state[7]  # front = closer to the robot (smaller x)
-    # The block lies under the target cup, and moving it does not change what is observed.
+    # The block lies under the target cup, where nothing of it is observed; moving it under the cup
+    # changes nothing observed, and once out from under the cup it is seen where it is.
     assert np.linalg.norm(env.block_pos()[:2] - env.cup_pos(env.target)[:2]) < 0.005
-    env.sim.data.set_joint_qpos(env.block.joints[0], np.array([0.3, 0.3, 0.9, 1, 0, 0, 0]))
+    assert env.block_covered() and not state[14:].any()
+    x, y, z = env.block_pos()
+    env.sim.data.set_joint_qpos(env.block.joints[0], np.array([x + 0.01, y, z, 1, 0, 0, 0]))
     env.sim.forward()
     np.testing.assert_allclose(env.visible_object_state(), state, atol=1e-5)
+    env.sim.data.set_joint_qpos(env.block.joints[0], np.array([0.3, 0.3, 0.9, 1, 0, 0, 0]))
+    env.sim.forward()
+    seen = env.visible_object_state()
+    np.testing.assert_allclose(seen[:14], state[:14], atol=1e-5)
+    np.testing.assert_allclose(seen[14:17], [0.3, 0.3, 0.9], atol=1e-6)
 
 
 def test_targets_are_balanced_and_layouts_in_range(cups_env):
@@ -87,8 +95,10 @@ def test_expert_finds_the_block_and_succeeds(cups_env, cups_kwargs, target, seed
     assert ep.events["grasp"][-1] == 1 and ep.events["return"][-1] == target + 1
     assert ep.event_times["grasp"][0] < ep.event_times["return"][-1]  # block held before the last cup goes back
     assert cups_env.block_held() and ep.obs["joint_state"][-1, 14] > 0.8  # left holds it, right gripper open
-    # Both cups stand where they stood.
-    np.testing.assert_allclose(ep.obs["object_state"][-1], ep.obs["object_state"][0], atol=0.01)
+    # Both cups stand where they stood; the block, hidden at the start, is seen in the left hand at the end.
+    np.testing.assert_allclose(ep.obs["object_state"][-1][:14], ep.obs["object_state"][0][:14], atol=0.01)
+    assert not ep.obs["object_state"][0][14:].any()
+    np.testing.assert_allclose(ep.obs["object_state"][-1][14:17], cups_env.block_pos(), atol=0.01)
 
 
 def test_lifting_a_cup_twice_is_a_reinspection_and_ends_at_once(cups_env, cups_kwargs):
