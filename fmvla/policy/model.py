@@ -134,6 +134,10 @@ class VLAPolicy(nn.Module):
             tokens.append(self.lowdim_proj(batch["object_state"].to(self.lowdim_proj.weight.dtype))[:, None])
             masks.append(torch.ones(B, 1, dtype=torch.bool, device=device))
         ids, text_mask = self.tokenizer.encode(self._prompts(batch), self.cfg.max_text_tokens)
+        # padded only to the batch's longest prompt: pad tokens are masked and take no position, so the
+        # outputs do not change, and a short instruction does not pay attention over max_text_tokens
+        longest = max(int(text_mask.sum(1).max()), 1)
+        ids, text_mask = ids[:, :longest], text_mask[:, :longest]
         tokens.append(self.joint.embed_tokens(ids.to(device)))
         masks.append(text_mask.to(device))
         if self.cfg.state_tokens == "embedding":

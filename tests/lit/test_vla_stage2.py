@@ -609,3 +609,21 @@ def test_stage2_pads_histories_as_the_frozen_vae_was_trained(trained_fm_vla, tin
     window = WindowConfig(prepad_max_frames=30)
     assert vae_prepad(window, older, "old.ckpt").prepad_max_frames == 30
     assert vae_prepad(window, vae.pipeline, "new.ckpt").prepad_max_frames == 50
+
+
+def test_prompts_are_padded_to_the_batch_longest_and_padding_does_not_change_the_actions():
+    torch.manual_seed(0)
+    model = _policy({"name": "sw", "state_window": True}).eval()
+    _open_gates(model)
+    batch = _batch(B=2)
+    short, long_ = "Press twice.", "Wipe the bowl three rounds, then put the sponge down beside it."
+    batch["instruction"] = [short, long_]
+    alone = {k: (v[:1] if isinstance(v, torch.Tensor) else v[:1]) for k, v in batch.items()}
+    prefix, mask = model.embed_prefix(alone, train=False)
+    assert mask.shape[1] == prefix.shape[1] and int(mask.sum()) == mask.shape[1]  # no padding at all alone
+    _, pair_mask = model.embed_prefix(batch, train=False)
+    assert pair_mask.shape[1] == 1 + (1 + len(long_)) + 16 < 1 + model.cfg.max_text_tokens + 16
+    noise = torch.randn(2, model.cfg.horizon, model.target_dim, generator=torch.Generator().manual_seed(5))
+    together = model.sample_actions(batch, noise=noise)[0]  # the short prompt padded to the long one
+    on_its_own = model.sample_actions(alone, noise=noise[:1])[0]
+    torch.testing.assert_close(together, on_its_own, atol=1e-5, rtol=1e-5)
