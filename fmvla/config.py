@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -29,16 +31,12 @@ def memory_names() -> list[str]:
     return sorted(f.stem for f in (CONF_DIR / "memory").glob("*.yaml"))
 
 
+@functools.lru_cache(maxsize=1)
 def memory_rows() -> dict[str, str]:
-    """Memory name -> the Table-1 row id its YAML names (read as plain YAML: no Hydra compose, so this
-    works inside a running Hydra app, e.g. the sweep's table callback)."""
-    rows = {}
-    for name in memory_names():
-        row = OmegaConf.load(CONF_DIR / "memory" / f"{name}.yaml").get("row")
-        if row is None:
-            raise ValueError(f"{CONF_DIR / 'memory' / name}.yaml: no `row` (the Table-1 row id it reports as)")
-        rows[name] = str(row)
-    return rows
+    """Memory name -> the Table-1 row id its YAML names, its own name when the file names none (read as
+    plain YAML: no Hydra compose, so this works inside a running Hydra app, e.g. the sweep's table callback)."""
+    return {name: str(OmegaConf.load(CONF_DIR / "memory" / f"{name}.yaml").get("row") or name)
+            for name in memory_names()}
 
 
 def memory_config(name: str, overrides=()) -> dict:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import json
 import shlex
 import subprocess
 import sys
@@ -102,10 +103,13 @@ def _lines(path: Path) -> int:
     return sum(1 for _ in open(path)) if path.is_file() else 0
 
 
-def _remaining(elapsed: float, fraction: float, expected: float) -> float:
-    if fraction >= 0.05:  # the stage's own pace, once there is some of it
-        return elapsed * (1 - fraction) / fraction
-    return max(expected - elapsed, 0.0)
+def _remaining(elapsed: float, fraction: float, start_fraction: float, expected: float) -> float:
+    """Seconds left: at the pace of this start (a resumed stage began at start_fraction), once there is
+    some of it; before that, what is left of the expected time."""
+    done_now = fraction - start_fraction
+    if done_now >= 0.05 * (1 - start_fraction):
+        return elapsed * (1 - fraction) / done_now
+    return max(expected * (1 - start_fraction) - elapsed, 0.0)
 
 
 def run_stage(stage: Stage, index: int, total: int, poll_s: float) -> dict:
@@ -116,23 +120,28 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float) -> dict:
         return {"wall_s": 0.0, "skipped": True}
     print(f"\n=== {head} (expected ~{stage.expected_s / 60:.0f} min)", flush=True)
     jobs, procs, start = stage.jobs(), [], time.monotonic()
+    start_fraction = min(j.progress() for j in jobs)
     for job in jobs:
         job.log.parent.mkdir(parents=True, exist_ok=True)
         print(f"$ {_show(job.argv)}\n  (output: {job.log})", flush=True)
         with open(job.log, "a") as f:
             procs.append(subprocess.Popen(job.argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT))
     try:
-        while any(p.poll() is None for p in procs):
+        # until all are done, or one failed (the others are stopped: a re-run resumes them)
+        while any(p.poll() is None for p in procs) and not any(p.poll() for p in procs):
             time.sleep(poll_s)
             elapsed = time.monotonic() - start
             fraction = min(j.progress() for j in jobs)
             print(f"  {head}: {elapsed / 60:5.1f} min, {100 * fraction:3.0f}%, "
-                  f"~{_remaining(elapsed, fraction, stage.expected_s) / 60:.0f} min left", flush=True)
+                  f"~{_remaining(elapsed, fraction, start_fraction, stage.expected_s) / 60:.0f} min left", flush=True)
     finally:
-        for p in procs:
-            if p.poll() is None:
+        stopped = [p.poll() is None for p in procs]
+        for p, stop in zip(procs, stopped):
+            if stop:
                 p.terminate()
-    failed = [(j, p.returncode) for j, p in zip(jobs, procs) if p.returncode != 0]
+        for p in procs:
+            p.wait()
+    failed = [(j, p.returncode) for j, p, stop in zip(jobs, procs, stopped) if p.returncode != 0 and not stop]
     if failed:
         job, code = failed[0]
         tail = job.log.read_text(errors="replace").splitlines()[-15:] if job.log.is_file() else []
@@ -205,6 +214,22 @@ def stages(out: Path, b: Budget) -> list[Stage]:
     ]
 
 
+def check_budget(out: Path, b: Budget) -> None:
+    """A folder holds one budget's stages (a re-run continues them): refuse to mix another budget's in."""
+    path = out / "budget.json"
+    mine = dataclasses.asdict(b)
+    if path.is_file():
+        held = json.loads(path.read_text())
+        if held != json.loads(json.dumps(mine)):
+            raise StageFailed(f"{out} holds a quickstart run of budget '{held.get('name')}', not '{b.name}': its "
+                              f"finished stages would be reused; pass --out <another folder> or delete {out}")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    from fmvla.utils import write_json_atomic
+
+    write_json_atomic(path, mine, indent=2)
+
+
 def last_screen(out: Path, s: dict) -> str:
     from fmvla.eval.quickstart_report import markdown
 
@@ -228,12 +253,18 @@ def main(argv=None) -> int:
     size = ap.add_mutually_exclusive_group()
     size.add_argument("--quick", action="store_true", help="fewer evaluation trials: see the pipeline turn")
     size.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every stage)")
-    ap.add_argument("--out", default="outputs/quickstart", help="where runs, evaluations and the report go")
+    ap.add_argument("--out", default=None, help="where runs, evaluations and the report go (default: "
+                    "outputs/quickstart, or outputs/quickstart_<quick|tiny>)")
     ap.add_argument("--record", action="store_true",
                     help="also write the summary to experiments/tables/quickstart.json (the measured run)")
     args = ap.parse_args(argv)
     b = TINY if args.tiny else QUICK if args.quick else FULL
-    out = Path(args.out)
+    out = Path(args.out or ("outputs/quickstart" if b is FULL else f"outputs/quickstart_{b.name}"))
+    try:
+        check_budget(out, b)
+    except StageFailed as e:
+        print(f"quickstart: {e}", file=sys.stderr)
+        return 2
     plan = stages(out, b)
     print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{sum(b.expected_s) / 60:.0f} min on 2 cores; "
           f"output under {out}/", flush=True)

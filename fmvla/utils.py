@@ -53,7 +53,8 @@ def exit_with_parent(poll_s: float = 0.5) -> None:
 
 def temp_path_for(path: Path) -> Path:
     """The hidden temporary name `atomic_path` writes first, beside `path`: `.<stem>.tmp-<pid><suffix>`
-    (hidden, so folder scans skip it; the pid keeps parallel writers apart and names a stale one's writer;
+    (a dot name, which folder scans that want finished files skip: pathlib's glob does match it; the pid
+    keeps parallel writers apart and names a stale one's writer;
     the suffix stays, since writers such as imageio and matplotlib pick the format from it)."""
     return path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
 

@@ -10,7 +10,11 @@ loads the datasets built on it.
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 PACKAGE = Path(__file__).resolve().parent.parent / "fmvla"
 LAYERS = {
@@ -31,10 +35,13 @@ LAYERS = {
 
 
 def layer(module: str) -> int:
+    """The layer of the longest LAYERS prefix of `module` ("fmvla" itself names only the package root)."""
     parts = module.split(".")
-    for i in range(len(parts), 0, -1):
+    for i in range(len(parts), 1, -1):
         if ".".join(parts[:i]) in LAYERS:
             return LAYERS[".".join(parts[:i])]
+    if module == "fmvla":
+        return LAYERS["fmvla"]
     raise KeyError(f"{module} is in no layer: add it to LAYERS in {__file__}")
 
 
@@ -45,7 +52,11 @@ def module_name(path: Path) -> str:
 def imports(path: Path):
     """(imported module, [names]) of every absolute fmvla import, including those inside functions."""
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").startswith("fmvla"):
+        if isinstance(node, ast.ImportFrom) and node.level > 0:
+            raise AssertionError(f"{path}: relative import (line {node.lineno}): fmvla imports absolutely")
+        if isinstance(node, ast.ImportFrom) and node.module == "fmvla":  # from fmvla import tasks -> fmvla.tasks
+            yield from ((f"fmvla.{a.name}", []) for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("fmvla"):
             yield node.module, [a.name for a in node.names]
         elif isinstance(node, ast.Import):
             yield from ((a.name, []) for a in node.names if a.name.startswith("fmvla"))
@@ -58,6 +69,8 @@ def test_every_module_is_in_a_layer():
     assert len(MODULES) > 50
     for path in MODULES:
         layer(module_name(path))
+    with pytest.raises(KeyError, match="fmvla.newpkg.x is in no layer"):
+        layer("fmvla.newpkg.x")
 
 
 def test_imports_go_downward_only():
@@ -79,3 +92,11 @@ def test_the_checker_sees_an_upward_import(tmp_path):
     assert [t for t, _ in imports(bad)] == ["fmvla.policy.config"]
     assert layer("fmvla.policy.config") > layer("fmvla.data.store")
     assert layer("fmvla.data.store") < layer("fmvla.policy.runtime")
+
+
+def test_the_robot_side_loads_neither_lightning_nor_hydra():
+    # a robot runs the policy (and its server) from the checkpoint file alone: no training stack on import
+    code = ("import sys, fmvla.policy.runtime, fmvla.serve.server; "
+            "print(sorted(m for m in ('lightning', 'hydra', 'pytorch_lightning') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

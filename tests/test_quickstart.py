@@ -33,6 +33,10 @@ def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done
     screen = capsys.readouterr().out
     assert str(out / "quickstart.png") in screen and "wandb sync" in screen and "~" in screen  # progress lines
 
+    # the folder holds the tiny budget's stages: another budget is refused instead of reusing them
+    assert main(["--quick", "--out", str(out)]) == 2
+    assert "holds a quickstart run of budget 'tiny', not 'quick'" in capsys.readouterr().err
+
     # interrupted after FM-VLA trained but before its evaluation finished: only that is redone
     (out / "table" / "fm_vla" / "eval" / "metrics.json").unlink()
     pi05_log = (out / "logs" / "3_pi05.log").stat().st_size

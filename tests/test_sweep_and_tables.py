@@ -341,6 +341,35 @@ def test_trivial_sweep_through_a_launcher(launcher, tmp_path):
         assert any((tmp_path / "sweep" / ".submitit").rglob("*_result.pkl"))
 
 
+GROUP_APP = """\
+import hydra
+from hydra.core.hydra_config import HydraConfig
+import fmvla.sweep  # noqa: F401  (the resolvers, as train.py)
+
+
+@hydra.main(version_base="1.3", config_path="{conf}", config_name="train")
+def main(cfg):
+    print("JOB", cfg.name, HydraConfig.get().sweep.dir, cfg.logger.wandb.group, cfg.paths.output_dir)
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def test_the_jobs_of_a_sweep_with_different_names_share_its_folder_and_wandb_group(tmp_path):
+    # the default sweep folder: jobs whose `name` differs (e.g. +experiment=glob(paper/*)) stay in one sweep
+    (tmp_path / "app.py").write_text(GROUP_APP.format(conf=CONF_DIR))
+    proc = _run(["app.py", "-m", "name=fm_vla_buttons,pi05_wipe"], cwd=tmp_path, timeout=120)
+    assert proc.returncode == 0, proc.out[-4000:]
+    jobs = [line.split()[1:] for line in proc.stdout.splitlines() if line.startswith("JOB ")]
+    assert sorted(j[0] for j in jobs) == ["fm_vla_buttons", "pi05_wipe"]
+    assert len({j[1] for j in jobs}) == 1 and len({j[2] for j in jobs}) == 1  # one sweep folder, one group
+    assert jobs[0][2] == f"sweep:{jobs[0][1]}"
+    sweep_dir = (tmp_path / jobs[0][1]).resolve()
+    assert all(Path(j[3]).resolve().parent == sweep_dir for j in jobs)  # both job folders inside it
+
+
 # ---------------------------------------------------------------------------------------------- DDP
 
 

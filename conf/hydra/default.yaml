@@ -1,7 +1,9 @@
 run:
   dir: outputs/${name}/${now:%Y-%m-%d_%H-%M-%S}
 sweep:
-  dir: multirun/${name}/${now:%Y-%m-%d_%H-%M-%S}
+  # one folder for the whole sweep: not ${name}, which differs between the jobs of one sweep (each job would
+  # land in its own folder, and the tables and the wandb group would not see the sweep whole)
+  dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
   # A job's folder is named after its overrides (made filesystem-safe, e.g. "+experiment=paper-fm_vla,task=cups"),
   # not its index, so re-running a sweep finds each job's old folder: with hydra.sweep.dir=<old sweep dir>, jobs
   # that left <job>/DONE are skipped and failed/unfinished ones re-run (fmvla/sweep.py).

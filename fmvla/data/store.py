@@ -51,7 +51,7 @@ IMAGE_COMPRESSION = {"compression": "gzip", "compression_opts": 4}
 
 _PART_RE = re.compile(r"^seed_(\d+)\.hdf5$")
 _FAILED_RE = re.compile(r"^failed_(\d+)\.json$")
-_TEMP_RE = re.compile(r"^\..+\.tmp-(\d+)(\.hdf5)?$")  # fmvla.utils.temp_path_for (older: no suffix)
+_TEMP_RE = re.compile(r"^\..+\.tmp-(\d+)(\.\w+)?$")  # fmvla.utils.temp_path_for (older names: no suffix)
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 
 

@@ -98,7 +98,8 @@ def write_report(run_dirs: dict[str, Path], labels: dict[str, str], out: Path, s
     """quickstart.md, quickstart.png and quickstart.json (+ `extra` entries) into `out`; returns the summary."""
     s = summary({row: load_row(d) for row, d in run_dirs.items()})
     s.update(extra)
-    plots = sorted((Path(run_dirs[METHOD]) / "eval" / "plots").glob("*.png")) if METHOD in run_dirs else []
+    plots = sorted(p for p in (Path(run_dirs[METHOD]) / "eval" / "plots").glob("*.png")
+                   if not p.name.startswith(".")) if METHOD in run_dirs else []  # not a writer's temp file
     s["stages"] = stages
     s["wall_s"] = round(sum(v["wall_s"] for v in stages.values()), 1)
     s["files"] = {"table": str(out / "quickstart.md"), "figure": str(out / "quickstart.png")}

@@ -38,6 +38,7 @@ from omegaconf import OmegaConf
 
 from fmvla.config import memory_rows
 from fmvla.eval.stats import fisher_one_sided, wilson_interval
+from fmvla.policy.config import BASELINE_ROW  # the memoryless policy every memory row is tested against
 from fmvla.utils import atomic_path, write_text_atomic
 
 DASH = "–"
@@ -294,7 +295,6 @@ def _csv_rate(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
 
 
-BASELINE_ROW = "pi05"  # the memoryless policy every memory row is tested against
 
 
 def table1_significance_markdown(data) -> str:

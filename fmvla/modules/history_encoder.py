@@ -41,10 +41,10 @@ def check_history(x: np.ndarray, channels: int, what: str = "history") -> np.nda
 
 
 class FrozenHistoryEncoder(nn.Module):
-    def __init__(self, vae: ForceVAE, pipeline: Mapping, kind: str = "force_vae"):
+    def __init__(self, vae: ForceVAE, pipeline: Mapping, kind: str = "force_vae", where: str | None = None):
         super().__init__()
         self.vae, self.kind = vae, kind
-        self.pipeline = HistoryPipeline.from_dict(pipeline, f"{kind} pipeline")
+        self.pipeline = HistoryPipeline.from_dict(pipeline, where or f"{kind} pipeline")
         self.normalizer = QuantileNormalizer.from_state_dict(self.pipeline.normalizer)  # pooled over its tasks
         # Stage 1 with normalize_per_task: each task's own statistics (older checkpoints have none)
         self.task_normalizers = {str(t): QuantileNormalizer.from_state_dict(s)
@@ -120,9 +120,11 @@ def read_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def encoder_from_config(net: dict, pipeline: Mapping, kind: str = "force_vae", where: str = "net") -> FrozenHistoryEncoder:
+def encoder_from_config(net: dict, pipeline: Mapping, kind: str = "force_vae", where: str = "net",
+                        pipeline_where: str | None = None) -> FrozenHistoryEncoder:
     """A frozen encoder (random weights until a state dict is loaded) from a stored net config + pipeline."""
-    return FrozenHistoryEncoder(ForceVAE(dataclass_from_dict(ForceVAEConfig, net, where)), pipeline, kind)
+    return FrozenHistoryEncoder(ForceVAE(dataclass_from_dict(ForceVAEConfig, net, where)), pipeline, kind,
+                                pipeline_where)
 
 
 def load_history_encoder(path: str | Path) -> FrozenHistoryEncoder:
@@ -130,7 +132,8 @@ def load_history_encoder(path: str | Path) -> FrozenHistoryEncoder:
     meta = ckpt.get(CHECKPOINT_KEY)
     if meta is None:
         raise CheckpointError(f"checkpoint {path} is not a Stage-1 history VAE (no '{CHECKPOINT_KEY}' entry)")
-    encoder = encoder_from_config(meta["net"], meta["pipeline"], meta.get("kind", "force_vae"), f"{path}: net")
+    encoder = encoder_from_config(meta["net"], meta["pipeline"], meta.get("kind", "force_vae"), f"{path}: net",
+                                  f"{path}: pipeline")
     vae = encoder.vae
     state = {k[len("vae."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("vae.")}
     missing, unexpected = vae.load_state_dict(state, strict=False)

@@ -31,7 +31,7 @@ def build_policy(policy: dict, backbone: dict, vae_pipeline: dict | None = None,
     kind = memory_kind(cfg.memory)
     if kind is not None and kind.uses_vae_checkpoint:
         if vae_net is not None:  # its weights come with the Stage-2 state dict
-            vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net")
+            vae = encoder_from_config(vae_net, vae_pipeline, where="vae_net", pipeline_where="vae_pipeline")
         else:
             vae = load_history_encoder(cfg.memory.vae_checkpoint)
     model = VLAPolicy(cfg, backbone_config(arch), vae, tokenizer=make_tokenizer(opts, tokenizer_model))

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from fmvla.utils import dataclass_from_dict
 
 LONG_HISTORIES = ("none", "force", "joint_state", "events")
+BASELINE_ROW = "pi05"  # conf/memory/none.yaml's row: inherited by a variant that names no row of its own
 MEMORY_ATTENTIONS = ("joint", "cached")  # see conf/memory/none.yaml
 
 
@@ -48,6 +49,10 @@ class MemoryConfig:
     attention: str = "joint"
 
     def __post_init__(self):
+        if self.row == BASELINE_ROW and self.name != "none":
+            raise ValueError(f"memory ({self.name}): row {BASELINE_ROW!r} is the memoryless baseline's (conf/memory/"
+                             f"none.yaml, which every variant's defaults start from): set `row:` in "
+                             f"conf/memory/{self.name}.yaml to the id its results should be reported under")
         if self.attention not in MEMORY_ATTENTIONS:
             raise ValueError(f"memory.attention: {self.attention!r} not in {MEMORY_ATTENTIONS}")
         if self.attention == "cached" and self.encoder == "none" and not self.state_window:

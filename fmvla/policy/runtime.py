@@ -81,7 +81,12 @@ class Policy:
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
             # checkpoints from before the option have no key: they were trained on absolute poses only
-            self._frames.append(lowdim_observation(obs, self.window.get("lowdim_hand_relative", False)))
+            lowdim = lowdim_observation(obs, self.window.get("lowdim_hand_relative", False))
+            if lowdim.shape[-1] != self.cfg.lowdim_dim:
+                raise ValueError(f"obs['object_state'] + obs['eef_pose'] give {lowdim.shape[-1]} values, the policy was "
+                                 f"trained on {self.cfg.lowdim_dim} (another task, or an env option that changes "
+                                 "object_state, e.g. cups' observe_uncovered_block: match the checkpoint's task config)")
+            self._frames.append(lowdim)
         new_frames = {}  # this step's processed frames of each long history
         if self._needs_force:
             arms = self.window.get("arms", ["right"])

@@ -83,7 +83,8 @@ def check_step(step, i: int, policy: Policy) -> None:
     memory = policy.model.memory
     for key in memory.kind.obs_keys if memory is not None else ():
         if key not in step:
-            raise RequestError(f"{where}: missing key {key!r} (memory {cfg.memory.name} reads it)")
+            raise RequestError(f"{where}: missing key {key!r} (memory {cfg.memory.name}'s {memory.kind.name} "
+                               "encoder reads it every step; the count oracle: the simulator's true event counts)")
 
 
 def metadata(policy: Policy) -> dict:

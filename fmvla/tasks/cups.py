@@ -10,9 +10,10 @@ Events are detected at every 2 ms substep from privileged state:
 - lift: a cup's rim rises above `lift_height` (re-armed once it rests on the table again),
 - grasp: the block is held by both left finger pads and lifted above `grasp_height` (counted once),
 - return: a lifted cup comes to rest upright on the table in the right hand, which then lets it go.
-Observations carry the two cups' poses and the block's pose only while no cup covers it (zeros while one
-does): what the cameras show, so a low-dimensional policy sees the block once its cup is lifted, as an
-image policy does, and the block under a cup stays hidden.
+Observations carry the two cups' poses and (observe_uncovered_block, on in conf/task/cups.yaml) the block's
+pose only while no cup covers it (zeros while one does): what the cameras show, so a low-dimensional
+policy sees the block once its cup is lifted, as an image policy does, and the block under a cup stays
+hidden. Without it (data and checkpoints from before 2026-12-17) the block is never observed.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ class CupsEnv(BimanualWrenchEnv):
         block_offset: float = 0.004,
         lift_height: float = 0.03,
         grasp_height: float = 0.02,
+        observe_uncovered_block: bool = False,
         **kwargs,
     ):
         if spacing_range[0] < 2 * CUP_RADIUS + 0.03:
@@ -67,6 +69,8 @@ class CupsEnv(BimanualWrenchEnv):
         self.block_offset = float(block_offset)
         self.lift_height = float(lift_height)
         self.grasp_height = float(grasp_height)
+        # False: the cups' poses only (14 values; the data and checkpoints from before 2026-12-17)
+        self.observe_uncovered_block = bool(observe_uncovered_block)
         super().__init__(**kwargs)
 
     # ---------------------------------------------------------------- scene
@@ -202,13 +206,15 @@ class CupsEnv(BimanualWrenchEnv):
         return f"{self.dropped} fell" if self.dropped is not None else None
 
     def visible_object_state(self):
-        """[pos(3), quat wxyz(4)] of the front cup, the back cup and the block; the block's 7 values are zeros
-        while a cup covers it (what the cameras show)."""
+        """[pos(3), quat wxyz(4)] of the front cup and the back cup, then (observe_uncovered_block) of the
+        block, zeros while a cup covers it (what the cameras show)."""
         data = self.sim.data
+        cups = [np.concatenate([data.body_xpos[b], data.body_xquat[b]]) for b in self._cup_bodies]
+        if not self.observe_uncovered_block:
+            return np.concatenate(cups)
         block = (np.zeros(7) if self.block_covered()
                  else np.concatenate([data.body_xpos[self._block_body], data.body_xquat[self._block_body]]))
-        return np.concatenate([*(np.concatenate([data.body_xpos[b], data.body_xquat[b]]) for b in self._cup_bodies),
-                               block])
+        return np.concatenate([*cups, block])
 
     def block_covered(self) -> bool:
         """Whether a cup stands over the block: its rim below the block's top and the block inside its rim."""

@@ -34,6 +34,19 @@ def render_env(cups_kwargs):
     env.close()
 
 
+def test_without_the_option_the_block_is_never_observed_as_before(cups_kwargs):
+    # data and checkpoints from before the block became observable keep their 14-value object_state
+    env = make_env("cups", **{**cups_kwargs[0], "observe_uncovered_block": False})
+    try:
+        obs = env.reset(seed=3)
+        env.sim.data.set_joint_qpos(env.block.joints[0], np.array([0.3, 0.3, 0.9, 1, 0, 0, 0]))
+        env.sim.forward()
+        assert obs["object_state"].shape == (14,) and env.visible_object_state().shape == (14,)
+        assert not env.block_covered()
+    finally:
+        env.close()
+
+
 def run_expert(env, cups_kwargs, seed, target, **overrides):
     env_kwargs, expert_cfg = cups_kwargs
     return record_expert_episode(env, task="cups", seed=seed, env_kwargs=env_kwargs, target=target,

@@ -8,7 +8,8 @@ A kind declares everything the rest of fmvla needs to know about it, so nothing 
                        to the suffix, through the zero-init projector the model owns)
   encode(enc, batch)   a training / evaluation batch -> features (B, num_tokens, out_dim)
   online(enc, device)  one episode's online state (`OnlineMemory`): what the robot-side policy keeps
-                       between control steps and how a step advances it
+                       between control steps and how a step advances it (the default keeps the frames,
+                       or advances the encoder's `streaming()` summary, which must equal `encode`)
   uses_vae_checkpoint  whether it reads a frozen Stage-1 VAE (memory.vae_checkpoint): the data then takes
                        that VAE's normaliser and pre-pad, and the Stage-2 checkpoint carries its weights
   obs_keys             observation keys it needs beyond the robot's own (the oracle's simulator counts)
@@ -95,7 +96,8 @@ class MemoryKind:
 
     @property
     def history_key(self) -> str:
-        """The item field and batch key of the long history it reads."""
+        """The item field and batch key of the long history it reads (force, joint_state; a kind over the
+        events overrides item_fields, encode and online, as the count oracle does)."""
         return LONG_HISTORY_FIELDS[self.memory.long_history]
 
     def item_fields(self) -> set[str]:
@@ -105,8 +107,12 @@ class MemoryKind:
         raise NotImplementedError
 
     def encode(self, encoder: nn.Module, batch: dict) -> Tensor:
-        """Default: the encoder reads the right-padded history and its mask (True = valid frame)."""
-        return encoder(batch[self.history_key], batch[f"{self.history_key}_mask"])
+        """Default: the encoder reads the right-padded history (in its own dtype) and its mask (True = valid).
+        An encoder with `streaming()` is run online through that instead (HistoryMemory), so its stream's
+        features must equal this encoding of the same frames."""
+        frames = batch[self.history_key]
+        weight = next(encoder.parameters(), None)
+        return encoder(frames.to(weight.dtype) if weight is not None else frames, batch[f"{self.history_key}_mask"])
 
     def online(self, encoder: nn.Module, device: torch.device) -> OnlineMemory:
         return HistoryMemory(encoder, self.memory.long_history, self.memory.name, device)
