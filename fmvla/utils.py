@@ -51,6 +51,16 @@ def exit_with_parent(poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def exit_on_interrupt(code: int = 130) -> None:
+    """In a pool worker: Ctrl-C (SIGINT reaches the whole process group) ends this worker at once and
+    quietly; the parent reports the interruption and keeps what was finished. A file the worker was
+    writing is still a temp file (atomic_path), never a finished one. Without this, a worker idle in its
+    queue when Ctrl-C comes prints a KeyboardInterrupt traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, lambda signum, frame: os._exit(code))
+
+
 def temp_path_for(path: Path) -> Path:
     """The hidden temporary name `atomic_path` writes first, beside `path`: `.<stem>.tmp-<pid><suffix>`
     (a dot name, which folder scans that want finished files skip: pathlib's glob does match it; the pid

@@ -23,7 +23,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from fmvla.data import store
-from fmvla.utils import exit_with_parent
+from fmvla.utils import exit_on_interrupt, exit_with_parent
 
 _WORKER: dict = {}
 
@@ -65,6 +65,7 @@ def parts_dir_for(out: Path) -> Path:
 def _init_worker(task: str, env_kwargs: dict, expert_config: dict | None, parts_dir: str) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     exit_with_parent()
+    exit_on_interrupt()
     from fmvla.tasks.registry import make_env
 
     _WORKER.update(task=task, env_kwargs=env_kwargs, expert_config=expert_config, parts_dir=parts_dir,

@@ -33,7 +33,7 @@ from torchmetrics.aggregation import MeanMetric, SumMetric
 from tqdm.auto import tqdm
 
 from fmvla.shapes import ACTION_DIM
-from fmvla.utils import atomic_path, exit_with_parent, write_json_atomic
+from fmvla.utils import atomic_path, exit_on_interrupt, exit_with_parent, write_json_atomic
 
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
 VIDEO_CAMERA = "head"
@@ -322,6 +322,7 @@ def _write_media(env, state: dict, job: dict, frames: list, record: dict) -> dic
 def _worker_main(conn, init_fn, init_args, run_fn) -> None:
     """Worker loop: init once, then run each job the parent sends (None: stop)."""
     exit_with_parent()  # also mid-trial, not only when blocked on the pipe
+    exit_on_interrupt()
     try:
         state, init_error = init_fn(*init_args), None
     except Exception as e:
