@@ -30,7 +30,7 @@ $(STAMP): pyproject.toml requirements.txt
 
 install: $(STAMP) ## create .venv with torch (CPU), the pinned stack and fmvla (idempotent)
 
-test: install ## run the whole test suite (real MuJoCo physics, real files, a real server; 273 tests, 11-14 min on 2 quiet cores before session 12 added 19, 22.6 min beside two training jobs)
+test: install ## run the whole test suite (real MuJoCo physics, real files, a real server; 273 tests, 14.6 min on 2 cores with only a nice-19 job beside, 22.6 min beside two training jobs)
 	$(PY) -m pytest -q
 
 test-fast: install ## the tests not marked slow
