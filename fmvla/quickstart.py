@@ -100,7 +100,10 @@ def latest_step(run_dir: Path) -> int:
 
 
 def _lines(path: Path) -> int:
-    return sum(1 for _ in open(path)) if path.is_file() else 0
+    if not path.is_file():
+        return 0
+    with open(path) as f:
+        return sum(1 for _ in f)
 
 
 def _remaining(elapsed: float, fraction: float, start_fraction: float, expected: float) -> float:

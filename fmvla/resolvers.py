@@ -34,10 +34,15 @@ def job_dirname(override_dirname: str, job_num: int | str = 0) -> str:
     return name
 
 
+def sweep_wandb_group(sweep_dir) -> str:
+    """The wandb group of every run of a sweep (and of the sweep's Table 1): its folder."""
+    return f"sweep:{sweep_dir}"
+
+
 def wandb_group(mode, sweep_dir, run_name) -> str:
-    """A run's wandb group: in a multirun the sweep (its folder), so one project view compares every row
-    of the sweep; a single run is its own group."""
-    return f"sweep:{sweep_dir}" if str(mode).endswith("MULTIRUN") else str(run_name)
+    """A run's wandb group: in a multirun the sweep's, so one project view compares every row of the
+    sweep; a single run is its own group."""
+    return sweep_wandb_group(sweep_dir) if str(mode).endswith("MULTIRUN") else str(run_name)
 
 
 OmegaConf.register_new_resolver("fmvla.job_dir", job_dirname, replace=True)

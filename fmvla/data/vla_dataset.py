@@ -57,6 +57,7 @@ FIELDS = ("force_history", "state_history", "state_window", "ta_vla", "visual_hi
 # a memory's long history (memory.long_history) -> the field that carries it (also its batch key)
 LONG_HISTORY_FIELDS = {"force": "force_history", "joint_state": "state_history"}
 LONG_HISTORY_NORMALIZERS = {"force": "wrench", "joint_state": "joint_history"}  # ... and its normaliser
+LONG_HISTORY_STREAMS = {"force": "wrench", "joint_state": "joint_state"}  # ... and the raw stream (a VAE's)
 OBS_MODES = ("lowdim", "rgb")
 GRIPPER_DIMS = (6, 13)  # per arm [dx, dy, dz, drx, dry, drz, gripper], right arm first
 VARIABLE_KEYS = ("force_history", "state_history")  # padded by vla_collate, with a <key>_mask

@@ -552,10 +552,10 @@ class WriteTablesOnMultirunEnd(Callback):
         if (config.get("logger") or {}).get("wandb"):  # the rows log to wandb: the sweep's table goes beside them
             try:
                 from fmvla.eval.wandb_log import log_table1_to_wandb
-                from fmvla.resolvers import wandb_group
+                from fmvla.resolvers import sweep_wandb_group
 
                 run = log_table1_to_wandb(sweep_dir / "table1.csv", sweep_dir,
-                                          wandb_group("MULTIRUN", config.hydra.sweep.dir, ""))
+                                          sweep_wandb_group(config.hydra.sweep.dir))
                 print(f"[fmvla.eval.table] Table 1 as a wandb table (offline): {run}")
             except Exception as e:
                 print(f"[fmvla.eval.table] could not log Table 1 to wandb: {type(e).__name__}: {e}")

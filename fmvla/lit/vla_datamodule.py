@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Subset
 from fmvla.data import store
 from fmvla.data.vla_dataset import (
     LONG_HISTORY_NORMALIZERS,
+    LONG_HISTORY_STREAMS,
     VLAWindowDataset,
     WindowConfig,
     fit_vla_normalizers,
@@ -60,7 +61,7 @@ def vae_window(window: WindowConfig, pipeline: HistoryPipeline, long_history: st
     """The window config whose histories are made as the frozen VAE's were: its frame rate, EMA, wrench
     arm and training pre-pad (Stage 1's recorded pipeline is the one source; a value configured for
     Stage 2 that differs is replaced, with a log line)."""
-    stream = VAE_STREAMS[long_history]
+    stream = LONG_HISTORY_STREAMS[long_history]
     if pipeline.stream != stream:
         raise ValueError(f"memory.vae_checkpoint {checkpoint}: a VAE over the {pipeline.stream} stream, but "
                          f"memory.long_history={long_history} needs one over {stream}")
@@ -72,9 +73,6 @@ def vae_window(window: WindowConfig, pipeline: HistoryPipeline, long_history: st
         log.info("data: histories as the VAE %s was trained: %s", checkpoint,
                  ", ".join(f"{k} {v} (configured {old})" for k, (old, v) in changed.items()))
     return vae_prepad(dataclasses.replace(window, **derived), pipeline, checkpoint)
-
-
-VAE_STREAMS = {"force": "wrench", "joint_state": "joint_state"}  # memory.long_history -> the VAE's stream
 
 
 def vae_prepad(window: WindowConfig, pipeline: Mapping, checkpoint) -> WindowConfig:
