@@ -5,6 +5,8 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.fmvla-installed
+LEROBOT_VENV ?= .venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.fmvla-installed
 
 # Headless rendering, offline logging, caches inside the checkout.
 export MUJOCO_GL ?= egl
@@ -14,7 +16,7 @@ export XDG_CACHE_HOME ?= $(CURDIR)/.cache
 export MESA_SHADER_CACHE_DIR ?= $(CURDIR)/.cache/mesa
 
 .DEFAULT_GOAL := help
-.PHONY: help install test test-fast lint run bench clean
+.PHONY: help install lerobot-env test test-fast lint run bench clean
 
 help: ## show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[36m%-10s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -30,7 +32,16 @@ $(STAMP): pyproject.toml requirements.txt
 
 install: $(STAMP) ## create .venv with torch (CPU), the pinned stack and fmvla (idempotent)
 
-test: install ## run the whole test suite (real MuJoCo physics, real files, a real server; 273 tests, 14.6 min on 2 cores with only a nice-19 job beside, 22.6 min beside two training jobs)
+$(LEROBOT_STAMP): pyproject.toml requirements-lerobot.txt
+	@test -x $(LEROBOT_VENV)/bin/python || python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install -r requirements-lerobot.txt
+	$(LEROBOT_VENV)/bin/pip install --no-deps -e .
+	@$(LEROBOT_VENV)/bin/python -c "import ledataset.datasets.lerobot_dataset, fmvla.data.lerobot; print('LeRobot interop venv ready')"
+	@touch $(LEROBOT_STAMP)
+
+lerobot-env: $(LEROBOT_STAMP) ## create .venv-lerobot: LeRobot's dataset code for `fmvla export-lerobot` / `import-lerobot` (its pins clash with ours)
+
+test: install lerobot-env ## run the whole test suite (real MuJoCo physics, real files, a real server; 273 tests, 14.6 min on 2 cores with only a nice-19 job beside, 22.6 min beside two training jobs)
 	$(PY) -m pytest -q
 
 test-fast: install ## the tests not marked slow

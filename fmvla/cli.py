@@ -4,12 +4,16 @@
     fmvla plot data/buttons.hdf5 --demo 3      one demo's wrench with its events, to PNG
     fmvla rerender data/buttons.hdf5 --out data/buttons_128.hdf5 --size 128
     fmvla serve ckpt=outputs/.../best.ckpt port=8000   serve a policy over websockets (openpi's protocol)
+    fmvla export-lerobot data/buttons.hdf5 --out data/buttons_lerobot   a LeRobot v3 dataset, wrench kept whole
+    fmvla import-lerobot data/buttons_lerobot --out data/buttons_back.hdf5
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 
 from fmvla.data.store import DatasetError
@@ -60,6 +64,38 @@ def _serve(args) -> None:
         print("stopped")
 
 
+LEROBOT_COMMANDS = ("export-lerobot", "import-lerobot")
+
+
+def _export_lerobot(args) -> None:
+    from fmvla.data.lerobot import export_lerobot
+
+    print(json.dumps(export_lerobot(args.path, args.out, repo_id=args.repo_id, images=args.images,
+                                    overwrite=args.overwrite, progress=not args.quiet), indent=2))
+
+
+def _import_lerobot(args) -> None:
+    from fmvla.data.lerobot import import_lerobot
+
+    print(json.dumps(import_lerobot(args.path, args.out, task=args.task, valid_fraction=args.valid_fraction,
+                                    overwrite=args.overwrite), indent=2))
+
+
+def _in_lerobot_env(argv: list[str]) -> int:
+    """Run this command in the Python that has LeRobot's dataset code (its torch pins clash with ours)."""
+    from fmvla.data.lerobot import lerobot_python
+    from fmvla.paths import REPO_ROOT
+
+    python = lerobot_python()
+    if not python.is_file():
+        print(f"error: {argv[0]} needs LeRobot's dataset code, which is not in this Python nor at {python}: "
+              "run `make lerobot-env` (or set FMVLA_LEROBOT_PYTHON)", file=sys.stderr)
+        return 2
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
+           "HF_HUB_OFFLINE": "1"}
+    return subprocess.run([str(python), "-m", "fmvla.cli", *argv], env=env).returncode
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fmvla", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -90,16 +126,40 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="serve a Stage-2 checkpoint over websockets (openpi's wire format)")
     p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu]")
     p.set_defaults(func=_serve)
+
+    p = sub.add_parser("export-lerobot", help="write a dataset as a LeRobot v3 dataset (runs in .venv-lerobot)")
+    p.add_argument("path")
+    p.add_argument("--out", required=True, help="the LeRobot dataset folder to create")
+    p.add_argument("--repo-id", default=None, help="LeRobot repo id in the metadata (default fmvla/<task>)")
+    p.add_argument("--images", default="png", choices=["png", "video"],
+                   help="camera frames as LeRobot images (lossless, default) or AV1 mp4 videos")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=_export_lerobot)
+
+    p = sub.add_parser("import-lerobot", help="turn a LeRobot v3 dataset into an fmvla HDF5 dataset (runs in .venv-lerobot)")
+    p.add_argument("path", help="the LeRobot dataset folder (with meta/info.json)")
+    p.add_argument("--out", required=True, help="the HDF5 file to write")
+    p.add_argument("--task", default=None, help="the dataset's task name (default: from an fmvla export, else robot_type)")
+    p.add_argument("--valid-fraction", type=float, default=0.1, help="valid split when the dataset names none")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_import_lerobot)
     return parser
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    if args.command in LEROBOT_COMMANDS:
+        from fmvla.data.lerobot import lerobot_here
+
+        if not lerobot_here():
+            return _in_lerobot_env(argv)
     if getattr(args, "demo", None) is not None and str(args.demo).isdigit():
         args.demo = int(args.demo)
     try:
         args.func(args)
-    except (DatasetError, ValueError, FileNotFoundError) as e:
+    except (DatasetError, ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -82,8 +82,9 @@ def _attr_value(value):
     return _dumps(value)
 
 
-def _is_image(dtype, ndim: int) -> bool:
-    return dtype == np.uint8 and ndim == 4  # (T, H, W, C)
+def is_image(dtype, ndim: int) -> bool:
+    """Whether an obs array (with its time axis) is camera frames: uint8 (T, H, W, C)."""
+    return dtype == np.uint8 and ndim == 4
 
 
 def demo_name(demo: str | int) -> str:
@@ -119,7 +120,7 @@ def _write_arrays(group: h5py.Group, arrays: dict[str, np.ndarray], dtype=None) 
 def _write_obs(group: h5py.Group, obs: dict[str, np.ndarray]) -> None:
     for key, arr in obs.items():
         arr = np.asarray(arr)
-        if _is_image(arr.dtype, arr.ndim) and arr.shape[0] > 0:
+        if is_image(arr.dtype, arr.ndim) and arr.shape[0] > 0:
             # One frame per chunk: a data loader reads single frames without inflating the whole video.
             group.create_dataset(key, data=arr, chunks=(1, *arr.shape[1:]), **IMAGE_COMPRESSION)
         else:
@@ -164,7 +165,7 @@ def read_episode_group(group: h5py.Group, *, load_images: bool = True) -> Episod
     a = group.attrs
     obs = {}
     for key, ds in group["obs"].items():
-        if load_images or not _is_image(ds.dtype, ds.ndim):
+        if load_images or not is_image(ds.dtype, ds.ndim):
             obs[key] = ds[()]
     wrench_group = group["wrench"]
     return Episode(
@@ -387,6 +388,41 @@ def merge_parts(
     return out_path
 
 
+def write_episodes(out_path, episodes, *, root_attrs: dict, names: list[str] | None = None,
+                   masks: dict[str, list[str]] | None = None, valid_fraction: float = 0.1, split_seed: int = 0) -> Path:
+    """Write Episodes (an iterable: one in memory at a time) as a final dataset at out_path, atomically.
+
+    `names` are the demo names in order (default demo_0, demo_1, ...); `masks` {"train": [...], "valid":
+    [...]} over those names, or a deterministic split by `valid_fraction` when None."""
+    out_path = Path(out_path)
+    _check_root_attrs(out_path, root_attrs)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out_path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            written, total = [], 0
+            for i, ep in enumerate(episodes):
+                if ep.task != str(root_attrs["task"]):
+                    raise ValueError(f"{out_path}: episode task {ep.task!r} != dataset task {root_attrs['task']!r}")
+                name = names[i] if names is not None else demo_name(i)
+                write_episode_group(data.create_group(name), ep)
+                written.append(name)
+                total += ep.num_steps
+            if not written:
+                raise ValueError(f"{out_path}: no episodes to write")
+            _write_root_attrs(data, root_attrs, total, len(written))
+            if masks is None:
+                train, valid = split_demos(written, valid_fraction, split_seed)
+            else:
+                unknown = sorted((set(masks.get("train", [])) | set(masks.get("valid", []))) - set(written))
+                if unknown:
+                    raise ValueError(f"{out_path}: masks name demos that were not written: {unknown[:5]}")
+                train, valid = list(masks.get("train", [])), list(masks.get("valid", []))
+            f.create_dataset("mask/train", data=_mask_array(train))
+            f.create_dataset("mask/valid", data=_mask_array(valid))
+    return out_path
+
+
 # ----------------------------------------------------------------------------- validation
 
 
@@ -449,7 +485,7 @@ def _check_obs(path: Path, demo: str, g: h5py.Group, T: int) -> dict[str, tuple]
     for key, ds in g["obs"].items():
         _check_len(path, demo, f"obs/{key}", ds, T, "steps")
         shapes[key] = (tuple(ds.shape[1:]), ds.dtype)  # images: shape and dtype only, never read
-        if not _is_image(ds.dtype, ds.ndim):  # what Stage 2 reads as numbers must be numbers
+        if not is_image(ds.dtype, ds.ndim):  # what Stage 2 reads as numbers must be numbers
             check_finite(path, demo, f"obs/{key}", ds)
     _check_cols(path, demo, "obs/joint_state", g["obs/joint_state"], JOINT_STATE_DIM)
     if g["obs/time"].ndim != 1:
@@ -584,7 +620,7 @@ def _summary(path: Path, attrs: dict, stats: list[dict], obs: dict, masks: dict)
         "wrench_samples": int(sum(s["N"] for s in stats)),
         "obs": {key: shape for key, (shape, _dtype) in obs.items()},
         "cameras": sorted(
-            k.removesuffix("_rgb") for k, (shape, dt) in obs.items() if _is_image(dt, 1 + len(shape))
+            k.removesuffix("_rgb") for k, (shape, dt) in obs.items() if is_image(dt, 1 + len(shape))
         ),
         "events": {name: float(np.mean([s["events"].get(name, 0) for s in stats])) for name in event_names},
         "train": len(masks["train"]),

@@ -47,7 +47,8 @@ def dataset_files(data_dir: str | Path, tasks, files=None) -> list[Path]:
 
 def memory_event_frames(demo: h5py.Group, task: str, rate: float) -> np.ndarray:
     """Frame indices (at `rate`) of a stored demo's memory events (clicks, rounds, lifts); none if unrecorded."""
-    times = demo.get(f"event_times/{MEMORY_EVENT.get(task, '')}")
+    event = MEMORY_EVENT.get(task)  # a task fmvla does not simulate (robot data) has none
+    times = demo.get(f"event_times/{event}") if event else None
     return np.round(np.asarray(times[()] if times is not None else []) * rate).astype(int)
 
 

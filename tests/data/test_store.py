@@ -17,6 +17,7 @@ from fmvla.data.store import (
     record_failure,
     scan_parts,
     validate_dataset,
+    write_episodes,
     write_part,
 )
 from fmvla.tasks.episode import Episode
@@ -141,6 +142,20 @@ def test_split_is_deterministic(tmp_path, episodes):
         with h5py.File(out, "r") as f:
             masks.append((f["mask/train"][()].tolist(), f["mask/valid"][()].tolist()))
     assert masks[0] == masks[1] and len(masks[0][1]) == 2
+
+
+def test_write_episodes_keeps_names_and_masks(tmp_path, episodes):
+    names = [f"demo_{ep.seed}" for ep in episodes]
+    out = write_episodes(tmp_path / "w.hdf5", iter(episodes), root_attrs=ROOT_ATTRS, names=names,
+                         masks={"train": names[:3], "valid": names[3:]})
+    for name, ep in zip(names, episodes):
+        assert_episode_equal(read_episode(out, name), ep)
+    with h5py.File(out, "r") as f:
+        assert [n.decode() for n in f["mask/valid"][()]] == names[3:] and f["data"].attrs["num_demos"] == 5
+    with pytest.raises(ValueError, match=r"masks name demos that were not written: \['demo_99'\]"):
+        write_episodes(tmp_path / "bad.hdf5", episodes, root_attrs=ROOT_ATTRS, names=names,
+                       masks={"train": names, "valid": ["demo_99"]})
+    assert not (tmp_path / "bad.hdf5").exists() and not list(tmp_path.glob(".*tmp-*"))
 
 
 def test_merge_requires_root_attrs(tmp_path, episodes):
