@@ -44,7 +44,7 @@ lerobot-env: $(LEROBOT_STAMP) ## create .venv-lerobot: LeRobot's dataset code fo
 test: install lerobot-env ## run the whole test suite (real MuJoCo physics, real files, a real server; 273 tests, 14.6 min on 2 cores with only a nice-19 job beside, 22.6 min beside two training jobs)
 	$(PY) -m pytest -q
 
-test-fast: install ## the tests not marked slow
+test-fast: install lerobot-env ## the tests not marked slow
 	$(PY) -m pytest -q -m "not slow"
 
 lint: install ## ruff over the code

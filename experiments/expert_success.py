@@ -1,6 +1,7 @@
 """Measure a scripted expert's success rate over a range of seeds (the issue target: >= 98%).
 
     python experiments/expert_success.py --task buttons --episodes 100 --workers 2
+    python experiments/expert_success.py --task wipe --episodes 20 task.expert.grasp_height=[0.0,0.012]
 Prints the success rate, per-target breakdown, failure reasons, episode-length statistics and the
 peak wrist force (the largest contact force held over the env's force-limit window, and the largest
 single 100 Hz sample, both tool-weight tared and noise-free) against the env's protective force limit.
@@ -76,9 +77,10 @@ def main():
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed-start", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the task, e.g. task.expert.grasp_height=[0.0,0.012]")
     args = parser.parse_args()
 
-    env_kwargs, expert_cfg = task_env_and_expert_kwargs(args.task)
+    env_kwargs, expert_cfg = task_env_and_expert_kwargs(args.task, args.overrides)
     start = time.monotonic()
     with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn"), initializer=_init,
                              initargs=(args.task, env_kwargs, expert_cfg)) as pool:

@@ -65,6 +65,7 @@ def _serve(args) -> None:
 
 
 LEROBOT_COMMANDS = ("export-lerobot", "import-lerobot")
+IN_LEROBOT_ENV = "FMVLA_IN_LEROBOT_ENV"  # set in the re-run: it reports a broken LeRobot venv instead of re-running again
 
 
 def _export_lerobot(args) -> None:
@@ -92,7 +93,7 @@ def _in_lerobot_env(argv: list[str]) -> int:
               "run `make lerobot-env` (or set FMVLA_LEROBOT_PYTHON)", file=sys.stderr)
         return 2
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
-           "HF_HUB_OFFLINE": "1"}
+           "HF_HUB_OFFLINE": "1", IN_LEROBOT_ENV: "1"}
     return subprocess.run([str(python), "-m", "fmvla.cli", *argv], env=env).returncode
 
 
@@ -153,7 +154,7 @@ def main(argv=None) -> int:
     if args.command in LEROBOT_COMMANDS:
         from fmvla.data.lerobot import lerobot_here
 
-        if not lerobot_here():
+        if not lerobot_here() and not os.environ.get(IN_LEROBOT_ENV):
             return _in_lerobot_env(argv)
     if getattr(args, "demo", None) is not None and str(args.demo).isdigit():
         args.demo = int(args.demo)

@@ -16,13 +16,14 @@ def compose_config(config_name: str, overrides=()) -> DictConfig:
         return compose(config_name, overrides=list(overrides))
 
 
-def task_config(task: str) -> DictConfig:
-    """The `task` group entry of `task` (env kwargs, expert ranges, eval protocol)."""
-    return compose_config("generate", [f"task={task}"]).task
+def task_config(task: str, overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
+    """The `task` group entry of `task` (env kwargs, expert ranges, eval protocol), with Hydra overrides
+    such as "task.expert.dwell_s=[0.3,1.0]"."""
+    return compose_config("generate", [f"task={task}", *overrides]).task
 
 
-def task_env_and_expert_kwargs(task: str) -> tuple[dict, dict]:
-    cfg = task_config(task)
+def task_env_and_expert_kwargs(task: str, overrides: list[str] | tuple[str, ...] = ()) -> tuple[dict, dict]:
+    cfg = task_config(task, overrides)
     return OmegaConf.to_container(cfg.env, resolve=True), OmegaConf.to_container(cfg.expert, resolve=True)
 
 

@@ -37,6 +37,7 @@ expert:  # fmvla.tasks.wipe_expert.WipeExpertConfig
   stroke_speed: [0.05, 0.10]
   stroke_reach: [0.06, 0.07]
   press: [0.006, 0.012]
+  grasp_height: [0.016, 0.016]  # m of the grip site above the sponge centre when the gripper closes (top face: +0.022)
   transit_speed: 0.25
 
 eval:

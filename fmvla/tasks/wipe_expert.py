@@ -23,6 +23,7 @@ class WipeExpertConfig:
     stroke_speed: tuple[float, float] = (0.05, 0.10)  # m/s, one draw per stroke
     stroke_reach: tuple[float, float] = (0.06, 0.07)  # m from the bowl centre where a stroke turns
     press: tuple[float, float] = (0.006, 0.012)  # m the hand is commanded below the surface
+    grasp_height: tuple[float, float] = (0.016, 0.016)  # m of the grip site above the sponge's centre at the close
     transit_speed: float = 0.25
     rounds: int | None = None  # None: the instruction's N (tests: overcount)
     partial_last: bool = False  # tests: the last stroke turns back before the far rim zone
@@ -48,13 +49,16 @@ class WipeExpert(PhaseExpert):
         self.hold_target = hand_pos(env, "right")
         self.press = u(*cfg.press)
         self.reach = u(*cfg.stroke_reach)
+        # a fixed height draws nothing, so the demos of a seed stay the ones recorded before this option
+        lo, hi = cfg.grasp_height
+        self.grasp_height = lo if lo == hi else u(lo, hi)
         sponge = env.sponge_pos()
         above_sponge = sponge + (0.0, 0.0, 0.09)
         plan = [
             ("start", self._wait(self.seconds(*cfg.start_delay_s))),
             ("to_sponge", self._goto(above_sponge, tol=0.004)),
             # grasp the upper part: the sponge must stick out below the fingertips to wipe with it
-            ("descend", self._goto(sponge + (0.0, 0.0, 0.016), tol=0.003)),
+            ("descend", self._goto(sponge + (0.0, 0.0, self.grasp_height), tol=0.003)),
             ("close", self._set_grip(GRIP_CLOSE)),
             ("lift", self._goto(sponge + (0.0, 0.0, 0.12), tol=0.01)),
             ("to_bowl", self._goto_on_bowl(self.reach, clearance=0.05, tol=0.006)),

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from conftest import tiny_stage1_overrides
 
-from fmvla.data.lerobot import SIDECAR, lerobot_python
-from fmvla.data.store import read_episode, validate_dataset
+from fmvla.data.lerobot import SIDECAR, lerobot_python, stream_from_windows, wrench_windows
+from fmvla.data.store import DatasetError, read_episode, validate_dataset, write_episodes
 from fmvla.shapes import WRENCH_NAMES
 
 
@@ -40,12 +40,30 @@ def run_lerobot(python: Path, code: str, *args) -> str:
     return r.stdout
 
 
+def test_wrench_windows_round_trip_and_name_a_bad_clock():
+    stream = np.arange(5 * 4 + 1, dtype=np.float32)[:, None] * np.ones((1, 12), np.float32)  # T = 4 obs, S = 5
+    windows, tail = wrench_windows(stream, np.arange(4) * 5, 5)
+    assert windows.shape == (4, 5, 12) and tail.shape == (5, 12)
+    assert (windows[0] == 0).all()  # frame 0: its one sample, repeated
+    np.testing.assert_array_equal(windows[2, :, 0], [6, 7, 8, 9, 10])  # the 5 samples ending at obs 2 (sample 10)
+    back, index = stream_from_windows(windows, tail)
+    np.testing.assert_array_equal(back, stream)
+    np.testing.assert_array_equal(index, [0, 5, 10, 15])
+    one, none = wrench_windows(stream[:1], np.zeros(1, dtype=np.int64), 5)  # one frame, nothing after it
+    assert one.shape == (1, 5, 12) and none.shape == (0, 12)
+    np.testing.assert_array_equal(stream_from_windows(one)[0], stream[:1])
+    per_frame, _ = wrench_windows(stream[:4], np.arange(4), 1)  # S = 1: one sample a frame
+    np.testing.assert_array_equal(stream_from_windows(per_frame)[0], stream[:4])
+    with pytest.raises(DatasetError, match="demo_3 'wrench': obs 2 has sample 11, expected 10"):
+        wrench_windows(stream, np.array([0, 5, 11, 15]), 5, "demo_3 'wrench'")
+
+
 READ_WITH_LEROBOT = """
 import json, sys
 from fmvla.data.lerobot import require_lerobot
 ds = require_lerobot()("fmvla/test", root=sys.argv[1])
-frame = ds[int(sys.argv[2])]
-print(json.dumps({"episodes": ds.num_episodes, "frames": ds.num_frames, "fps": ds.fps, "task": frame["task"],
+frame, first = ds[int(sys.argv[2])], ds[0]
+print(json.dumps({"first_wrench": first["observation.wrench"].tolist(), "episodes": ds.num_episodes, "frames": ds.num_frames, "fps": ds.fps, "task": frame["task"],
                   "episode_index": int(frame["episode_index"]), "frame_index": int(frame["frame_index"]),
                   "lengths": [int(e["length"]) for e in ds.meta.episodes],
                   "shapes": {k: list(v.shape) for k, v in frame.items() if hasattr(v, "shape")},
@@ -90,7 +108,6 @@ def test_export_is_a_lerobot_v3_dataset_and_imports_back_exactly(tiny_rgb_datase
     feats = info["features"]
     assert feats["observation.wrench"]["shape"] == [5, 12] and feats["observation.effort"]["names"] == list(WRENCH_NAMES)
     assert feats["observation.images.head"]["dtype"] == "image" and feats["observation.images.head"]["shape"] == [64, 64, 3]
-    assert not [k for k in feats if k.startswith("observation.") and k.startswith("observation.sim")]
     assert {"sim.state", "sim.events.click", "sim.wrench_clean"} <= set(feats)
     stats = json.loads((out / "meta/stats.json").read_text())
     for key in ("action", "observation.state", "observation.wrench", "observation.effort"):
@@ -116,6 +133,8 @@ def test_export_is_a_lerobot_v3_dataset_and_imports_back_exactly(tiny_rgb_datase
     window = np.concatenate([second.wrench["right"], second.wrench["left"]], axis=1)[31:36]  # samples 7*5-4 .. 7*5
     np.testing.assert_array_equal(np.asarray(seen["wrench"], dtype=np.float32), window)
     np.testing.assert_array_equal(np.asarray(seen["effort"], dtype=np.float32), window[-1])
+    sample0 = np.concatenate([first.wrench["right"], first.wrench["left"]], axis=1)[0]
+    np.testing.assert_array_equal(np.asarray(seen["first_wrench"], dtype=np.float32), np.tile(sample0, (5, 1)))
 
     back = tmp_path / "back.hdf5"
     r = fmvla_cli("import-lerobot", str(out), "--out", str(back))
@@ -139,8 +158,19 @@ def test_video_export_decodes_back_to_the_frames(tiny_rgb_dataset, tmp_path):
         "observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist"]
     r = fmvla_cli("import-lerobot", str(out), "--out", str(back))
     assert r.returncode == 0, r.stderr[-4000:]
+    moving = own_closest = 0
     for i in range(3):
-        assert_same_episode(read_episode(tiny_rgb_dataset, i), read_episode(back, i), images_exact=False)
+        src, got = read_episode(tiny_rgb_dataset, i), read_episode(back, i)
+        assert_same_episode(src, got, images_exact=False)
+        for cam in ("head_rgb", "right_wrist_rgb", "left_wrist_rgb"):
+            a, b = src.obs[cam].astype(float), got.obs[cam].astype(float)
+            err = lambda x, y: np.abs(x - y).mean(axis=(1, 2, 3))  # noqa: E731
+            own, prev, nxt = err(a[1:-1], b[1:-1]), err(a[:-2], b[1:-1]), err(a[2:], b[1:-1])
+            # where the scene moves before and after a frame, its decoded frame is nearest to it, not a neighbour
+            busy = (err(a[1:-1], a[:-2]) > 1.5) & (err(a[2:], a[1:-1]) > 1.5)
+            moving += int(busy.sum())
+            own_closest += int(((own < prev) & (own < nxt))[busy].sum())
+    assert moving >= 10 and own_closest >= 0.95 * moving, (moving, own_closest)
 
 
 MAKE_FOREIGN = """
@@ -172,7 +202,7 @@ def test_a_lerobot_dataset_with_one_effort_vector_a_frame_trains_stage1(lerobot_
     run_lerobot(lerobot_py, MAKE_FOREIGN, foreign, 14)
     r = fmvla_cli("import-lerobot", str(foreign), "--out", str(out))
     assert r.returncode == 0, r.stderr[-4000:]
-    assert "only a per-frame wrench vector" in r.stderr and "10 Hz" in r.stderr
+    assert "read as both wrists' F/T wrench" in r.stderr and "(10 Hz)" in r.stderr
     summary = validate_dataset(out)
     assert (summary["task"], summary["wrench_freq"], summary["num_demos"]) == ("aloha", 10.0, 3)
     assert summary["train"] == 2 and summary["valid"] == 1  # no valid split named: valid_fraction
@@ -183,6 +213,16 @@ def test_a_lerobot_dataset_with_one_effort_vector_a_frame_trains_stage1(lerobot_
     cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(
         out, "data.steps_per_epoch=2", "trainer.max_steps=2", "model.decode_frames=16")], tmp_path / "stage1")
     assert Path(run_training(cfg)["last_checkpoint"]).is_file()
+
+    again, again_back = tmp_path / "again", tmp_path / "again.hdf5"  # robot data goes out again (no sim.* keys)
+    r = fmvla_cli("export-lerobot", str(out), "--out", str(again), "--quiet")
+    assert r.returncode == 0, r.stderr[-4000:]
+    assert not [k for k in json.loads((again / "meta/info.json").read_text())["features"] if k.startswith("sim.")]
+    assert fmvla_cli("import-lerobot", str(again), "--out", str(again_back)).returncode == 0
+    for i in range(3):
+        a, b = read_episode(out, i), read_episode(again_back, i)
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.wrench["right"], b.wrench["right"])
 
 
 def test_bad_lerobot_inputs_name_the_problem(lerobot_py, tmp_path):
@@ -198,3 +238,22 @@ def test_bad_lerobot_inputs_name_the_problem(lerobot_py, tmp_path):
     r = fmvla_cli("export-lerobot", str(tmp_path / "none.hdf5"), "--out", str(tmp_path / "o"),
                   env={"FMVLA_LEROBOT_PYTHON": str(tmp_path / "no-python")})
     assert r.returncode == 2 and "make lerobot-env" in r.stderr and "no-python" in r.stderr
+    r = fmvla_cli("export-lerobot", str(tmp_path / "none.hdf5"), "--out", str(tmp_path / "o"),
+                  env={"FMVLA_LEROBOT_PYTHON": sys.executable})  # a Python without LeRobot: one clear error, no loop
+    assert r.returncode == 2 and "lerobot-dataset 0.4.4" in r.stderr and "make lerobot-env" in r.stderr
+
+
+def test_a_failed_export_leaves_nothing_behind(tiny_dataset, tmp_path):
+    episodes = [read_episode(tiny_dataset[0], i) for i in range(3)]
+    episodes[2].events = {}  # the third demo lacks the first's event stream: the export stops there
+    with h5py.File(tiny_dataset[0], "r") as f:
+        root = {k: v for k, v in f["data"].attrs.items() if k not in ("total", "num_demos", "created", "fmvla_version")}
+    mixed = write_episodes(tmp_path / "mixed.hdf5", episodes, root_attrs=root, masks={"train": ["demo_0", "demo_1", "demo_2"]})
+    out = tmp_path / "mixed_lerobot"
+    r = fmvla_cli("export-lerobot", str(mixed), "--out", str(out), "--quiet")
+    assert r.returncode == 2 and "demo_2 has other keys or shapes than demo_0" in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mixed.hdf5"]  # no half dataset, no temp folder
+
+    (tmp_path / "notes").mkdir()
+    r = fmvla_cli("export-lerobot", str(tiny_dataset[0]), "--out", str(tmp_path / "notes"), "--overwrite", "--quiet")
+    assert r.returncode == 2 and "not a LeRobot dataset folder" in r.stderr and (tmp_path / "notes").is_dir()
