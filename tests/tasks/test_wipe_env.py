@@ -104,3 +104,19 @@ def test_round_starts_look_the_same_but_wrench_history_differs(wipe_kwargs):
     assert np.abs(fy0).max() < 5.0
     assert fy1.max() > 8.0 and fy1.min() < -8.0
     env.close()
+
+
+def test_expert_closes_at_its_grasp_height(wipe_env, wipe_kwargs):
+    from fmvla.tasks.expert_base import hand_pos
+
+    env_kwargs, expert_cfg = wipe_kwargs
+    heights = {}
+    for grasp in ((0.016, 0.016), (0.004, 0.004), (0.0, 0.012)):
+        wipe_env.reset(seed=5, target=1)
+        expert = make_expert("wipe", wipe_env, expert_rng(5), {**expert_cfg, "grasp_height": grasp})
+        while expert.phase_name != "close":
+            wipe_env.step(expert.act())
+        heights[grasp] = (float(hand_pos(wipe_env, "right")[2] - wipe_env.sponge_pos()[2]), expert.press, expert.grasp_height)
+    assert abs(heights[(0.016, 0.016)][0] - 0.016) < 0.003 and abs(heights[(0.004, 0.004)][0] - 0.004) < 0.003
+    assert heights[(0.016, 0.016)][1] == heights[(0.004, 0.004)][1]  # a fixed height draws nothing: same demo otherwise
+    assert 0.0 <= heights[(0.0, 0.012)][2] <= 0.012
