@@ -144,20 +144,33 @@ def test_export_is_a_lerobot_v3_dataset_and_imports_back_exactly(tiny_rgb_datase
     for name in order:
         assert_same_episode(read_episode(tiny_rgb_dataset, name), read_episode(back, name))
 
-    r = fmvla_cli("export-lerobot", str(tiny_rgb_dataset), "--out", str(out), "--quiet")
-    assert r.returncode == 2 and "exists" in r.stderr and str(out) in r.stderr
 
 
-def test_video_export_decodes_back_to_the_frames(tiny_rgb_dataset, tmp_path):
+IN_LEROBOT = """
+import json, sys, warnings
+from fmvla.data.lerobot import export_lerobot, import_lerobot
+from fmvla.data.store import DatasetError
+
+def attempt(call, *args, **kwargs):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            call(*args, **kwargs)
+            error = None
+        except (DatasetError, ValueError, FileExistsError) as e:
+            error = f"{type(e).__name__}: {e}"
+    return {"error": error, "warnings": [str(w.message) for w in caught]}
+"""
+
+
+def test_video_export_decodes_back_to_the_frames(tiny_rgb_dataset, lerobot_py, tmp_path):
     out, back = tmp_path / "video", tmp_path / "video.hdf5"
-    r = fmvla_cli("export-lerobot", str(tiny_rgb_dataset), "--out", str(out), "--images", "video", "--quiet")
-    assert r.returncode == 0, r.stderr[-4000:]
+    run_lerobot(lerobot_py, IN_LEROBOT + "export_lerobot(sys.argv[1], sys.argv[2], images='video', progress=False)\n"
+                "import_lerobot(sys.argv[2], sys.argv[3])", tiny_rgb_dataset, out, back)
     info = json.loads((out / "meta/info.json").read_text())
     assert info["features"]["observation.images.head"]["dtype"] == "video" and info["video_path"]
     assert sorted(p.parent.parent.name for p in (out / "videos").rglob("*.mp4")) == [
         "observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist"]
-    r = fmvla_cli("import-lerobot", str(out), "--out", str(back))
-    assert r.returncode == 0, r.stderr[-4000:]
     moving = own_closest = 0
     for i in range(3):
         src, got = read_episode(tiny_rgb_dataset, i), read_episode(back, i)
@@ -199,10 +212,14 @@ def test_a_lerobot_dataset_with_one_effort_vector_a_frame_trains_stage1(lerobot_
     from fmvla.training import run_training
 
     foreign, out = tmp_path / "foreign", tmp_path / "foreign.hdf5"
-    run_lerobot(lerobot_py, MAKE_FOREIGN, foreign, 14)
-    r = fmvla_cli("import-lerobot", str(foreign), "--out", str(out))
-    assert r.returncode == 0, r.stderr[-4000:]
-    assert "read as both wrists' F/T wrench" in r.stderr and "(10 Hz)" in r.stderr
+    again, again_back = tmp_path / "again", tmp_path / "again.hdf5"  # robot data goes out again (no sim.* keys)
+    seen = json.loads(run_lerobot(lerobot_py, MAKE_FOREIGN + IN_LEROBOT + """
+first = attempt(import_lerobot, sys.argv[1], sys.argv[3])
+again = attempt(export_lerobot, sys.argv[3], sys.argv[4], progress=False)
+back = attempt(import_lerobot, sys.argv[4], sys.argv[5])
+print(json.dumps([first, again, back]))""", foreign, 14, out, again, again_back).splitlines()[-1])
+    assert [step["error"] for step in seen] == [None, None, None], seen
+    assert any("read as both wrists' F/T wrench" in w and "(10 Hz)" in w for w in seen[0]["warnings"]), seen[0]
     summary = validate_dataset(out)
     assert (summary["task"], summary["wrench_freq"], summary["num_demos"]) == ("aloha", 10.0, 3)
     assert summary["train"] == 2 and summary["valid"] == 1  # no valid split named: valid_fraction
@@ -214,46 +231,44 @@ def test_a_lerobot_dataset_with_one_effort_vector_a_frame_trains_stage1(lerobot_
         out, "data.steps_per_epoch=2", "trainer.max_steps=2", "model.decode_frames=16")], tmp_path / "stage1")
     assert Path(run_training(cfg)["last_checkpoint"]).is_file()
 
-    again, again_back = tmp_path / "again", tmp_path / "again.hdf5"  # robot data goes out again (no sim.* keys)
-    r = fmvla_cli("export-lerobot", str(out), "--out", str(again), "--quiet")
-    assert r.returncode == 0, r.stderr[-4000:]
     assert not [k for k in json.loads((again / "meta/info.json").read_text())["features"] if k.startswith("sim.")]
-    assert fmvla_cli("import-lerobot", str(again), "--out", str(again_back)).returncode == 0
     for i in range(3):
         a, b = read_episode(out, i), read_episode(again_back, i)
         np.testing.assert_array_equal(a.actions, b.actions)
         np.testing.assert_array_equal(a.wrench["right"], b.wrench["right"])
 
 
-def test_bad_lerobot_inputs_name_the_problem(lerobot_py, tmp_path):
-    r = fmvla_cli("import-lerobot", str(tmp_path), "--out", str(tmp_path / "x.hdf5"))
-    assert r.returncode == 2 and "no meta/info.json" in r.stderr and str(tmp_path) in r.stderr
+def test_bad_inputs_name_the_problem_and_a_failed_export_leaves_nothing(tiny_dataset, lerobot_py, tmp_path):
+    episodes = [read_episode(tiny_dataset[0], i) for i in range(3)]
+    episodes[2].events = {}  # the third demo lacks the first's event stream: the export stops there
+    with h5py.File(tiny_dataset[0], "r") as f:
+        root = {k: v for k, v in f["data"].attrs.items() if k not in ("total", "num_demos", "created", "fmvla_version")}
+    work = tmp_path / "work"
+    write_episodes(work / "mixed.hdf5", episodes, root_attrs=root, masks={"train": ["demo_0", "demo_1", "demo_2"]})
+    (work / "notes").mkdir()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    seen = json.loads(run_lerobot(lerobot_py, MAKE_FOREIGN + IN_LEROBOT + """
+from pathlib import Path
+work, empty = Path(sys.argv[3]), Path(sys.argv[4])
+print(json.dumps({
+    "seven": attempt(import_lerobot, sys.argv[1], work / "seven.hdf5"),
+    "not_lerobot": attempt(import_lerobot, empty, work / "x.hdf5"),
+    "mixed": attempt(export_lerobot, work / "mixed.hdf5", work / "mixed_lerobot", progress=False),
+    "notes": attempt(export_lerobot, sys.argv[5], work / "notes", overwrite=True, progress=False),
+    "exists": attempt(export_lerobot, sys.argv[5], work / "notes", progress=False)}))""",
+        tmp_path / "seven", 7, work, empty, tiny_dataset[0]).splitlines()[-1])
+    assert "'action' has shape (7,), expected (14,)" in seen["seven"]["error"]
+    assert "no meta/info.json" in seen["not_lerobot"]["error"] and str(empty) in seen["not_lerobot"]["error"]
+    assert "demo_2 has other keys or shapes than demo_0" in seen["mixed"]["error"]
+    assert "not a LeRobot dataset folder" in seen["notes"]["error"] and "exists" in seen["exists"]["error"]
+    assert sorted(p.name for p in work.iterdir()) == ["mixed.hdf5", "notes"]  # no half dataset, no temp folder
 
-    seven = tmp_path / "seven"
-    run_lerobot(lerobot_py, MAKE_FOREIGN, seven, 7)
-    r = fmvla_cli("import-lerobot", str(seven), "--out", str(tmp_path / "seven.hdf5"))
-    assert r.returncode == 2 and "'action' has shape (7,), expected (14,)" in r.stderr
-    assert not (tmp_path / "seven.hdf5").exists()
-
+    r = fmvla_cli("import-lerobot", str(empty), "--out", str(tmp_path / "x.hdf5"))  # through the CLI: one line, rc 2
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "no meta/info.json" in r.stderr
     r = fmvla_cli("export-lerobot", str(tmp_path / "none.hdf5"), "--out", str(tmp_path / "o"),
                   env={"FMVLA_LEROBOT_PYTHON": str(tmp_path / "no-python")})
     assert r.returncode == 2 and "make lerobot-env" in r.stderr and "no-python" in r.stderr
     r = fmvla_cli("export-lerobot", str(tmp_path / "none.hdf5"), "--out", str(tmp_path / "o"),
                   env={"FMVLA_LEROBOT_PYTHON": sys.executable})  # a Python without LeRobot: one clear error, no loop
     assert r.returncode == 2 and "lerobot-dataset 0.4.4" in r.stderr and "make lerobot-env" in r.stderr
-
-
-def test_a_failed_export_leaves_nothing_behind(tiny_dataset, tmp_path):
-    episodes = [read_episode(tiny_dataset[0], i) for i in range(3)]
-    episodes[2].events = {}  # the third demo lacks the first's event stream: the export stops there
-    with h5py.File(tiny_dataset[0], "r") as f:
-        root = {k: v for k, v in f["data"].attrs.items() if k not in ("total", "num_demos", "created", "fmvla_version")}
-    mixed = write_episodes(tmp_path / "mixed.hdf5", episodes, root_attrs=root, masks={"train": ["demo_0", "demo_1", "demo_2"]})
-    out = tmp_path / "mixed_lerobot"
-    r = fmvla_cli("export-lerobot", str(mixed), "--out", str(out), "--quiet")
-    assert r.returncode == 2 and "demo_2 has other keys or shapes than demo_0" in r.stderr
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["mixed.hdf5"]  # no half dataset, no temp folder
-
-    (tmp_path / "notes").mkdir()
-    r = fmvla_cli("export-lerobot", str(tiny_dataset[0]), "--out", str(tmp_path / "notes"), "--overwrite", "--quiet")
-    assert r.returncode == 2 and "not a LeRobot dataset folder" in r.stderr and (tmp_path / "notes").is_dir()
