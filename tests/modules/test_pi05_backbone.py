@@ -345,3 +345,22 @@ def test_presets_come_from_yaml_and_have_the_paper_sizes():
         backbone_config({**sim.to_dict(), "vision": {**sim.to_dict()["vision"], "widht": 3}})
     with pytest.raises(FileNotFoundError, match="nope"):
         backbone_preset("nope")
+
+
+def test_fused_attention_equals_explicit_softmax_attention_with_fully_masked_rows():
+    from fmvla.modules.pi05.gemma import attention
+
+    def explicit(q, k, v, mask):  # the definition: softmax(q k^T / sqrt(D)) v, a row masked everywhere uniform
+        B, H, Lq, D = q.shape
+        k, v = (t.repeat_interleave(H // k.shape[1], dim=1) for t in (k, v))
+        logits = (q @ k.transpose(-1, -2) * D**-0.5).masked_fill(~mask[:, None], torch.finfo(q.dtype).min)
+        return (torch.softmax(logits, dim=-1) @ v).transpose(1, 2).reshape(B, Lq, H * D)
+
+    torch.manual_seed(0)
+    for heads, kv, lq, lk in ((4, 1, 7, 7), (4, 2, 5, 9), (2, 2, 6, 6)):
+        q, k, v = torch.randn(3, heads, lq, 8), torch.randn(3, kv, lk, 8), torch.randn(3, kv, lk, 8)
+        mask = torch.rand(3, lq, lk) > 0.4
+        mask[0, 1] = False  # a query that may attend nowhere (a padded token)
+        out = attention(q, k, v, mask)
+        assert out.shape == (3, lq, heads * 8) and torch.isfinite(out).all()
+        torch.testing.assert_close(out, explicit(q, k, v, mask), atol=1e-5, rtol=1e-5)

@@ -115,21 +115,23 @@ def apply_rotary(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
 
 
 def attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
-    """Multi-query attention with float32 logits and softmax.
+    """Multi-query attention through torch's fused scaled_dot_product_attention: on a GPU its kernels
+    need not keep the (L, L) float32 logits per layer for the backward pass, which the explicit matmul +
+    softmax did; on one CPU thread the speed is the same (experiments/README.md).
 
     q (B, H, Lq, D); k, v (B, KV, Lk, D) with H a multiple of KV (query head h reads kv head h // (H / KV));
     mask (B, Lq, Lk) bool, True = may attend. Fully masked rows get a uniform (finite) distribution.
     Returns (B, Lq, H * D).
     """
     B, H, Lq, D = q.shape
-    groups = H // k.shape[1]
-    k = k.repeat_interleave(groups, dim=1)
-    v = v.repeat_interleave(groups, dim=1)
-    logits = torch.matmul(q.float(), k.float().transpose(-1, -2)) * D**-0.5
-    # under autocast the matmul may come back in bf16: fill with that dtype's minimum, not float32's
-    logits = logits.masked_fill(~mask[:, None], torch.finfo(logits.dtype).min)
-    probs = torch.softmax(logits, dim=-1).to(v.dtype)
-    return torch.matmul(probs, v).transpose(1, 2).reshape(B, Lq, H * D)
+    # rows that may attend nowhere (padding) would come out NaN: let them see every key with equal
+    # logits (a zero query), the uniform distribution; no branch, so no host sync on a GPU
+    nowhere = ~mask.any(dim=-1, keepdim=True)  # (B, Lq, 1)
+    mask = mask | nowhere
+    q = q.masked_fill(nowhere[:, None], 0.0)
+    out = F.scaled_dot_product_attention(q, k.to(q.dtype), v.to(q.dtype), attn_mask=mask[:, None],
+                                         enable_gqa=H != k.shape[1])
+    return out.transpose(1, 2).reshape(B, Lq, H * D)
 
 
 class StreamLayer(nn.Module):
