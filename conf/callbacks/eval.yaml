@@ -16,6 +16,6 @@ evaluation:
   trials: null  # {target: count}; null: the task's full protocol (18 trials)
   execute_steps: 10
   workers: 2
-  videos: 0  # per evaluation: the first N trials get a video + wrench plot in <run>/eval_step<N>/
+  videos: 2  # per evaluation: the first N trials get a video + wrench plot in <run>/eval_step<N>/ (and in wandb)
   max_episode_s: null  # null: the task's horizon_s
   device: cpu

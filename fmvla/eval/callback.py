@@ -3,7 +3,8 @@
 Every `every_n_steps` training steps the current weights go to a temporary checkpoint, `evaluate`
 rolls it out into <run>/eval_step<N>/, and `eval/success_rate` is logged: into the callback metrics
 (so `ModelCheckpoint(monitor="eval/success_rate", mode="max")` keeps the best policy by success,
-not by loss) and to every logger at that step.
+not by loss) and to every logger at that step; a wandb logger also gets the trial table, the videos and
+the wrench plots (fmvla.eval.wandb_log).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import lightning as L
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.loggers import WandbLogger
 
 
 class EvaluationCallback(Callback):
@@ -25,6 +27,7 @@ class EvaluationCallback(Callback):
                          "device": device}
         self._last_step = -1
         self.last_metrics: dict | None = None
+        self.last_out_dir: Path | None = None
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch,
                            batch_idx: int) -> None:
@@ -42,7 +45,7 @@ class EvaluationCallback(Callback):
         """Save (all ranks take part), evaluate on rank 0, share the rate so every rank's checkpoint agrees."""
         from fmvla.eval.runner import evaluate
 
-        out_dir = Path(trainer.default_root_dir) / f"eval_step{step}"
+        out_dir = self.last_out_dir = Path(trainer.default_root_dir) / f"eval_step{step}"
         ckpt = out_dir / ".policy.ckpt"
         # a full save, not weights_only: only then do callbacks' on_save_checkpoint hooks run, and a weight
         # EMA (callbacks.weight_ema) puts the averaged weights, the ones best.ckpt keeps, into the file
@@ -62,5 +65,12 @@ class EvaluationCallback(Callback):
         m = self.last_metrics
         scalars = {"eval/success_rate": m["success_rate"], "eval/mean_episode_s": m["mean_episode_s"],
                    **{f"eval/success_rate_target_{t}": v["success_rate"] for t, v in m["by_target"].items()}}
+        media = None
         for logger in trainer.loggers:
-            logger.log_metrics(scalars, step=step)
+            if isinstance(logger, WandbLogger):
+                from fmvla.eval.wandb_log import evaluation_media
+
+                media = media or evaluation_media(self.last_out_dir)
+                logger.log_metrics({**scalars, **media}, step=step)
+            else:
+                logger.log_metrics(scalars, step=step)

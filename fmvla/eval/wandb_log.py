@@ -1,8 +1,9 @@
-"""An evaluation as a wandb run (offline by default): its scalars, the trial table, videos and wrench plots.
+"""An evaluation in wandb (offline by default): its scalars, the trial table, videos and wrench plots.
 
-`eval.py` and the after-training evaluation of every Stage-2 run (fmvla.eval.after_training) log the same
-way, into <eval out_dir>/wandb (`wandb sync <out_dir>/wandb/offline-run-*` uploads it later), grouped with
-the training run so one project view holds both.
+`eval.py` and the after-training evaluation of every Stage-2 run (fmvla.eval.after_training) log it as a
+run of its own, into <eval out_dir>/wandb (`wandb sync <out_dir>/wandb/offline-run-*` uploads it later),
+grouped with the training run so one project view holds both; the in-training evaluation
+(fmvla.eval.callback) logs the same media into the training run, at its step.
 """
 
 from __future__ import annotations
@@ -19,22 +20,30 @@ def _media(wandb, out_dir: Path, records: list[dict]) -> dict:
     return {**({"eval/videos": videos} if videos else {}), **({"eval/wrench": plots} if plots else {})}
 
 
-def log_to_wandb(metrics: dict, out_dir: Path, group: str | None, settings: dict) -> None:
+def evaluation_media(out_dir: Path) -> dict:
+    """An evaluation folder's trial table, videos and wrench plots, as wandb objects to log."""
     import wandb
 
     from fmvla.eval.runner import TRIALS_FILE
 
     records = [json.loads(line) for line in (out_dir / TRIALS_FILE).read_text().splitlines() if line.strip()]
-    # a new run even when the training run of this process is still open (reinit), offline as every fmvla run
-    run = wandb.init(mode="offline", dir=str(out_dir), project="fmvla", job_type="eval", group=group, reinit="create_new",
-                     name=f"eval_{group or metrics['row']}", config={**settings, "checkpoint": metrics["checkpoint"]})
     columns = ["seed", "target", "success", "reason", "duration_s", "steps", "events"]
     table = wandb.Table(columns=columns, data=[[r[c] if c != "events" else json.dumps(r[c]) for c in columns]
                                                for r in records])
+    return {"eval/trials_table": table, **_media(wandb, out_dir, records)}
+
+
+def log_to_wandb(metrics: dict, out_dir: Path, group: str | None, settings: dict) -> None:
+    import wandb
+
+    media = evaluation_media(out_dir)
+    # a new run even when the training run of this process is still open (reinit), offline as every fmvla run
+    run = wandb.init(mode="offline", dir=str(out_dir), project="fmvla", job_type="eval", group=group, reinit="create_new",
+                     name=f"eval_{group or metrics['row']}", config={**settings, "checkpoint": metrics["checkpoint"]})
     scalars = {"eval/success_rate": metrics["success_rate"], "eval/successes": metrics["successes"],
                "eval/trials": metrics["trials"], "eval/mean_episode_s": metrics["mean_episode_s"],
                **{f"eval/success_rate/target_{t}": v["success_rate"] for t, v in metrics["by_target"].items()}}
-    run.log({**scalars, "eval/trials_table": table, **_media(wandb, out_dir, records)})
+    run.log({**scalars, **media})
     run.summary.update({**scalars, "failure_reasons": metrics["failure_reasons"]})
     run.finish()
 

@@ -174,8 +174,8 @@ def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, 
 
     cfg = stage2_config("fm_vla", tiny_dataset[0], tmp_path, "callbacks=eval", "callbacks.evaluation.every_n_steps=2",
                         "callbacks.evaluation.trials={1: 1}", "callbacks.evaluation.workers=1",
-                        "callbacks.evaluation.max_episode_s=2", "trainer.max_steps=2", "data.steps_per_epoch=2",
-                        vaes=tiny_vae_checkpoints)
+                        "callbacks.evaluation.max_episode_s=2", "callbacks.evaluation.videos=1", "trainer.max_steps=2",
+                        "data.steps_per_epoch=2", "logger=default", vaes=tiny_vae_checkpoints)
     assert cfg.callbacks.model_checkpoint.monitor == "eval/success_rate" and cfg.callbacks.model_checkpoint.mode == "max"
     result = run_training(cfg)
     assert 0.0 <= result["metrics"]["eval/success_rate"] <= 1.0
@@ -190,6 +190,11 @@ def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, 
     with open(log) as fh:
         rows = [r for r in csv.DictReader(fh) if r.get("eval/success_rate")]
     assert rows and float(rows[0]["eval/success_rate"]) == result["metrics"]["eval/success_rate"]
+    # the training run's own wandb record holds the in-training evaluation's table, video and wrench plot
+    (run,) = (tmp_path / "wandb").glob("offline-run-*")
+    media = run / "files" / "media"
+    assert list((media / "table" / "eval").glob("trials_table_*.table.json"))
+    assert list((media / "videos" / "eval").glob("videos_*.mp4")) and list((media / "images" / "eval").glob("wrench_*.png"))
 
 
 def test_evaluate_run_follows_the_evaluation_block(tmp_path, monkeypatch):
