@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fmvla.eval.runner import eval_env_kwargs  # noqa: E402
+from fmvla.eval.runner import eval_env_kwargs, task_protocol  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
 from fmvla.tasks.expert_base import hand_pos  # noqa: E402
 from fmvla.tasks.registry import make_env, make_expert  # noqa: E402
@@ -100,7 +100,8 @@ def main(argv=None) -> None:
     policy = load_policy(args.ckpt)
     if policy.task not in ("wipe", "cups"):
         raise SystemExit(f"{args.ckpt}: task {policy.task!r}; these diagnostics are for the grasping tasks")
-    env = make_env(policy.task, **eval_env_kwargs(policy, {}, 0, args.max_episode_s))
+    # the env the policy was trained and is evaluated on (cups: the uncovered block in its observation)
+    env = make_env(policy.task, **eval_env_kwargs(policy, task_protocol(policy)[0], 0, args.max_episode_s))
     seeds = [int(s) for s in args.seeds.split(",")]
     if args.mode == "rollout":
         for seed in seeds:

@@ -108,7 +108,7 @@ def run_name(meta: dict) -> str | None:
     return (meta.get("run_config") or {}).get("name")
 
 
-def _task_protocol(policy) -> tuple[dict, dict]:
+def task_protocol(policy) -> tuple[dict, dict]:
     """(env kwargs, eval protocol) of the task the policy was trained on; the repo's task config fills gaps."""
     from omegaconf import OmegaConf
 
@@ -139,7 +139,7 @@ def _facts(checkpoint: Path) -> dict:
     from fmvla.policy.runtime import load_policy
 
     policy = load_policy(checkpoint, "cpu")
-    env_kwargs, protocol = _task_protocol(policy)
+    env_kwargs, protocol = task_protocol(policy)
     memory = policy.model.memory
     return {"policy": policy, "task": policy.task, "env_kwargs": env_kwargs, "protocol": protocol,
             "horizon": int(policy.cfg.horizon), "memory": policy.cfg.memory.name,
