@@ -6,9 +6,13 @@
   sensitivity  drive the env with the scripted expert to the start of one of its phases, move the target
                by +-2 cm in the policy's input only, and compare the sum of the next 10 predicted x / y
                actions: d(sum)/d(target) per m. The expert steps `offset / 0.05` per step, about 20 per m.
+  takeover     drive the env with the expert to the start of one of its phases, then let the policy act:
+               per replan the hand's offset from the target, the gripper opening and how many steps ahead
+               the predicted chunk first closes; splits "cannot get there" from "closes in the wrong place".
 
   python experiments/grasp_diagnostics.py rollout --ckpt <best.ckpt> --seeds 1000000,1000001
   python experiments/grasp_diagnostics.py sensitivity --ckpt <best.ckpt> --phase descend
+  python experiments/grasp_diagnostics.py takeover --ckpt <best.ckpt> --phase descend --seeds 1000000,1000001
 """
 
 from __future__ import annotations
@@ -63,14 +67,7 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
 
 
 def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list[float]:
-    obs = env.reset(seed=seed, target=_first_target(policy.task))
-    expert = make_expert(policy.task, env, expert_rng(seed))
-    policy.reset()
-    while expert.phase_name != phase:
-        if env.timestep > env.horizon:
-            raise SystemExit(f"seed {seed}: the expert never reached phase {phase!r}")
-        policy.observe(obs)
-        obs, *_ = env.step(expert.act())
+    obs = _drive_expert_to(policy, env, seed, phase)
     noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=torch.Generator().manual_seed(0))
     history = (list(policy._states), list(policy._frames))
     gains = []
@@ -86,14 +83,48 @@ def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list
     return gains
 
 
+def _drive_expert_to(policy, env, seed: int, phase: str):
+    obs = env.reset(seed=seed, target=_first_target(policy.task))
+    expert = make_expert(policy.task, env, expert_rng(seed))
+    policy.reset()
+    while expert.phase_name != phase:
+        if env.timestep > env.horizon:
+            raise SystemExit(f"seed {seed}: the expert never reached phase {phase!r}")
+        policy.observe(obs)
+        obs, *_ = env.step(expert.act())
+    return obs
+
+
+def takeover(policy, env, seed: int, phase: str, execute_steps: int, max_steps: int = 200) -> list[str]:
+    obs = _drive_expert_to(policy, env, seed, phase)
+    torch.manual_seed(seed)
+    lines = [f"seed {seed}: policy takes over at {env.episode_time:.2f} s ({phase})"]
+    done, steps = False, 0
+    while not done and steps < max_steps:
+        chunk = policy.act(obs)
+        closes = np.flatnonzero(chunk[:, RIGHT_GRIPPER] > 0)
+        offset = 100 * (hand_pos(env, "right") - _target_pos(env, obs))
+        lines.append(f"  t+{steps:3d}: offset cm {np.round(offset, 1)}, opening {obs['joint_state'][RIGHT_OPENING]:.2f}, "
+                     f"chunk closes {'never' if not len(closes) else f'in {closes[0]} steps'}")
+        for k, row in enumerate(chunk[:execute_steps]):
+            obs, _, done, _ = env.step(policy.env_action(row, obs))
+            steps += 1
+            if done:
+                break
+            if k < execute_steps - 1:
+                policy.observe(obs)
+    lines.append(f"  end: {env.outcome} ({env.failure_detail()}) at {env.episode_time:.2f} s")
+    return lines
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=["rollout", "sensitivity"])
+    ap.add_argument("mode", choices=["rollout", "sensitivity", "takeover"])
     ap.add_argument("--ckpt", required=True, help="a Stage-2 checkpoint of wipe or cups")
     ap.add_argument("--seeds", default="1000000,1000001,1000002,1000003,1000004")
     ap.add_argument("--execute-steps", type=int, default=10)
     ap.add_argument("--max-episode-s", type=float, default=15.0)
-    ap.add_argument("--phase", default="descend", help="the expert phase to probe at (sensitivity)")
+    ap.add_argument("--phase", default="descend", help="the expert phase to probe at or take over from")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
@@ -109,6 +140,9 @@ def main(argv=None) -> None:
             dist = np.hypot(r["log"][:, 1], r["log"][:, 2])
             print(f"seed {seed}: {r['outcome']} ({r['detail']}); closest x-y approach {100 * dist.min():.1f} cm; "
                   f"first close {r['first_close']}")
+    elif args.mode == "takeover":
+        for seed in seeds:
+            print("\n".join(takeover(policy, env, seed, args.phase, args.execute_steps)))
     else:
         gains = []
         for seed in seeds:
