@@ -324,6 +324,11 @@ def _mask_array(names: list[str]) -> np.ndarray:
     return np.array([nm.encode() for nm in names], dtype="S") if names else np.zeros(0, dtype="S8")
 
 
+def _write_masks(f: h5py.File, train: list[str], valid: list[str]) -> None:
+    f.create_dataset("mask/train", data=_mask_array(train))
+    f.create_dataset("mask/valid", data=_mask_array(valid))
+
+
 def _check_root_attrs(out_path: Path, root_attrs: dict) -> None:
     missing = [k for k in ROOT_REQUIRED if k not in root_attrs]
     if missing:
@@ -382,9 +387,7 @@ def merge_parts(
             data = f.create_group("data")
             total = _copy_parts(data, [Path(p) for p in part_paths], str(root_attrs["task"]))
             _write_root_attrs(data, root_attrs, total, len(part_paths))
-            train, valid = split_demos(demo_names(data), valid_fraction, split_seed)
-            f.create_dataset("mask/train", data=_mask_array(train))
-            f.create_dataset("mask/valid", data=_mask_array(valid))
+            _write_masks(f, *split_demos(demo_names(data), valid_fraction, split_seed))
     return out_path
 
 
@@ -418,8 +421,7 @@ def write_episodes(out_path, episodes, *, root_attrs: dict, names: list[str] | N
                 if unknown:
                     raise ValueError(f"{out_path}: masks name demos that were not written: {unknown[:5]}")
                 train, valid = list(masks.get("train", [])), list(masks.get("valid", []))
-            f.create_dataset("mask/train", data=_mask_array(train))
-            f.create_dataset("mask/valid", data=_mask_array(valid))
+            _write_masks(f, train, valid)
     return out_path
 
 
