@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from fmvla.shapes import ACTION_POS_DIMS, POS_SCALE
+
 ACTION_REPRS = ("delta", "chunk_relative")
-POS_SCALE = 0.05  # m of OSC goal displacement per unit of a position action (the env's OSC_POSE scaling)
-POS_DIMS = (slice(0, 3), slice(7, 10))  # per arm [dx, dy, dz, drx, dry, drz, gripper], right arm first
+POS_DIMS = ACTION_POS_DIMS
 HAND_POS = (slice(0, 3), slice(7, 10))  # the hands' positions in eef_pose [right pos, quat, left pos, quat]
 
 

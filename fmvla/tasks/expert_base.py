@@ -12,10 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import robosuite.utils.transform_utils as T
 
-from fmvla.shapes import ACTION_DIM
+from fmvla.shapes import ACTION_DIM, POS_SCALE, ROT_SCALE
 
-POS_SCALE = 0.05  # m per unit of action (robosuite OSC_POSE default output range)
-ROT_SCALE = 0.5  # rad per unit of action
 GRIP_OPEN, GRIP_CLOSE = -1.0, 1.0
 DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # gripper pointing at the table
 
@@ -82,6 +80,11 @@ class PhaseExpert:
     @property
     def phase_name(self) -> str:
         return self.plan[min(self.phase, len(self.plan) - 1)][0]
+
+    @property
+    def finished(self) -> bool:
+        """Every phase done: the expert only holds still now, for the env's end-of-episode rule."""
+        return self.phase >= len(self.plan)
 
     def act(self) -> np.ndarray:
         while self.phase < len(self.plan):

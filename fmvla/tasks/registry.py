@@ -39,6 +39,11 @@ def make_env(task: str, **env_kwargs):
     return env_class(task)(**env_kwargs)
 
 
+# keys of a task's `expert` config section that configure how its demos are executed, not the expert
+ROLLOUT_KEYS = ("action_noise",)
+
+
 def make_expert(task: str, env, rng: np.random.Generator, config: dict | None = None):
-    """The task's scripted expert for the episode the env was just reset to."""
+    """The task's scripted expert for the episode the env was just reset to (`ROLLOUT_KEYS` ignored)."""
+    config = {k: v for k, v in (config or {}).items() if k not in ROLLOUT_KEYS}
     return _load(_lookup(task)[1])(env, rng, config)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
 
 from fmvla.shapes import ARMS
 from fmvla.tasks.base import BimanualWrenchEnv
+from fmvla.tasks.demo_noise import ActionNoise, ActionNoiseConfig, noise_rng
 from fmvla.tasks.episode import Episode
 from fmvla.tasks.registry import make_expert
 
@@ -28,8 +30,12 @@ def record_episode(
     env_kwargs: dict,
     target: int | None = None,
     on_reset: Callable[[], None] | None = None,
+    execute: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Episode:
-    """Reset to `seed`, step `act(obs)` until the env ends the episode, return the full record."""
+    """Reset to `seed`, step `act(obs)` until the env ends the episode, return the full record.
+
+    `execute` maps the recorded action to the one the robot executes (DART noise); by default they are
+    the same."""
     obs = env.reset(seed=seed, target=target)
     if on_reset is not None:
         on_reset()
@@ -47,7 +53,7 @@ def record_episode(
             events[name].append(count)
         action = np.asarray(act(obs), dtype=np.float32)
         actions.append(action)
-        obs, _, done, info = env.step(action)
+        obs, _, done, info = env.step(action if execute is None else execute(action))
     success, reason = env.outcome if env.outcome else (False, "not finished")
     return Episode(
         task=task,
@@ -73,13 +79,21 @@ def record_episode(
 
 def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert_config: dict | None = None,
                           target: int | None = None) -> Episode:
+    """One expert demo. `expert_config["action_noise"]` (an `ActionNoiseConfig` mapping), if given,
+    perturbs what is executed and not what is recorded, until the expert's last phase is done (the
+    episode ends only once the robot stands still); the rest configures the task's expert."""
+    expert_config = dict(expert_config or {})
+    noise_config = ActionNoiseConfig.from_dict(expert_config.pop("action_noise", None))
     holder = {}
 
     def start_expert():
         holder["expert"] = make_expert(task, env, expert_rng(seed), expert_config)
+        holder["noise"] = ActionNoise(noise_config, env.control_freq, noise_rng(seed))
 
     episode = record_episode(env, lambda obs: holder["expert"].act(), task=task, seed=seed, env_kwargs=env_kwargs,
-                             target=target, on_reset=start_expert)
+                             target=target, on_reset=start_expert, execute=lambda a: a if holder["expert"].finished else holder["noise"].executed(a))
     episode.info["expert"] = holder["expert"].describe()
+    if noise_config.std > 0:
+        episode.info["action_noise"] = dataclasses.asdict(noise_config)
     episode.info["phases"] = holder["expert"].phase_log
     return episode

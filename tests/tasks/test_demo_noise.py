@@ -1,0 +1,65 @@
+"""DART demos: the executed position commands are perturbed in bursts, the recorded ones stay the expert's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmvla.tasks.demo_noise import ActionNoise, ActionNoiseConfig
+from fmvla.tasks.rollout import record_expert_episode
+
+
+def test_perturbation_has_its_configured_std_correlation_and_duty():
+    cfg = ActionNoiseConfig(std=0.1, corr_s=0.5, duty=0.4, burst_s=1.0)
+    noise = ActionNoise(cfg, control_freq=20, rng=np.random.default_rng(0))
+    action = np.full(14, 0.3, dtype=np.float32)
+    perturbations = np.stack([noise.executed(action) - action for _ in range(40000)])
+    on = np.abs(perturbations).sum(axis=1) > 0
+    assert abs(on.mean() - 0.4) < 0.05
+    pos = perturbations[on][:, [0, 1, 2, 7, 8, 9]]
+    assert abs(pos.std() - 0.1) < 0.015
+    runs = perturbations[1:][on[1:] & on[:-1], 0], perturbations[:-1][on[1:] & on[:-1], 0]
+    assert abs(np.corrcoef(*runs)[0, 1] - np.exp(-1 / 10)) < 0.03  # corr_s x control_freq = 10 steps
+    untouched = [3, 4, 5, 6, 10, 11, 12, 13]  # rotations and grippers
+    assert np.all(perturbations[:, untouched] == 0)
+
+
+def test_no_noise_returns_the_action_itself():
+    noise = ActionNoise(ActionNoiseConfig(), control_freq=20, rng=np.random.default_rng(0))
+    action = np.ones(14, dtype=np.float32)
+    assert noise.executed(action) is action
+
+
+@pytest.mark.parametrize("bad", [{"std": -0.1}, {"duty": 0.0}, {"burst_s": 0.0}, {"arms": ["middle"]}, {"sdt": 0.1}])
+def test_bad_noise_config_names_the_field(bad):
+    with pytest.raises(ValueError, match="expert.action_noise"):
+        ActionNoiseConfig.from_dict(bad)
+
+
+def _replay(env, episode):
+    """The recorded actions executed open loop from the episode's reset: the hand positions seen (until
+    the replay's episode ends)."""
+    env.reset(seed=episode.seed, target=episode.target)
+    seen, done = [], False
+    for action in episode.actions:
+        seen.append(env.eef_pose()[0:3].copy())
+        if done:
+            break
+        _, _, done, _ = env.step(action)
+    return np.stack(seen)
+
+
+@pytest.mark.parametrize("std", [0.0, 0.15])
+def test_demo_records_the_experts_commands_not_the_perturbed_ones(buttons_env, buttons_env_kwargs, std):
+    noise = {"std": std, "corr_s": 0.5, "duty": 0.5, "burst_s": 1.0}
+    episode = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs,
+                                    expert_config={"action_noise": noise}, target=1)
+    assert episode.success or std > 0, episode.failure_reason  # a perturbation may press a button once more
+    assert ("action_noise" in episode.info) == (std > 0)
+    recorded = episode.obs["eef_pose"][:, 0:3]
+    replayed = _replay(buttons_env, episode)
+    offset = np.linalg.norm(replayed - recorded[: len(replayed)], axis=1).max()
+    if std == 0:
+        assert offset < 1e-9  # what was recorded is what ran: a replay retraces it exactly
+    else:
+        assert offset > 0.01  # what ran was perturbed: the clean commands alone go elsewhere
