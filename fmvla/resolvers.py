@@ -3,6 +3,7 @@ this, so every way of composing a config has them):
 
   ${fmvla.job_dir:${hydra.job.override_dirname},${hydra.job.num}}   a sweep job's folder name
   ${fmvla.wandb_group:${hydra:mode},${hydra:sweep.dir},${name}}      a run's wandb group
+  ${fmvla.tokenizer_vocab:${..tokenizer}}                            the sim backbone's vocabulary size
 
 Light on purpose (no torch): Hydra callbacks and launcher workers import it before any job runs.
 """
@@ -10,9 +11,12 @@ Light on purpose (no torch): Hydra callbacks and launcher workers import it befo
 from __future__ import annotations
 
 import hashlib
+import pathlib
 import re
 
 from omegaconf import OmegaConf
+
+from fmvla.vocab import BYTE_VOCAB, WORD_VOCAB
 
 MAX_DIRNAME = 128  # well under NAME_MAX (255); longer names keep a prefix plus a hash of the whole
 
@@ -45,5 +49,21 @@ def wandb_group(mode, sweep_dir, run_name) -> str:
     return sweep_wandb_group(sweep_dir) if str(mode).endswith("MULTIRUN") else str(run_name)
 
 
+def tokenizer_vocab(tokenizer) -> int:
+    """The vocabulary size backbone.tokenizer needs: null = bytes, "words" = bytes + the sim tasks' words, or a
+    local SentencePiece model file, whose own size it is."""
+    if tokenizer is None or str(tokenizer) in ("null", "None", "bytes"):
+        return BYTE_VOCAB
+    if str(tokenizer) == "words":
+        return WORD_VOCAB
+    path = pathlib.Path(str(tokenizer)).expanduser()
+    if not path.is_file():
+        raise ValueError(f"backbone.tokenizer={tokenizer!r}: not null, 'words' or an existing SentencePiece model file")
+    import sentencepiece  # light, and only needed for this branch
+
+    return int(sentencepiece.SentencePieceProcessor(model_file=str(path)).get_piece_size())
+
+
 OmegaConf.register_new_resolver("fmvla.job_dir", job_dirname, replace=True)
 OmegaConf.register_new_resolver("fmvla.wandb_group", wandb_group, replace=True)
+OmegaConf.register_new_resolver("fmvla.tokenizer_vocab", tokenizer_vocab, replace=True)

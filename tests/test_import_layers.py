@@ -1,7 +1,7 @@
 """The package's layers import downward only, and no module reaches into another's private names.
 
 Layers, lowest first (a module may import its own layer and the ones below):
-  helpers (utils, paths, config) < tasks < data < modules (models) < policy < viz < serve, gym_envs
+  helpers (utils, paths, config, shapes, vocab) < tasks < data < modules (models) < policy < viz < serve, gym_envs
   < eval < lit < training < sweep < reports (eval.table) < entry points (cli, entry, quickstart).
 The robot side (policy, serve) therefore never loads Lightning, and the simulator side (tasks) never
 loads the datasets built on it.
@@ -19,6 +19,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parent.parent / "fmvla"
 LAYERS = {
     "fmvla": 0, "fmvla.utils": 0, "fmvla.paths": 0, "fmvla.config": 0, "fmvla.resolvers": 0, "fmvla.shapes": 0,
+    "fmvla.vocab": 0,
     "fmvla.tasks": 1,
     "fmvla.data": 2,
     "fmvla.modules": 3,

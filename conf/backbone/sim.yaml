@@ -18,7 +18,7 @@ lm:  # PaliGemma's Gemma (the prefix stream)
   mlp_dim: 256
   rms_eps: 1.0e-6
   rope_theta: 10000.0
-  vocab_size: 259  # fmvla.modules.pi05.tokenizer.ByteTokenizer: 256 bytes + pad/bos/eos
+  vocab_size: ${fmvla.tokenizer_vocab:${..tokenizer}}  # bytes: 256 + pad/bos/eos = 259; words: 259 + the sim tasks' words
 expert:  # the action expert (the suffix stream): same depth/heads/kv_heads/head_dim as lm, own width
   width: 96
   depth: 4
@@ -33,7 +33,7 @@ expert:  # the action expert (the suffix stream): same depth/heads/kv_heads/head
 # how the backbone starts and trains (fmvla/policy/pretrained.py): the sim preset trains from scratch
 pretrained: null
 pretrained_expected: false
-tokenizer: null  # the byte tokenizer (vocab_size 259 above)
+tokenizer: null  # null: the byte tokenizer; words: bytes + one token per word of the sim instructions (~5x shorter prompts)
 freeze_vision: false
 train_expert_only: false
 gradient_checkpointing: false  # recompute the joint transformer's layers in the backward pass: less activation memory, more compute

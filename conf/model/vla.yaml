@@ -5,7 +5,7 @@ policy:
   cameras: ${obs.cameras}
   image_dropout: ${obs.image_dropout}
   state_bins: 256
-  state_tokens: embedding  # embedding: a token per discretised state dim; text: spelled in the prompt (pi0.5)
+  state_tokens: embedding  # embedding: a token per discretised state dim; text: spelled in the prompt (pi0.5); continuous: one linear token (pi0)
   state_bin_embedding: table  # table: a free vector per bin; fourier: linear map of the bin's Fourier features
   action_pad_dim: 32  # the loss covers only the env's real action dims (14); the rest are padding
   horizon: 30  # H

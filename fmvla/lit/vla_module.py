@@ -64,7 +64,8 @@ class VLAModule(L.LightningModule):
                      report["path"], report["sha256"][:12], len(report["ignored"]), report["new"])
         self.frozen = apply_freezing(self.policy, opts)
         # the checkpoint carries the tokenizer itself: a robot loading it needs no tokenizer.model path
-        self.tokenizer_model = self.policy.tokenizer.sp.serialized_model_proto() if opts.tokenizer else None
+        sp = getattr(self.policy.tokenizer, "sp", None)
+        self.tokenizer_model = sp.serialized_model_proto() if sp is not None else None
         memory = self.policy.memory
         if memory is not None and memory.kind.uses_vae_checkpoint:  # stored: a checkpoint rebuilds it without the file
             vae = memory.encoder

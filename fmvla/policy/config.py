@@ -22,6 +22,7 @@ from fmvla.utils import dataclass_from_dict
 LONG_HISTORIES = ("none", "force", "joint_state", "events")
 BASELINE_ROW = "pi05"  # conf/memory/none.yaml's row: inherited by a variant that names no row of its own
 MEMORY_ATTENTIONS = ("joint", "cached")  # see conf/memory/none.yaml
+STATE_TOKENS = ("embedding", "text", "continuous")
 
 
 @dataclass
@@ -88,7 +89,8 @@ class PolicyConfig:
     lowdim_dim: int = 0  # object_state width (set from the data)
     state_dim: int = 16
     state_bins: int = 256
-    state_tokens: str = "embedding"  # embedding: one token per discretised dim; text: "State: 12 200 ..." in the prompt
+    state_tokens: str = "embedding"  # embedding: one token per discretised dim; text: "State: 12 200 ..." in the prompt;
+    #                                continuous: one token, a linear map of the normalised state (as pi0)
     state_bin_embedding: str = "table"  # table: a free vector per bin (pi0.5-like); fourier: a linear map of
     #                                    the bin centre's Fourier features, so neighbouring bins start close
     action_dim: int = 14  # the env's real action dims; the loss covers only these
@@ -104,8 +106,8 @@ class PolicyConfig:
     def __post_init__(self):
         if self.obs not in ("rgb", "lowdim"):
             raise ValueError(f"obs: {self.obs!r} must be 'rgb' or 'lowdim'")
-        if self.state_tokens not in ("embedding", "text"):
-            raise ValueError(f"state_tokens: {self.state_tokens!r} must be 'embedding' or 'text'")
+        if self.state_tokens not in STATE_TOKENS:
+            raise ValueError(f"state_tokens: {self.state_tokens!r} must be one of {STATE_TOKENS}")
         if self.state_bin_embedding not in ("table", "fourier"):
             raise ValueError(f"state_bin_embedding: {self.state_bin_embedding!r} must be 'table' or 'fourier'")
         if self.action_dim > self.action_pad_dim:

@@ -92,6 +92,8 @@ class VLAPolicy(nn.Module):
             self.state_embed = (nn.Embedding(cfg.state_bins, lm_w) if cfg.state_bin_embedding == "table"
                                 else FourierBinEmbedding(cfg.state_bins, lm_w))
             self.state_dim_embed = nn.Parameter(torch.randn(cfg.state_dim, lm_w) * 0.02)
+        elif cfg.state_tokens == "continuous":
+            self.state_proj = nn.Linear(cfg.state_dim, lm_w)
         # flow-matching heads (pi0.5: action_in_proj, time_mlp_in/out -> adaRMS condition, action_out_proj)
         m = cfg.memory
         self.target_dim = cfg.action_pad_dim + (WRENCH_DIM if m.force_window else 0)
@@ -144,6 +146,9 @@ class VLAPolicy(nn.Module):
             st = self.state_embed(self.discretize_state(state)) + self.state_dim_embed
             tokens.append(st * self.backbone_cfg.lm.width ** 0.5)
             masks.append(torch.ones(B, st.shape[1], dtype=torch.bool, device=device))
+        elif self.cfg.state_tokens == "continuous":
+            tokens.append(self.state_proj(state.to(self.state_proj.weight.dtype))[:, None])
+            masks.append(torch.ones(B, 1, dtype=torch.bool, device=device))
         dtype = self.joint.lm_embed.weight.dtype
         return torch.cat([t.to(dtype) for t in tokens], dim=1), torch.cat(masks, dim=1)
 

@@ -4,7 +4,8 @@
 
     pretrained          local `model.safetensors` (or its folder) in LeRobot's pi05_base layout, or null
     pretrained_expected true for the real pi0.5 sizes: `???` (unset) refuses to start, null warns
-    tokenizer           local PaliGemma SentencePiece `tokenizer.model`, or null for the byte tokenizer
+    tokenizer           local PaliGemma SentencePiece `tokenizer.model`, null for the byte tokenizer, or
+                        `words` (bytes + the sim instructions' words)
     freeze_vision       keep the vision tower (and its projector) fixed (LeRobot's freeze_vision_encoder)
     train_expert_only   also keep the language model fixed: only the action expert, the flow heads and
                         the new memory modules train (LeRobot's train_expert_only)
@@ -26,7 +27,7 @@ from torch import nn
 
 from fmvla.modules.pi05.config import OPTION_KEYS
 from fmvla.modules.pi05.loader import load_pi05_safetensors
-from fmvla.modules.pi05.tokenizer import ByteTokenizer, SentencePieceTokenizer
+from fmvla.modules.pi05.tokenizer import ByteTokenizer, SentencePieceTokenizer, WordTokenizer
 
 FLOW_HEADS = ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")  # named as in LeRobot's pi05
 UNSET = "???"
@@ -66,6 +67,8 @@ def weights_path(path: str | Path) -> Path:
 def make_tokenizer(opts: BackboneOptions, model_proto: bytes | None = None):
     """The byte tokenizer, or the SentencePiece model: from `model_proto` (a checkpoint's copy) if given,
     else from the local file `opts.tokenizer`."""
+    if opts.tokenizer == "words":
+        return WordTokenizer()
     if model_proto is not None:
         return SentencePieceTokenizer(opts.tokenizer, model_proto=model_proto)
     return SentencePieceTokenizer(Path(opts.tokenizer).expanduser()) if opts.tokenizer else ByteTokenizer()

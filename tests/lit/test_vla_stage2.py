@@ -440,6 +440,25 @@ def test_hand_relative_lowdim_trains_and_the_online_policy_builds_the_same_featu
     assert np.isfinite(policy.act(obs)).all()
 
 
+def test_word_tokens_and_one_continuous_state_token_train_and_the_loaded_policy_uses_them(tiny_dataset,
+                                                                                      tiny_vae_checkpoints, tmp_path):
+    from fmvla.modules.pi05.tokenizer import WordTokenizer
+    from fmvla.policy.runtime import load_policy
+
+    cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "backbone.tokenizer=words",
+                        "model.policy.state_tokens=continuous", "trainer.max_steps=2", "data.steps_per_epoch=2")
+    policy = load_policy(run_training(cfg)["last_checkpoint"])
+    assert isinstance(policy.model.tokenizer, WordTokenizer)
+    assert policy.model.joint.lm_embed.num_embeddings == WordTokenizer().vocab_size
+    obs = next(iter(_replayed_obs(tiny_dataset[0])))
+    policy.observe(obs)
+    batch = policy._batch(obs["instruction"])
+    tokens, mask = policy.model.embed_prefix(batch, train=False)
+    words = len(obs["instruction"].replace(".", " .").split())
+    assert tokens.shape[1] == int(mask.sum()) == 1 + (1 + words) + 1  # object state, BOS + words, the state
+    assert np.isfinite(policy.act(obs)).all()
+
+
 def test_chunk_relative_actions_train_and_the_loaded_policy_acts_through_the_same_conversion(
         tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path):
     from fmvla.data.action_repr import hand_positions, to_env_action

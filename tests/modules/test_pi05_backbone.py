@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import transformers
+from omegaconf import OmegaConf
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -18,12 +19,14 @@ from fmvla.modules.pi05 import (
     SentencePieceTokenizer,
     VisionConfig,
     VisionTower,
+    WordTokenizer,
     backbone_config,
     backbone_preset,
     export_pi05_safetensors,
     load_pi05_safetensors,
     temporal_embedding,
 )
+from fmvla.modules.pi05.config import BACKBONE_CONF_DIR
 from fmvla.modules.pi05.loader import PWE
 
 VISION = VisionConfig(image_size=32, patch_size=8, width=32, depth=4, heads=4, mlp_dim=64, temporal_every=2)
@@ -311,6 +314,31 @@ def test_byte_tokenizer_round_trip_padding_and_errors():
         tok.encode("x", max_len=0)
     with pytest.raises(ValueError, match="259"):
         tok.decode([300])
+
+
+def test_word_tokenizer_gives_one_token_per_instruction_word_and_still_spells_any_text():
+    from fmvla.tasks.buttons import button_instruction
+    from fmvla.tasks.cups import INSTRUCTION
+    from fmvla.tasks.wipe import wipe_instruction
+
+    tok, byte = WordTokenizer(), ByteTokenizer()
+    assert tok.vocab_size == backbone_config(OmegaConf.merge(OmegaConf.load(BACKBONE_CONF_DIR / "sim.yaml"),
+                                                            {"tokenizer": "words"})).lm.vocab_size
+    for text in (button_instruction(3), wipe_instruction(2), INSTRUCTION):
+        ids, mask = tok.encode(text, 80)
+        words = len(text.replace(".", " .").split())
+        assert int(mask.sum()) == 1 + words  # BOS + a token per word and per full stop
+        assert int(mask.sum()) * 4 <= int(byte.encode(text, 80)[1].sum())
+        assert (ids[1:int(mask.sum())] >= byte.vocab_size).all()  # every piece is a word token
+        assert tok.decode(ids) == text.replace(".", " .")
+    ids, mask = tok.encode("Press the red mug twice", 32)
+    n = int(mask.sum())
+    assert tok.decode(ids[:n]) == "Press the red mug twice"  # unknown words spelled, each after a space
+    assert n == 1 + 3 + len(" red") + len(" mug")
+    with pytest.raises(ValueError, match="distinct"):
+        WordTokenizer(("a", "a"))
+    with pytest.raises(ValueError, match=str(tok.vocab_size)):
+        tok.decode([tok.vocab_size])
 
 
 def test_sentencepiece_tokenizer(tmp_path):

@@ -9,10 +9,10 @@ from fmvla.modules.pi05.loader import (
     load_pi05_safetensors,
 )
 from fmvla.modules.pi05.siglip import VisionTower, temporal_embedding
-from fmvla.modules.pi05.tokenizer import ByteTokenizer, SentencePieceTokenizer
+from fmvla.modules.pi05.tokenizer import ByteTokenizer, SentencePieceTokenizer, WordTokenizer
 
 __all__ = [
     "AdaRMSNorm", "BackboneConfig", "ByteTokenizer", "CheckpointMismatchError", "GemmaConfig", "JointTransformer",
-    "KVCache", "LoadReport", "RMSNorm", "SentencePieceTokenizer", "VisionConfig", "VisionTower", "backbone_config",
+    "KVCache", "LoadReport", "RMSNorm", "SentencePieceTokenizer", "VisionConfig", "WordTokenizer", "VisionTower", "backbone_config",
     "backbone_preset", "export_pi05_safetensors", "load_pi05_safetensors", "temporal_embedding",
 ]

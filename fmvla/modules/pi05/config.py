@@ -14,6 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+import fmvla.resolvers  # noqa: F401  (conf/backbone/sim.yaml's ${fmvla.tokenizer_vocab:...})
 from fmvla.paths import CONF_DIR
 from fmvla.utils import dataclass_from_dict
 

@@ -1,16 +1,20 @@
 """Prompt tokenizers with one API: `encode(text, max_len) -> (ids, mask)`, padded to max_len.
 
-`ByteTokenizer` is built in (the sim preset, vocab_size 259 = 3 specials + 256 bytes); `SentencePieceTokenizer`
-wraps PaliGemma's local `tokenizer.model` (the pi05 preset). Both prepend BOS, as PaliGemma/openpi do, and
+`ByteTokenizer` is built in (the sim preset, vocab_size 259 = 3 specials + 256 bytes); `WordTokenizer` adds one
+token per word of the sim tasks' instructions (an option of the sim preset: prompts ~5x shorter);
+`SentencePieceTokenizer` wraps PaliGemma's local `tokenizer.model` (the pi05 preset). Both prepend BOS, as PaliGemma/openpi do, and
 truncate text longer than max_len (openpi truncates too). A list of texts gives (B, max_len) tensors.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import torch
 from torch import Tensor
+
+from fmvla.vocab import BYTE_VOCAB, NUM_SPECIAL, SIM_WORDS
 
 
 class _PaddedEncoder:
@@ -43,8 +47,8 @@ class ByteTokenizer(_PaddedEncoder):
     """UTF-8 bytes shifted by 3: pad = 0, bos = 1, eos = 2, byte b -> b + 3. vocab_size = 259."""
 
     pad_id, bos_id, eos_id = 0, 1, 2
-    num_special = 3
-    vocab_size = num_special + 256
+    num_special = NUM_SPECIAL
+    vocab_size = BYTE_VOCAB
 
     def _ids(self, text: str) -> list[int]:
         return [b + self.num_special for b in text.encode("utf-8")]
@@ -57,6 +61,46 @@ class ByteTokenizer(_PaddedEncoder):
                 raise ValueError(f"token id {i} outside ByteTokenizer's vocabulary [0, {self.vocab_size})")
         data = bytes(i - self.num_special for i in ids if i >= self.num_special)
         return data.decode("utf-8", errors="replace")
+
+
+_PIECES = re.compile(r"\w+|[^\w\s]")
+
+
+class WordTokenizer(ByteTokenizer):
+    """The byte tokenizer plus one id per word of `words` (after the 259 byte ids). Text is split into words
+    and punctuation marks; a piece in `words` is one token, any other is spelled in bytes after a space
+    byte (so two unknown words stay two), and every text still encodes. Decoding puts one space between
+    pieces."""
+
+    def __init__(self, words: tuple[str, ...] = SIM_WORDS):
+        if len(set(words)) != len(words):
+            raise ValueError("WordTokenizer: words must be distinct")
+        self.words = tuple(words)
+        self.word_ids = {w: ByteTokenizer.vocab_size + i for i, w in enumerate(self.words)}
+        self.vocab_size = ByteTokenizer.vocab_size + len(self.words)
+
+    def _ids(self, text: str) -> list[int]:
+        out = []
+        for piece in _PIECES.findall(text):
+            word = self.word_ids.get(piece)
+            out.extend([word] if word is not None else super()._ids(" " + piece))
+        return out
+
+    def decode(self, ids) -> str:
+        ids = ids.tolist() if isinstance(ids, Tensor) else list(ids)
+        text, spelled = [], []
+        for i in ids + [self.pad_id]:
+            if not 0 <= i < self.vocab_size:
+                raise ValueError(f"token id {i} outside WordTokenizer's vocabulary [0, {self.vocab_size})")
+            if self.num_special <= i < ByteTokenizer.vocab_size:
+                spelled.append(i)
+                continue
+            if spelled:
+                text.append(super().decode(spelled))
+                spelled = []
+            if i >= ByteTokenizer.vocab_size:
+                text.append(" " + self.words[i - ByteTokenizer.vocab_size])
+        return "".join(text).strip()
 
 
 class SentencePieceTokenizer(_PaddedEncoder):
