@@ -38,7 +38,7 @@ expert:  # fmvla.tasks.buttons_expert.ButtonsExpertConfig: ranges are drawn per 
   hold_s: [0.05, 0.3]
   push_ramp: [0.002, 0.004]
   transit_speed: 0.25
-  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0}  # DART: perturb the executed position commands (action units), record the clean ones (fmvla.tasks.demo_noise)
+  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0, phases: null}  # DART: perturb the executed position commands (action units) in these expert phases (null: all), record the clean ones (fmvla.tasks.demo_noise)
 
 eval:  # the paper's protocol: 6 trials per N, seeds disjoint from every demo seed
   trials: {1: 6, 2: 6, 3: 6}

@@ -44,7 +44,7 @@ expert:  # fmvla.tasks.cups_expert.CupsExpertConfig: ranges are drawn per episod
   block_lift: [0.08, 0.12]
   left_retreat_dy: [0.2, 0.24]
   grip_settle_s: [0.2, 0.4]
-  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0}  # DART: perturb the executed position commands (action units), record the clean ones (fmvla.tasks.demo_noise)
+  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0, phases: null}  # DART: perturb the executed position commands (action units) in these expert phases (null: all), record the clean ones (fmvla.tasks.demo_noise)
 
 eval:  # the paper's protocol: 9 trials per target (0 = front cup, 1 = back cup), seeds disjoint from demos
   trials: {0: 9, 1: 9}

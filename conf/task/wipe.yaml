@@ -39,7 +39,7 @@ expert:  # fmvla.tasks.wipe_expert.WipeExpertConfig
   press: [0.006, 0.012]
   grasp_height: [0.016, 0.016]  # m of the grip site above the sponge centre when the gripper closes (top face: +0.022)
   transit_speed: 0.25
-  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0}  # DART: perturb the executed position commands (action units), record the clean ones (fmvla.tasks.demo_noise)
+  action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0, phases: null}  # DART: perturb the executed position commands (action units) in these expert phases (null: all), record the clean ones (fmvla.tasks.demo_noise)
 
 eval:
   trials: {1: 6, 2: 6, 3: 6}

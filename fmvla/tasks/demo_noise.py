@@ -7,7 +7,9 @@ is an Ornstein-Uhlenbeck process on the hands' position commands: temporally cor
 really wanders (white noise at 20 Hz would be filtered out by the OSC), and mean-reverting, so it
 stays bounded. It comes in bursts (a fraction `duty` of the time, `burst_s` long on average): between
 them the expert gets back on its path and reaches the tolerances that end its phases, which a
-perturbation that never stops would keep it from. Rotations and grippers are never perturbed.
+perturbation that never stops would keep it from. `phases` limits the bursts to some of the expert's
+phases (wipe: the reach, not the strokes, whose contact a burst breaks). Rotations and grippers are never
+perturbed.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class ActionNoiseConfig:
     duty: float = 1.0  # fraction of the time a burst is on
     burst_s: float = 1.0  # mean length of a burst (exponentially distributed)
     arms: tuple[str, ...] = ("right", "left")
+    phases: tuple[str, ...] | None = None  # the expert phases a burst may run in (None: all)
 
     @classmethod
     def from_dict(cls, cfg: dict | None) -> ActionNoiseConfig:
@@ -39,6 +42,13 @@ class ActionNoiseConfig:
         if unknown:
             raise ValueError(f"expert.action_noise.arms: unknown arms {sorted(unknown)}; valid: ['left', 'right']")
         return out
+
+    def check_phases(self, plan_phases) -> None:
+        """Refuse phase names the task's expert does not have (a typo would silently mean 'no noise')."""
+        unknown = set(self.phases or ()) - set(plan_phases)
+        if unknown:
+            raise ValueError(f"expert.action_noise.phases: unknown phases {sorted(unknown)}; this expert's: "
+                             f"{list(dict.fromkeys(plan_phases))}")
 
 
 def noise_rng(seed: int) -> np.random.Generator:
@@ -60,9 +70,13 @@ class ActionNoise:
         self.on = False
         self.state = np.zeros((len(self.dims), 3))
 
-    def executed(self, action: np.ndarray) -> np.ndarray:
+    def executed(self, action: np.ndarray, phase: str | None = None) -> np.ndarray:
+        """`phase`: the expert phase that produced `action`; outside `config.phases` no burst runs."""
         cfg = self.config
         if cfg.std == 0:
+            return action
+        if cfg.phases is not None and phase not in cfg.phases:
+            self.on = False
             return action
         if self.on and cfg.duty < 1 and self.rng.random() < self.p_stop:
             self.on = False

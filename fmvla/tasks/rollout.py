@@ -87,11 +87,16 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
     holder = {}
 
     def start_expert():
-        holder["expert"] = make_expert(task, env, expert_rng(seed), expert_config)
+        holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
+        noise_config.check_phases([name for name, _ in expert.plan])
         holder["noise"] = ActionNoise(noise_config, env.control_freq, noise_rng(seed))
 
+    def execute(action):
+        expert = holder["expert"]
+        return action if expert.finished else holder["noise"].executed(action, expert.phase_name)
+
     episode = record_episode(env, lambda obs: holder["expert"].act(), task=task, seed=seed, env_kwargs=env_kwargs,
-                             target=target, on_reset=start_expert, execute=lambda a: a if holder["expert"].finished else holder["noise"].executed(a))
+                             target=target, on_reset=start_expert, execute=execute)
     episode.info["expert"] = holder["expert"].describe()
     if noise_config.std > 0:
         episode.info["action_noise"] = dataclasses.asdict(noise_config)

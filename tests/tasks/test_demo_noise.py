@@ -63,3 +63,33 @@ def test_demo_records_the_experts_commands_not_the_perturbed_ones(buttons_env, b
         assert offset < 1e-9  # what was recorded is what ran: a replay retraces it exactly
     else:
         assert offset > 0.01  # what ran was perturbed: the clean commands alone go elsewhere
+
+
+def test_bursts_run_only_in_the_listed_phases():
+    cfg = ActionNoiseConfig(std=0.1, duty=1.0, phases=("reach",))
+    noise = ActionNoise(cfg, control_freq=20, rng=np.random.default_rng(0))
+    action = np.zeros(14, dtype=np.float32)
+    phases = ["reach"] * 50 + ["press"] * 50 + ["reach"] * 50
+    moved = np.array([np.abs(noise.executed(action, phase)).sum() > 0 for phase in phases])
+    assert moved[:50].all() and not moved[50:100].any() and moved[100:].all()
+
+
+def test_unknown_noise_phase_is_refused_with_the_experts_phases(buttons_env, buttons_env_kwargs):
+    noise = {"std": 0.1, "phases": ["reach_the_moon"]}
+    with pytest.raises(ValueError, match=r"expert.action_noise.phases.*reach_the_moon"):
+        record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs,
+                              expert_config={"action_noise": noise}, target=1)
+
+
+def test_noise_limited_to_one_phase_leaves_the_steps_before_it_as_the_clean_demo(buttons_env, buttons_env_kwargs):
+    clean = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1)
+    second = clean.info["phases"][1][0]
+    noisy = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1,
+                                  expert_config={"action_noise": {"std": 0.15, "phases": [second]}})
+    start = int(round(noisy.info["phases"][1][1] * buttons_env.control_freq))
+    assert start > 5
+    # the same commands on the same states until the noisy phase begins, and not after
+    assert np.array_equal(noisy.obs["eef_pose"][:start], clean.obs["eef_pose"][:start])
+    n = min(len(noisy.actions), len(clean.actions))
+    assert not np.allclose(noisy.obs["eef_pose"][start:n], clean.obs["eef_pose"][start:n], atol=1e-3)
+    assert list(noisy.info["action_noise"]["phases"]) == [second]
