@@ -1,15 +1,15 @@
 """The quickstart (`make run`): the paper's pipeline end to end on the buttons task, at CPU scale.
 
   1. generate buttons demonstrations (real MuJoCo, scripted expert)
-  2. Stage 1: train the Force-VAE (CPU preset) and publish it
-  3. Stage 2: train FM-VLA and the memoryless pi0.5 baseline side by side (sim preset, low-dim
-     observations, one torch thread each), each then evaluated with the paper's protocol
-  4. the report: both rows on buttons with 95% intervals and Fisher's p (quickstart.md), a figure
-     (quickstart.png), a JSON summary with the wall time per stage (quickstart.json), and Table 1
+  2. training, one torch thread per job on the 2 cores: Stage 1 (the Force-VAE, CPU preset, published)
+     beside Stage 2 of the memoryless pi0.5 (sim preset, low-dim observations), then Stage 2 of FM-VLA
+     once the VAE is published; each policy then evaluated with the paper's protocol
+  3. the report: both rows on buttons with 95% intervals and Fisher's p (quickstart.md), a figure
+     (quickstart.png), a JSON summary with the wall time per stage and job (quickstart.json), and Table 1
 
-Every stage is the command a user would type (printed before it runs); its output goes to
-<out>/logs/<stage>.log, and a progress line with the expected remaining time is printed while it runs.
-A failing stage stops the quickstart with its name and log file. Re-running continues: finished stages
+Every job is the command a user would type (printed before it runs); its output goes to
+<out>/logs/<stage>_<job>.log, and a progress line with the expected remaining time is printed while it
+runs. A failing job stops the quickstart with its stage, its name and log file. Re-running continues: finished jobs
 are skipped (the demonstrations, the published VAE, each row's evaluation) and an interrupted training
 resumes from its last checkpoint.
 
@@ -44,24 +44,31 @@ class Budget:
     trials_per_target: int
     workers: int = 2
     max_episode_s: float | None = None
-    # expected wall seconds per stage on 2 cores (experiments/README.md, "Quickstart end to end"): the
-    # progress line's estimate until the stage's own progress gives a better one
-    expected_s: tuple = (630.0, 210.0, 2700.0, 30.0)
+    # expected wall seconds per job on 2 cores (experiments/README.md, "Quickstart end to end"): the
+    # progress line's estimate until the job's own progress gives a better one
+    expected_s: tuple = (("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2700.0), ("fm_vla", 2700.0),
+                         ("tables", 30.0))
     extra_stage1: tuple = ()
     extra_stage2: tuple = ()
+
+    def expected(self, job: str) -> float:
+        return dict(self.expected_s)[job]
 
 
 FULL = Budget("full", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=12)
 QUICK = Budget("quick", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=6,
-               expected_s=(630.0, 210.0, 2100.0, 30.0))
+               expected_s=(("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2100.0), ("fm_vla", 2100.0),
+                           ("tables", 30.0)))
 TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0,
-              expected_s=(20.0, 20.0, 60.0, 5.0),
+              expected_s=(("demonstrations", 20.0), ("force_vae", 20.0), ("pi05", 30.0), ("fm_vla", 30.0),
+                          ("tables", 5.0)),
               extra_stage1=("data.batch_size=2", "data.prepad_max=50", "model.net.width=32", "model.net.self_blocks=1",
                             "data.steps_per_epoch=3", "data.num_workers=0"),
               extra_stage2=("data.batch_size=2", "data.steps_per_epoch=3", "data.num_workers=0",
                             "data.val_items=4"))
 
 ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
+CORES = 2  # the machine the budgets are sized for: at most this many one-thread jobs run at once
 
 
 class StageFailed(RuntimeError):
@@ -70,17 +77,20 @@ class StageFailed(RuntimeError):
 
 @dataclass
 class Job:
-    argv: list[str]
+    key: str
+    argv: Callable[[], list[str]]  # built at launch: a resumed run adds its last checkpoint
     log: Path
     progress: Callable[[], float]  # 0..1 from the job's own files
+    done: Callable[[], bool]  # finished before: not run again
+    expected_s: float
+    after: tuple[str, ...] = ()  # jobs of the same stage that must have finished first
+    cores: int = 1
 
 
 @dataclass
 class Stage:
     key: str
     title: str
-    expected_s: float
-    done: Callable[[], bool]
     jobs: Callable[[], list[Job]]
 
 
@@ -107,7 +117,7 @@ def _lines(path: Path) -> int:
 
 
 def _remaining(elapsed: float, fraction: float, start_fraction: float, expected: float) -> float:
-    """Seconds left: at the pace of this start (a resumed stage began at start_fraction), once there is
+    """Seconds left: at the pace of this start (a resumed job began at start_fraction), once there is
     some of it; before that, what is left of the expected time."""
     done_now = fraction - start_fraction
     if done_now >= 0.05 * (1 - start_fraction):
@@ -115,44 +125,90 @@ def _remaining(elapsed: float, fraction: float, start_fraction: float, expected:
     return max(expected * (1 - start_fraction) - elapsed, 0.0)
 
 
-def run_stage(stage: Stage, index: int, total: int, poll_s: float) -> dict:
-    """Run a stage's jobs side by side, a progress line every poll_s; -> {"wall_s", "skipped"}."""
-    head = f"[{index}/{total}] {stage.title}"
-    if stage.done():
-        print(f"\n=== {head}: done before, skipped", flush=True)
-        return {"wall_s": 0.0, "skipped": True}
-    print(f"\n=== {head} (expected ~{stage.expected_s / 60:.0f} min)", flush=True)
-    jobs, procs, start = stage.jobs(), [], time.monotonic()
-    start_fraction = min(j.progress() for j in jobs)
-    for job in jobs:
+class _Running:
+    def __init__(self, job: Job):
+        self.job, self.start, self.start_fraction = job, time.monotonic(), job.progress()
+        argv = job.argv()
         job.log.parent.mkdir(parents=True, exist_ok=True)
-        print(f"$ {_show(job.argv)}\n  (output: {job.log})", flush=True)
+        print(f"$ {_show(argv)}\n  (output: {job.log})", flush=True)
         with open(job.log, "a") as f:
-            procs.append(subprocess.Popen(job.argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT))
+            self.proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT)
+
+    def remaining(self) -> float:
+        return _remaining(time.monotonic() - self.start, self.job.progress(), self.start_fraction, self.job.expected_s)
+
+
+def _critical_path(jobs: dict[str, Job], own: dict[str, float]) -> float:
+    """Seconds until every job is done: the longest chain of `after` dependencies (the budgets never run
+    more jobs at once than there are cores, so chains are what waits)."""
+    memo: dict[str, float] = {}
+
+    def left(key: str) -> float:
+        if key not in memo:
+            memo[key] = own.get(key, 0.0) + max((left(a) for a in jobs[key].after if a in jobs), default=0.0)
+        return memo[key]
+
+    return max((left(k) for k in jobs), default=0.0)
+
+
+def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = CORES) -> dict:
+    """Run a stage's jobs, each once the jobs it comes after are done, at most `cores` cores' worth at once,
+    with a progress line every poll_s; -> {"wall_s", "skipped", "jobs": {key: {"wall_s", "skipped"}}}."""
+    head, short = f"[{index}/{total}] {stage.title}", f"[{index}/{total}] {stage.key}"
+    jobs = {j.key: j for j in stage.jobs()}
+    results = {k: {"wall_s": 0.0, "skipped": True} for k, j in jobs.items() if j.done()}
+    if len(results) == len(jobs):
+        print(f"\n=== {head}: done before, skipped", flush=True)
+        return {"wall_s": 0.0, "skipped": True, "jobs": results}
+    todo = {k: j for k, j in jobs.items() if k not in results}
+    print(f"\n=== {head} (expected ~{_critical_path(todo, {k: j.expected_s for k, j in todo.items()}) / 60:.0f} min)",
+          flush=True)
+    running: dict[str, _Running] = {}
+    start = time.monotonic()
+    failed = None
     try:
-        # until all are done, or one failed (the others are stopped: a re-run resumes them)
-        while any(p.poll() is None for p in procs) and not any(p.poll() for p in procs):
+        while todo or running:
+            for key, job in list(todo.items()):  # start what may start
+                ready = all(a in results for a in job.after)
+                if ready and sum(r.job.cores for r in running.values()) + job.cores <= max(cores, job.cores):
+                    running[key] = _Running(todo.pop(key))
             time.sleep(poll_s)
-            elapsed = time.monotonic() - start
-            fraction = min(j.progress() for j in jobs)
-            print(f"  {head}: {elapsed / 60:5.1f} min, {100 * fraction:3.0f}%, "
-                  f"~{_remaining(elapsed, fraction, start_fraction, stage.expected_s) / 60:.0f} min left", flush=True)
+            for key, r in list(running.items()):
+                code = r.proc.poll()
+                if code is None:
+                    continue
+                del running[key]
+                if code != 0:
+                    failed = (r.job, code)
+                    break
+                results[key] = {"wall_s": round(time.monotonic() - r.start, 1), "skipped": False}
+                print(f"  {short}: {key} done in {results[key]['wall_s'] / 60:.1f} min", flush=True)
+            if failed:
+                break
+            if not todo and not running:
+                break
+            if todo and not running and not any(all(a in results for a in j.after) for j in todo.values()):
+                raise StageFailed(f"stage {index}/{total} '{stage.title}': jobs {sorted(todo)} wait on jobs that "
+                                  "are not in the stage")
+            left = {k: r.job for k, r in running.items()} | todo
+            own = {k: r.remaining() for k, r in running.items()} | {k: j.expected_s for k, j in todo.items()}
+            shown = ", ".join(f"{k} {100 * r.job.progress():.0f}%" for k, r in running.items())
+            print(f"  {short}: {(time.monotonic() - start) / 60:5.1f} min, {shown or 'starting'}, "
+                  f"~{_critical_path(left, own) / 60:.0f} min left", flush=True)
     finally:
-        stopped = [p.poll() is None for p in procs]
-        for p, stop in zip(procs, stopped):
-            if stop:
-                p.terminate()
-        for p in procs:
-            p.wait()
-    failed = [(j, p.returncode) for j, p, stop in zip(jobs, procs, stopped) if p.returncode != 0 and not stop]
+        for r in running.values():  # a failure or an interrupt: the others stop too (a re-run resumes them)
+            if r.proc.poll() is None:
+                r.proc.terminate()
+        for r in running.values():
+            r.proc.wait()
     if failed:
-        job, code = failed[0]
+        job, code = failed
         tail = job.log.read_text(errors="replace").splitlines()[-15:] if job.log.is_file() else []
-        raise StageFailed(f"stage {index}/{total} '{stage.title}' failed (exit {code}); its log: {job.log}\n"
-                          + "\n".join(f"  | {line}" for line in tail))
+        raise StageFailed(f"stage {index}/{total} '{stage.title}' failed: job {job.key} (exit {code}); its log: "
+                          f"{job.log}\n" + "\n".join(f"  | {line}" for line in tail))
     took = time.monotonic() - start
     print(f"=== {head}: done in {took / 60:.1f} min", flush=True)
-    return {"wall_s": round(took, 1), "skipped": False}
+    return {"wall_s": round(took, 1), "skipped": False, "jobs": results}
 
 
 def stages(out: Path, b: Budget) -> list[Stage]:
@@ -168,13 +224,14 @@ def stages(out: Path, b: Budget) -> list[Stage]:
     def data_jobs():
         argv = [py, "generate.py", "task=buttons", f"num_demos={b.demos}", f"out={data}", f"workers={b.workers}",
                 "progress=false"]
-        return [Job(argv, logs / "1_demonstrations.log", lambda: len(list(parts.glob("seed_*.hdf5"))) / b.demos)]
+        return [Job("demonstrations", lambda: argv, logs / "1_demonstrations.log",
+                    lambda: len(list(parts.glob("seed_*.hdf5"))) / b.demos, data.is_file,
+                    b.expected("demonstrations"), cores=b.workers)]
 
-    def vae_jobs():
-        argv = [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]",
+    def vae_argv():
+        return [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]",
                 f"trainer.max_steps={b.vae_steps}", f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={vae_dir}",
                 *b.extra_stage1, *resume(vae_dir)]
-        return [Job(argv, logs / "2_force_vae.log", lambda: latest_step(vae_dir) / b.vae_steps)]
 
     trials = "{" + ",".join(f"{n}:{b.trials_per_target}" for n in (1, 2, 3)) + "}"
     eval_trials = 3 * b.trials_per_target
@@ -185,35 +242,36 @@ def stages(out: Path, b: Budget) -> list[Stage]:
     def row_done(row: str) -> bool:
         return (row_dir(row) / "eval" / "metrics.json").is_file()
 
-    def policy_jobs():
-        jobs = []
-        workers = max(1, b.workers // len(ROWS))  # the two jobs run side by side: they share the cores
+    def row_argv(row: str) -> list[str]:
+        argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
+                f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}", f"paths.checkpoint_dir={ckpts}",
+                f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true", f"evaluation.trials={trials}",
+                "evaluation.workers=1", *b.extra_stage2, *resume(row_dir(row))]
+        return argv + ([f"evaluation.max_episode_s={b.max_episode_s}"] if b.max_episode_s else [])
+
+    def train_jobs():
+        # the Force-VAE trains beside pi0.5 (which needs none), FM-VLA once it is published: the VAE is off
+        # the critical path, and one thread per job keeps the 2 cores busy to the end
+        jobs = [Job("force_vae", vae_argv, logs / "2_force_vae.log", lambda: latest_step(vae_dir) / b.vae_steps,
+                    vae_ckpt.is_file, b.expected("force_vae"))]
         for row in ROWS:
-            if row_done(row):
-                continue
             d = row_dir(row)
-            argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
-                    f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}", f"paths.checkpoint_dir={ckpts}",
-                    f"hydra.run.dir={d}", "evaluation.enabled=true", f"evaluation.trials={trials}",
-                    f"evaluation.workers={workers}", *b.extra_stage2, *resume(d)]
-            if b.max_episode_s:
-                argv.append(f"evaluation.max_episode_s={b.max_episode_s}")
-            jobs.append(Job(argv, logs / f"3_{row}.log",
+            jobs.append(Job(row, lambda row=row: row_argv(row), logs / f"2_{row}.log",
                             lambda d=d: 0.8 * min(latest_step(d) / b.policy_steps, 1.0)
-                            + 0.2 * _lines(d / "eval" / "trials.jsonl") / eval_trials))
+                            + 0.2 * _lines(d / "eval" / "trials.jsonl") / eval_trials,
+                            lambda row=row: row_done(row), b.expected(row),
+                            after=("force_vae",) if row == "fm_vla" else ()))
         return jobs
 
     def report_jobs():
-        return [Job([py, "-m", "fmvla.eval.table", str(out / "table")], logs / "4_tables.log", lambda: 0.0)]
+        return [Job("tables", lambda: [py, "-m", "fmvla.eval.table", str(out / "table")], logs / "3_tables.log",
+                    lambda: 0.0, lambda: False, b.expected("tables"))]
 
-    e = b.expected_s
     return [
-        Stage("demonstrations", f"generate {b.demos} buttons demonstrations", e[0], data.is_file, data_jobs),
-        Stage("force_vae", f"Stage 1: train the Force-VAE ({b.vae_steps} steps, CPU preset)", e[1], vae_ckpt.is_file,
-              vae_jobs),
-        Stage("policies", f"Stage 2: train + evaluate {' and '.join(ROWS.values())} ({b.policy_steps} steps, "
-              f"{eval_trials} trials each)", e[2], lambda: all(row_done(r) for r in ROWS), policy_jobs),
-        Stage("tables", "Table 1 from the evaluations", e[3], lambda: False, report_jobs),
+        Stage("demonstrations", f"generate {b.demos} buttons demonstrations", data_jobs),
+        Stage("training", f"Stage 1 (the Force-VAE, {b.vae_steps} steps) beside pi0.5, then FM-VLA: Stage 2 "
+              f"({b.policy_steps} steps) and {eval_trials} trials each", train_jobs),
+        Stage("tables", "Table 1 from the evaluations", report_jobs),
     ]
 
 
@@ -231,6 +289,12 @@ def check_budget(out: Path, b: Budget) -> None:
     from fmvla.utils import write_json_atomic
 
     write_json_atomic(path, mine, indent=2)
+
+
+def expected_total(b: Budget) -> float:
+    """The expected wall seconds of a whole run: demonstrations, the longer training chain, the tables."""
+    return (b.expected("demonstrations") + max(b.expected("pi05"), b.expected("force_vae") + b.expected("fm_vla"))
+            + b.expected("tables"))
 
 
 def last_screen(out: Path, s: dict) -> str:
@@ -269,7 +333,7 @@ def main(argv=None) -> int:
         print(f"quickstart: {e}", file=sys.stderr)
         return 2
     plan = stages(out, b)
-    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{sum(b.expected_s) / 60:.0f} min on 2 cores; "
+    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{expected_total(b) / 60:.0f} min on 2 cores; "
           f"output under {out}/", flush=True)
     results = {}
     try:

@@ -24,8 +24,10 @@ def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done
     # the report: the two rows with intervals and p, a figure, a summary with the time per stage
     summary = json.loads((out / "quickstart.json").read_text())
     assert set(summary["rows"]) == {"pi05", "fm_vla"} and summary["rows"]["fm_vla"]["trials"] == 3
-    assert set(summary["stages"]) == {"demonstrations", "force_vae", "policies", "tables"}
+    assert set(summary["stages"]) == {"demonstrations", "training", "tables"}
     assert all(v["wall_s"] > 0 and not v["skipped"] for v in summary["stages"].values())
+    training = summary["stages"]["training"]["jobs"]
+    assert set(training) == {"force_vae", "pi05", "fm_vla"} and all(v["wall_s"] > 0 for v in training.values())
     assert 0 <= summary["fisher_p"] <= 1 and summary["budget"]["name"] == "tiny"
     md = (out / "quickstart.md").read_text()
     assert "FM-VLA (force memory)" in md and "pi0.5 (no memory)" in md and "p = " in md and "[" in md
@@ -39,15 +41,16 @@ def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done
 
     # interrupted after FM-VLA trained but before its evaluation finished: only that is redone
     (out / "table" / "fm_vla" / "eval" / "metrics.json").unlink()
-    pi05_log = (out / "logs" / "3_pi05.log").stat().st_size
+    pi05_log = (out / "logs" / "2_pi05.log").stat().st_size
     assert main(["--tiny", "--out", str(out)]) == 0
     again = json.loads((out / "quickstart.json").read_text())["stages"]
-    assert again["demonstrations"]["skipped"] and again["force_vae"]["skipped"]
-    assert not again["policies"]["skipped"]
-    log = (out / "logs" / "3_fm_vla.log").read_text()
+    assert again["demonstrations"]["skipped"] and not again["training"]["skipped"]
+    jobs = again["training"]["jobs"]
+    assert jobs["force_vae"]["skipped"] and jobs["pi05"]["skipped"] and not jobs["fm_vla"]["skipped"]
+    log = (out / "logs" / "2_fm_vla.log").read_text()
     assert "ckpt_path" in (out / "table" / "fm_vla" / ".hydra" / "overrides.yaml").read_text()  # resumed, not restarted
     assert "Traceback" not in log
-    assert (out / "logs" / "3_pi05.log").stat().st_size == pi05_log  # pi0.5's finished row was not run again
+    assert (out / "logs" / "2_pi05.log").stat().st_size == pi05_log  # pi0.5's finished row was not run again
 
 
 def test_a_failing_stage_stops_the_quickstart_naming_the_stage_and_its_log(tmp_path, capsys):
@@ -56,6 +59,8 @@ def test_a_failing_stage_stops_the_quickstart_naming_the_stage_and_its_log(tmp_p
     (out / "data" / "buttons.hdf5").write_bytes(b"not an HDF5 file")  # the demonstrations stage counts as done
     assert main(["--tiny", "--out", str(out)]) == 1
     err = capsys.readouterr().err
-    assert "stage 2/4 'Stage 1: train the Force-VAE" in err and str(out / "logs" / "2_force_vae.log") in err
+    assert "stage 2/3 'Stage 1 (the Force-VAE" in err and "job force_vae" in err
+    assert str(out / "logs" / "2_force_vae.log") in err
     assert "buttons.hdf5" in err  # the log's last lines carry the cause
-    assert not (out / "table").exists()  # nothing after the failed stage ran
+    assert not (out / "table" / "fm_vla").exists()  # what needs the VAE never started
+    assert not (out / "table" / "table1.md").exists()  # nor any later stage
