@@ -640,6 +640,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    # as training and evaluation do (fmvla.training): without it a GRU's backward over a long history
+    # runs on subnormal gradients and times ~2.5x its real cost
+    torch.set_flush_denormal(True)
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device visible to torch")

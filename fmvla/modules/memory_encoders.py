@@ -7,6 +7,7 @@ Force-VAE, right-padded with a mask (True = valid frame), and are trained end to
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fmvla.modules.force_vae import Block, fourier_features
@@ -107,8 +108,51 @@ class QFormerHistoryEncoder(nn.Module):
         B, T, _ = frames.shape
         index = torch.arange(T, device=frames.device).expand(B, T)
         pos = fourier_features(index, self.max_frames, self.bands, self.max_freq, "log")
-        tokens = self.frame_proj(frames) + self.pos_proj(pos)
+        dtype = self.frame_proj.weight.dtype
+        u = torch.cat([frames.to(dtype), pos.to(dtype)], dim=-1)
+        keys, centring = self.normalised_input(u)
         x = self.queries.expand(B, -1, -1)
         for block in self.blocks:
-            x = block(x, tokens, mask)
+            x = x + self.cross_attend(block, block.norm_q(x), keys, centring, mask)
+            x = x + block.mlp(block.norm_mlp(x))
         return self.norm(x)
+
+    # A frame token is linear in u = [frame, Fourier(index)] (t = A u + b: frame_proj + pos_proj) and the
+    # same in every block; a LayerNorm is a centring (linear), a per-token 1 / sigma and an affine map. So a
+    # block's keys are K = M [u / sigma, 1 / sigma] + c, and its values likewise, with M = W_k diag(gamma)
+    # [A_c, b_c]. Attention then needs neither: the logits q K^T are (q M) [u / sigma, 1 / sigma]^T plus a
+    # constant per query (q c, which the softmax drops), and the values' weighted sum is M applied to the
+    # weighted sum of [u / sigma, 1 / sigma]. Every block and head attends to the same narrow (U + 1 wide)
+    # keys, so no (B, T, width) key or value is ever formed: the same function and gradients as projecting
+    # each block's LayerNorm of the tokens (tested), at a fraction of the cost over a long history.
+
+    def normalised_input(self, u: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """[u / sigma(t), 1 / sigma(t)] per frame, and the centred token map (A_c, b_c): t - mean(t) = A_c u + b_c."""
+        a = torch.cat([self.frame_proj.weight, self.pos_proj.weight], dim=1)  # (W, U)
+        b = self.frame_proj.bias + self.pos_proj.bias
+        a_c, b_c = a - a.mean(0, keepdim=True), b - b.mean()
+        # var(t) = |A_c u + b_c|^2 / W, a quadratic form in u
+        var = ((u @ (a_c.t() @ a_c)) * u).sum(-1, keepdim=True) + 2 * (u @ (a_c.t() @ b_c))[..., None] + b_c @ b_c
+        inv_sigma = torch.rsqrt(var / a.shape[0] + self.blocks[0].norm_ctx.eps)
+        return torch.cat([u * inv_sigma, inv_sigma], dim=-1), (a_c, b_c)
+
+    @staticmethod
+    def cross_attend(block, q_in: Tensor, keys: Tensor, centring: tuple[Tensor, Tensor], mask: Tensor) -> Tensor:
+        """block.attn(q_in, block.norm_ctx(tokens), mask), computed on the narrow keys of `normalised_input`."""
+        attn, (a_c, b_c) = block.attn, centring
+        B, Q, _ = q_in.shape
+        H, hd = attn.heads, attn.head_dim
+        gamma, beta = block.norm_ctx.weight, block.norm_ctx.bias
+
+        def folded(proj):  # (H, hd, U + 1): the projection of the normalised token, per head, on the keys
+            w = proj.weight * gamma
+            return torch.cat([w @ a_c, (w @ b_c)[:, None]], dim=1).view(H, hd, -1)
+
+        q = attn.q(q_in).view(B, Q, H, hd).transpose(1, 2)  # (B, H, Q, hd)
+        q_keys = torch.einsum("bhqd,hde->bhqe", q, folded(attn.k)).reshape(B, 1, H * Q, -1)
+        narrow = keys[:, None]  # one shared "head": every block's heads attend to the same keys
+        mixed = F.scaled_dot_product_attention(q_keys, narrow, narrow, attn_mask=mask[:, None, None, :],
+                                               scale=hd ** -0.5).view(B, H, Q, -1)
+        out = torch.einsum("bhqe,hde->bhqd", mixed, folded(attn.v))
+        out = out + (attn.v.weight @ beta + attn.v.bias).view(1, H, 1, hd)
+        return attn.out(out.transpose(1, 2).reshape(B, Q, H * hd))

@@ -65,3 +65,42 @@ def test_zero_linear_outputs_zero_but_learns():
     assert torch.equal(layer(x), torch.zeros(4, 3))
     layer(x).sum().backward()
     assert layer.weight.grad.abs().sum() > 0  # a zero-init projector still gets a gradient
+
+
+def test_qformer_keys_and_values_from_the_narrow_input_equal_projecting_each_layers_normalised_tokens():
+    """QFormerHistoryEncoder.context_kv folds the linear frame tokens and each block's LayerNorm into one
+    product with the narrow input: the outputs and every parameter's gradient equal the plain computation."""
+    torch.manual_seed(0)
+    enc = QFormerHistoryEncoder(6, queries=4, layers=3, heads=2, width=32).double()
+    with torch.no_grad():  # LayerNorms away from their identity init, so gamma and beta are exercised
+        for block in enc.blocks:
+            block.norm_ctx.weight.normal_(1.0, 0.3)
+            block.norm_ctx.bias.normal_(0.0, 0.3)
+    frames = torch.randn(3, 40, 6, dtype=torch.float64)
+    mask = torch.ones(3, 40, dtype=torch.bool)
+    mask[1, 25:] = False
+
+    def plain():
+        from fmvla.modules.force_vae import fourier_features
+
+        index = torch.arange(40).expand(3, 40)
+        pos = fourier_features(index, enc.max_frames, enc.bands, enc.max_freq, "log").double()
+        tokens = enc.frame_proj(frames) + enc.pos_proj(pos)
+        x = enc.queries.expand(3, -1, -1)
+        for block in enc.blocks:
+            x = block(x, tokens, mask)
+        return enc.norm(x)
+
+    weights = torch.randn(3, 4, 32, dtype=torch.float64)
+    results = []
+    for fn in (plain, lambda: enc(frames, mask)):
+        enc.zero_grad()
+        out = fn()
+        (out * weights).sum().backward()
+        # the key bias adds the same to every logit of a query, which the softmax drops: no gradient at all
+        results.append((out.detach(), {n: torch.zeros_like(p) if p.grad is None else p.grad.clone()
+                                       for n, p in enc.named_parameters()}))
+    (ref, ref_grads), (fast, fast_grads) = results
+    assert torch.allclose(fast, ref, atol=1e-10)
+    for name, grad in ref_grads.items():
+        assert torch.allclose(fast_grads[name], grad, atol=1e-9), name
