@@ -145,7 +145,7 @@ class VLADataModule(L.LightningDataModule):
         lowdim = item["object_state"].shape[-1] if "object_state" in item else 0
         return {"lowdim_dim": int(lowdim), "action_dim": int(item["actions"].shape[-1]),
                 "state_dim": int(item["state"].shape[-1]), "control_freq": float(self.train_set.demos[0].control_rate),
-                "wrench_freq": float(self.train_set.demos[0].wrench_rate),
+                "wrench_freq": float(self.train_set.demos[0].wrench_rate), "train_frames": len(self.train_set),
                 "normalizers": normalizers_state_dict(self.normalizers), "window": self.window_dict(), **with_files}
 
     def window_dict(self) -> dict:

@@ -90,6 +90,9 @@ class VLAModule(L.LightningModule):
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         for k, v in info.items():
             self.log(f"train/{k}", v, batch_size=bs)
+        if self.data_meta.get("train_frames"):  # passes over the training frames so far: what a step budget buys
+            seen = (self.global_step + 1) * bs * self.trainer.world_size
+            self.log("train/frame_epochs", seen / self.data_meta["train_frames"], batch_size=bs)
         return loss
 
     def validation_step(self, batch, batch_idx):

@@ -447,7 +447,11 @@ def test_word_tokens_and_one_continuous_state_token_train_and_the_loaded_policy_
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "backbone.tokenizer=words",
                         "model.policy.state_tokens=continuous", "trainer.max_steps=2", "data.steps_per_epoch=2")
-    policy = load_policy(run_training(cfg)["last_checkpoint"])
+    result = run_training(cfg)
+    policy = load_policy(result["last_checkpoint"])
+    # the training log counts passes over the training frames: 2 steps of batch 2
+    frames = policy.meta["data_meta"]["train_frames"]
+    assert frames > 100 and result["metrics"]["train/frame_epochs"] == pytest.approx(2 * 2 / frames)
     assert isinstance(policy.model.tokenizer, WordTokenizer)
     assert policy.model.joint.lm_embed.num_embeddings == WordTokenizer().vocab_size
     obs = next(iter(_replayed_obs(tiny_dataset[0])))
