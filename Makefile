@@ -41,7 +41,7 @@ $(LEROBOT_STAMP): pyproject.toml requirements-lerobot.txt
 
 lerobot-env: $(LEROBOT_STAMP) ## create .venv-lerobot: LeRobot's dataset code for `fmvla export-lerobot` / `import-lerobot` (its pins clash with ours)
 
-test: install lerobot-env ## run the whole test suite (real MuJoCo physics, real files, a real server; 280 tests, 14.7 min on 2 cores beside two nice-19 demo generations, 17.8 min beside a training job)
+test: install lerobot-env ## run the whole test suite (real MuJoCo physics, real files, a real server; 296 tests, 11.6 min on 2 cores alone, 14.7 min beside two demo generations)
 	$(PY) -m pytest -q
 
 test-fast: install lerobot-env ## the tests not marked slow

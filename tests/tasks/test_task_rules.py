@@ -123,7 +123,8 @@ def test_a_creeping_hand_is_not_still(buttons):
     hold = hand_pos(env, "right")
     taken = drive(env, lambda k: HandTarget(hold, right_rot, GRIP_OPEN), lambda k: left, 5 * env.control_freq)
     assert env.outcome == (True, None)  # stopped: finished, once the still window has passed
-    assert taken >= env.still_duration_s * env.control_freq
+    # the window may open on the last creeping step (0.75 mm a step, inside still_radius), not earlier
+    assert taken >= env.still_duration_s * env.control_freq - 1
 
 
 # ----------------------------------------------------------------------------------- buttons
