@@ -151,6 +151,11 @@ def _critical_path(jobs: dict[str, Job], own: dict[str, float]) -> float:
     return max((left(k) for k in jobs), default=0.0)
 
 
+def expected_wall(jobs: dict[str, Job]) -> float:
+    """The expected seconds of a stage's jobs, none started yet."""
+    return _critical_path(jobs, {k: j.expected_s for k, j in jobs.items()})
+
+
 def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = CORES) -> dict:
     """Run a stage's jobs, each once the jobs it comes after are done, at most `cores` cores' worth at once,
     with a progress line every poll_s; -> {"wall_s", "skipped", "jobs": {key: {"wall_s", "skipped"}}}."""
@@ -161,8 +166,7 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = 
         print(f"\n=== {head}: done before, skipped", flush=True)
         return {"wall_s": 0.0, "skipped": True, "jobs": results}
     todo = {k: j for k, j in jobs.items() if k not in results}
-    print(f"\n=== {head} (expected ~{_critical_path(todo, {k: j.expected_s for k, j in todo.items()}) / 60:.0f} min)",
-          flush=True)
+    print(f"\n=== {head} (expected ~{expected_wall(todo) / 60:.0f} min)", flush=True)
     running: dict[str, _Running] = {}
     start = time.monotonic()
     failed = None
@@ -291,12 +295,6 @@ def check_budget(out: Path, b: Budget) -> None:
     write_json_atomic(path, mine, indent=2)
 
 
-def expected_total(b: Budget) -> float:
-    """The expected wall seconds of a whole run: demonstrations, the longer training chain, the tables."""
-    return (b.expected("demonstrations") + max(b.expected("pi05"), b.expected("force_vae") + b.expected("fm_vla"))
-            + b.expected("tables"))
-
-
 def last_screen(out: Path, s: dict) -> str:
     from fmvla.eval.quickstart_report import markdown
 
@@ -333,7 +331,8 @@ def main(argv=None) -> int:
         print(f"quickstart: {e}", file=sys.stderr)
         return 2
     plan = stages(out, b)
-    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{expected_total(b) / 60:.0f} min on 2 cores; "
+    expected = sum(expected_wall({j.key: j for j in stage.jobs()}) for stage in plan)
+    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{expected / 60:.0f} min on 2 cores; "
           f"output under {out}/", flush=True)
     results = {}
     try:

@@ -13,6 +13,6 @@ from fmvla.modules.pi05.tokenizer import ByteTokenizer, SentencePieceTokenizer, 
 
 __all__ = [
     "AdaRMSNorm", "BackboneConfig", "ByteTokenizer", "CheckpointMismatchError", "GemmaConfig", "JointTransformer",
-    "KVCache", "LoadReport", "RMSNorm", "SentencePieceTokenizer", "VisionConfig", "WordTokenizer", "VisionTower", "backbone_config",
+    "KVCache", "LoadReport", "RMSNorm", "SentencePieceTokenizer", "VisionConfig", "VisionTower", "WordTokenizer", "backbone_config",
     "backbone_preset", "export_pi05_safetensors", "load_pi05_safetensors", "temporal_embedding",
 ]
