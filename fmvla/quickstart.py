@@ -1,9 +1,9 @@
 """The quickstart (`make run`): the paper's pipeline end to end on the buttons task, at CPU scale.
 
   1. generate buttons demonstrations (real MuJoCo, scripted expert)
-  2. training, one torch thread per job on the 2 cores: Stage 1 (the Force-VAE, CPU preset, published)
-     beside Stage 2 of the memoryless pi0.5 (sim preset, low-dim observations), then Stage 2 of FM-VLA
-     once the VAE is published; each policy then evaluated with the paper's protocol
+  2. training: Stage 1 (the Force-VAE, CPU preset, published) on both cores, then Stage 2 of the
+     memoryless pi0.5 beside FM-VLA (sim preset, low-dim observations, the short prefix), one torch thread
+     each; each policy then evaluated with the paper's protocol
   3. the report: both rows on buttons with 95% intervals and Fisher's p (quickstart.md), a figure
      (quickstart.png), a JSON summary with the wall time per stage and job (quickstart.json), and Table 1
 
@@ -54,6 +54,21 @@ class Budget:
     def expected(self, job: str) -> float:
         return dict(self.expected_s)[job]
 
+    def resized(self, **sizes: int | None) -> Budget:
+        """This budget with some of demos / vae_steps / policy_steps / trials_per_target changed (None keeps
+        one), named '<name>-custom', its expected times scaled with what drives them."""
+        sizes = {k: v for k, v in sizes.items() if v is not None and v != getattr(self, k)}
+        if not sizes:
+            return self
+        for key, value in sizes.items():
+            if value < 1:
+                raise StageFailed(f"--{key.replace('_', '-')}={value}: expected a positive integer")
+        driver = {"demonstrations": "demos", "force_vae": "vae_steps", "pi05": "policy_steps",
+                  "fm_vla": "policy_steps"}
+        expected = tuple((job, s * sizes[driver[job]] / getattr(self, driver[job]) if driver.get(job) in sizes
+                          else s) for job, s in self.expected_s)
+        return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
+
 
 FULL = Budget("full", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=12)
 QUICK = Budget("quick", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=6,
@@ -68,6 +83,9 @@ TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1,
                             "data.val_items=4"))
 
 ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
+# both rows' prefix: one id per instruction word and one continuous state token, ~1.8x the Stage-2 samples
+# per CPU-second of the sim preset's bytes + 16 state bins (experiments/README.md, "a shorter prefix")
+SHORT_PREFIX = ("backbone.tokenizer=words", "model.policy.state_tokens=continuous")
 CORES = 2  # the machine the budgets are sized for: at most this many one-thread jobs run at once
 
 
@@ -233,7 +251,7 @@ def stages(out: Path, b: Budget) -> list[Stage]:
                     b.expected("demonstrations"), cores=b.workers)]
 
     def vae_argv():
-        return [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]",
+        return [py, "train.py", "+experiment=vae_stage1_cpu", f"data.files=[{data}]", f"torch_threads={CORES}",
                 f"trainer.max_steps={b.vae_steps}", f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={vae_dir}",
                 *b.extra_stage1, *resume(vae_dir)]
 
@@ -247,24 +265,27 @@ def stages(out: Path, b: Budget) -> list[Stage]:
         return (row_dir(row) / "eval" / "metrics.json").is_file()
 
     def row_argv(row: str) -> list[str]:
+        # FM-VLA, the longer of the two, evaluates once pi0.5 is done: its rollouts get both cores
+        workers = CORES if row == "fm_vla" else 1
         argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
-                f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}", f"paths.checkpoint_dir={ckpts}",
-                f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true", f"evaluation.trials={trials}",
-                "evaluation.workers=1", *b.extra_stage2, *resume(row_dir(row))]
+                *SHORT_PREFIX, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
+                f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true",
+                f"evaluation.trials={trials}", f"evaluation.workers={workers}", *b.extra_stage2,
+                *resume(row_dir(row))]
         return argv + ([f"evaluation.max_episode_s={b.max_episode_s}"] if b.max_episode_s else [])
 
     def train_jobs():
-        # the Force-VAE trains beside pi0.5 (which needs none), FM-VLA once it is published: the VAE is off
-        # the critical path, and one thread per job keeps the 2 cores busy to the end
+        # the Force-VAE first, on both cores (a Stage-1 step is ~1.5x faster on 2 threads than on 1), then the
+        # two policies side by side, one thread each: FM-VLA is the critical path, so it must not wait for
+        # a VAE trained on one core beside pi0.5 (pi0.5, the cheaper row, would only have idled later)
         jobs = [Job("force_vae", vae_argv, logs / "2_force_vae.log", lambda: latest_step(vae_dir) / b.vae_steps,
-                    vae_ckpt.is_file, b.expected("force_vae"))]
+                    vae_ckpt.is_file, b.expected("force_vae"), cores=CORES)]
         for row in ROWS:
             d = row_dir(row)
             jobs.append(Job(row, lambda row=row: row_argv(row), logs / f"2_{row}.log",
                             lambda d=d: 0.8 * min(latest_step(d) / b.policy_steps, 1.0)
                             + 0.2 * _lines(d / "eval" / "trials.jsonl") / eval_trials,
-                            lambda row=row: row_done(row), b.expected(row),
-                            after=("force_vae",) if row == "fm_vla" else ()))
+                            lambda row=row: row_done(row), b.expected(row), after=("force_vae",)))
         return jobs
 
     def report_jobs():
@@ -273,7 +294,7 @@ def stages(out: Path, b: Budget) -> list[Stage]:
 
     return [
         Stage("demonstrations", f"generate {b.demos} buttons demonstrations", data_jobs),
-        Stage("training", f"Stage 1 (the Force-VAE, {b.vae_steps} steps) beside pi0.5, then FM-VLA: Stage 2 "
+        Stage("training", f"Stage 1 (the Force-VAE, {b.vae_steps} steps), then pi0.5 beside FM-VLA: Stage 2 "
               f"({b.policy_steps} steps) and {eval_trials} trials each", train_jobs),
         Stage("tables", "Table 1 from the evaluations", report_jobs),
     ]
@@ -322,10 +343,16 @@ def main(argv=None) -> int:
                     "outputs/quickstart, or outputs/quickstart_<quick|tiny>)")
     ap.add_argument("--record", action="store_true",
                     help="also write the summary to experiments/tables/quickstart.json (the measured run)")
+    for key, what in (("demos", "buttons demonstrations"), ("vae_steps", "Stage-1 steps"),
+                      ("policy_steps", "Stage-2 steps per row"), ("trials_per_target", "trials per N per row")):
+        ap.add_argument(f"--{key.replace('_', '-')}", type=int, default=None,
+                        help=f"{what} instead of the budget's (a bigger machine, a longer run)")
     args = ap.parse_args(argv)
     b = TINY if args.tiny else QUICK if args.quick else FULL
     out = Path(args.out or ("outputs/quickstart" if b is FULL else f"outputs/quickstart_{b.name}"))
     try:
+        b = b.resized(demos=args.demos, vae_steps=args.vae_steps, policy_steps=args.policy_steps,
+                      trials_per_target=args.trials_per_target)
         check_budget(out, b)
     except StageFailed as e:
         print(f"quickstart: {e}", file=sys.stderr)

@@ -59,11 +59,8 @@ def test_a_failing_stage_stops_the_quickstart_naming_the_stage_and_its_log(tmp_p
     (out / "data" / "buttons.hdf5").write_bytes(b"not an HDF5 file")  # the demonstrations stage counts as done
     assert main(["--tiny", "--out", str(out)]) == 1
     err = capsys.readouterr().err
-    assert "stage 2/3 'Stage 1 (the Force-VAE" in err
-    # force_vae and pi05 both read the corrupt file side by side: the one that fails first is named, with its log
-    named = [job for job in ("force_vae", "pi05") if f"job {job} (exit" in err]
-    assert len(named) == 1, err
-    assert str(out / "logs" / f"2_{named[0]}.log") in err
+    assert "stage 2/3 'Stage 1 (the Force-VAE" in err and "job force_vae (exit" in err
+    assert str(out / "logs" / "2_force_vae.log") in err
     assert "buttons.hdf5" in err  # the log's last lines carry the cause
-    assert not (out / "table" / "fm_vla").exists()  # what needs the VAE never started
+    assert not (out / "table" / "fm_vla").exists() and not (out / "table" / "pi05").exists()  # they come after it
     assert not (out / "table" / "table1.md").exists()  # nor any later stage
