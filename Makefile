@@ -50,8 +50,8 @@ test-fast: install lerobot-env ## the tests not marked slow
 lint: install ## ruff over the code
 	$(VENV)/bin/ruff check fmvla tests experiments generate.py
 
-run: install ## quickstart: buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> report (QUICK=1: shorter; RECORD=1: write experiments/tables/quickstart.json)
-	$(PY) -m fmvla.quickstart $(if $(QUICK),--quick) $(if $(RECORD),--record)
+run: install ## quickstart: buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> report (QUICK=1: shorter; RECORD=1: write experiments/tables/quickstart.json; ARGS="--policy-steps 12000": another budget)
+	$(PY) -m fmvla.quickstart $(if $(QUICK),--quick) $(if $(RECORD),--record) $(ARGS)
 
 bench: install ## benchmarks: env steps/s, demos/min; streaming vs full Force-VAE encode; FM-VLA's overhead by part; Stage-2 speed per prefix layout
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups

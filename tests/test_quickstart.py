@@ -64,3 +64,17 @@ def test_a_failing_stage_stops_the_quickstart_naming_the_stage_and_its_log(tmp_p
     assert "buttons.hdf5" in err  # the log's last lines carry the cause
     assert not (out / "table" / "fm_vla").exists() and not (out / "table" / "pi05").exists()  # they come after it
     assert not (out / "table" / "table1.md").exists()  # nor any later stage
+
+
+def test_a_resized_budget_scales_its_expected_times_and_bad_sizes_are_refused(tmp_path, capsys):
+    from fmvla.quickstart import FULL
+
+    bigger = FULL.resized(policy_steps=2 * FULL.policy_steps, demos=None)
+    assert bigger.name == "full-custom" and bigger.policy_steps == 2 * FULL.policy_steps
+    assert bigger.demos == FULL.demos and bigger.expected("demonstrations") == FULL.expected("demonstrations")
+    assert bigger.expected("fm_vla") == 2 * FULL.expected("fm_vla") and bigger.expected("pi05") == 2 * FULL.expected("pi05")
+    assert FULL.resized(policy_steps=FULL.policy_steps) is FULL  # the same sizes are the same budget
+
+    assert main(["--tiny", "--policy-steps", "0", "--out", str(tmp_path / "qs")]) == 2
+    assert "--policy-steps=0: expected a positive integer" in capsys.readouterr().err
+    assert not (tmp_path / "qs").exists()
