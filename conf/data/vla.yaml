@@ -15,6 +15,9 @@ val_batch_size: 32
 steps_per_epoch: 1000
 val_items: 256  # fixed, evenly spread validation windows
 num_workers: 2
+# N >= 1: a frozen VAE's latents computed once per demo and N pre-pad draws before training, not in every
+# step (fmvla/lit/latent_cache.py); 0: encoded in the step, a fresh pre-pad per read (the paper)
+memory_cache_draws: 0
 prepad_max_frames: 1000  # training noise pre-pad of long histories (paper); a frozen VAE brings its own (its checkpoint)
 prepad_sigma: 0.05
 seed: ${seed}

@@ -61,6 +61,7 @@ LONG_HISTORY_STREAMS = {"force": "wrench", "joint_state": "joint_state"}  # ... 
 OBS_MODES = ("lowdim", "rgb")
 GRIPPER_DIMS = (6, 13)  # per arm [dx, dy, dz, drx, dry, drz, gripper], right arm first
 VARIABLE_KEYS = ("force_history", "state_history")  # padded by vla_collate, with a <key>_mask
+HISTORY_FIELDS = frozenset(VARIABLE_KEYS)  # the long histories: episode start (+ pre-pad) to now
 SPLITS = ("train", "valid")
 
 # normaliser name -> the _Demo array it is fitted on
@@ -485,20 +486,35 @@ class VLAWindowDataset(Dataset):
                                      generator=torch.Generator().manual_seed(seed))
 
     def __getitem__(self, i: int) -> dict:
+        return self.item(i)
+
+    def item(self, i: int, without: frozenset = frozenset()) -> dict:
+        """Item i, leaving out the fields in `without` (a long history whose encoding is cached elsewhere)."""
         d_idx, t = self.locate(i)
         demo = self.demos[d_idx]
         item = self._base(demo, t)
         item.update(self._obs(demo, t))
         rng = self._rng(i)
-        if "state_window" in self.cfg.fields:
+        fields = self.cfg.fields - without
+        if "state_window" in fields:
             item["state_window"] = self._state_window(demo, t)
-        if "force_history" in self.cfg.fields:
-            item["force_history"] = self._force_history(demo, t, rng)
-        if "state_history" in self.cfg.fields:
-            item["state_history"] = self._state_history(demo, t, rng)
-        if "ta_vla" in self.cfg.fields:
+        for field in (f for f in VARIABLE_KEYS if f in fields):  # a fixed order: the pre-pad draws reproduce
+            stream, counts = self._history_source(demo, field)
+            item[field] = self._prepad(stream[: counts[t]], rng)
+        if "ta_vla" in fields:
             item.update(self._ta_vla(demo, t))
         return item
+
+    def history_prefixes(self, d_idx: int, field: str, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        """Demo d_idx's whole long history `field`, pre-padded once with rng (None: no pre-pad, as in
+        evaluation), and how many of its frames the item of each obs step holds: -> (frames (L, C), lengths (T,)).
+        frames[:lengths[t]] is item t's history under that one pre-pad draw."""
+        if field not in HISTORY_FIELDS:
+            raise ValueError(f"history_prefixes: {field!r} is not one of {sorted(HISTORY_FIELDS)}")
+        stream, counts = self._history_source(self.demos[d_idx], field)
+        whole = stream[: counts[-1]]
+        padded = self._prepad(whole, rng).numpy()
+        return padded, counts + (len(padded) - len(whole))
 
     # ------------------------------------------------------------------ parts of an item
 
@@ -548,12 +564,12 @@ class VLAWindowDataset(Dataset):
             x = noise_prepad(x, rng, self.cfg.prepad_max_frames, self.cfg.prepad_sigma)
         return _t(x)
 
-    def _force_history(self, d: _Demo, t: int, rng) -> torch.Tensor:
-        return self._prepad(d.wrench[: frames_at(d.obs_index[t], d.wrench_rate, self.cfg.history_rate)], rng)
-
-    def _state_history(self, d: _Demo, t: int, rng) -> torch.Tensor:
+    def _history_source(self, d: _Demo, field: str) -> tuple[np.ndarray, np.ndarray]:
+        """A long history's processed stream and its frame count at each obs step (T,)."""
+        if field == "force_history":
+            return d.wrench, frames_at(d.obs_index, d.wrench_rate, self.cfg.history_rate)
         # joint_state sample t is the newest at obs t
-        return self._prepad(d.joint_history[: frames_at(t, d.control_rate, self.cfg.history_rate)], rng)
+        return d.joint_history, frames_at(np.arange(d.T), d.control_rate, self.cfg.history_rate)
 
     def _ta_vla(self, d: _Demo, t: int) -> dict:
         rate = self.cfg.history_rate

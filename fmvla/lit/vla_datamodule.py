@@ -27,6 +27,7 @@ from fmvla.data.vla_dataset import (
 )
 from fmvla.data.wrench_pipeline import HistoryPipeline, QuantileNormalizer
 from fmvla.lit.history_datamodule import dataset_files
+from fmvla.lit.latent_cache import CachedLatentDataset
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
 from fmvla.policy.memories import memory_kind
@@ -95,7 +96,7 @@ class VLADataModule(L.LightningDataModule):
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
                  prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None,
-                 action_repr: str = "delta"):
+                 action_repr: str = "delta", memory_cache_draws: int = 0):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
@@ -111,6 +112,12 @@ class VLADataModule(L.LightningDataModule):
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
         self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)
         self.num_workers, self.seed = int(num_workers), int(seed)
+        self.memory_cache_draws = int(memory_cache_draws)
+        kind = memory_kind(self.memory)
+        if self.memory_cache_draws and not (kind is not None and kind.uses_vae_checkpoint):
+            raise ValueError(f"data.memory_cache_draws={self.memory_cache_draws}: only a frozen VAE's latents can be "
+                             f"cached (memory=fm_vae, force_only, state_only); memory {self.memory.name} has "
+                             f"encoder={self.memory.encoder}, which trains with the policy: set it to 0")
         self.normalizers: dict[str, QuantileNormalizer] | None = None
         self.train_set = self.valid_set = None
 
@@ -128,6 +135,10 @@ class VLADataModule(L.LightningDataModule):
         self.normalizers = norms
         self.train_set = VLAWindowDataset(self.paths, "train", self.window, norms, train=True, seed=self.seed)
         self.valid_set = VLAWindowDataset(self.paths, "valid", self.window, norms, train=False, seed=self.seed)
+        if self.memory_cache_draws:  # the frozen VAE's latents once per demo and pre-pad draw, not every step
+            field, draws = kind.history_key, self.memory_cache_draws
+            self.train_set = CachedLatentDataset(self.train_set, vae, field, draws, seed=self.seed)
+            self.valid_set = CachedLatentDataset(self.valid_set, vae, field, draws, seed=self.seed)
 
     def _single_task(self) -> str:
         # the policy gets one wrench normaliser: a per-task-normalised VAE needs one task per Stage-2 run

@@ -81,8 +81,10 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor, ctx_mask: torch.Tensor | None = None) -> torch.Tensor:
         B, Lq, _ = x.shape
-        split = lambda t: t.view(B, -1, self.heads, self.head_dim).transpose(1, 2)  # noqa: E731
+        split = lambda t: t.view(t.shape[0], -1, self.heads, self.head_dim).transpose(1, 2)  # noqa: E731
         q, k, v = split(self.q(x)), split(self.k(ctx)), split(self.v(ctx))
+        if ctx.shape[0] == 1 and B > 1:  # one context shared by every query row: its keys/values projected once
+            k, v = k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)
         mask = None if ctx_mask is None else ctx_mask[:, None, None, :]  # True = attend
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
         return self.out(out.transpose(1, 2).reshape(B, Lq, -1))
@@ -148,7 +150,11 @@ class ForceVAE(nn.Module):
         if index is None:
             index = torch.arange(T, device=frames.device).expand(B, T)
         tokens = self.input_dropout(self.embed_frames(frames, index))
-        x = self.latents.expand(B, -1, -1)
+        return self._encode_tokens(tokens, mask, B)
+
+    def _encode_tokens(self, tokens: torch.Tensor, mask: torch.Tensor | None, rows: int):
+        """Frame tokens (B or 1, T, width) -> (mu, logvar) of `rows` posteriors (a single token row is shared)."""
+        x = self.latents.expand(rows, -1, -1)
         for block in self.enc_cross:
             x = block(x, tokens, mask)
         for block in self.enc_self:
@@ -156,6 +162,19 @@ class ForceVAE(nn.Module):
         stats = torch.einsum("bkw,kwd->bkd", self.enc_norm(x), self.head_w) + self.head_b
         mu, logvar = stats.chunk(2, dim=-1)
         return mu, logvar.clamp(-20.0, 10.0)
+
+    def encode_prefixes(self, frames: torch.Tensor, lengths: torch.Tensor):
+        """One history (T, in_dim) and prefix lengths (P,) -> (mu, logvar), each (P, K, d_z): what `encode`
+        gives for each frames[:n] alone (frame tokens depend only on the frame and its index, so they are
+        embedded once and each posterior attends to its prefix's tokens). Eval mode: no input dropout."""
+        T = frames.shape[0]
+        if lengths.numel() and (int(lengths.min()) < 1 or int(lengths.max()) > T):
+            raise ValueError(f"encode_prefixes: prefix lengths must lie in [1, {T}], got "
+                             f"[{int(lengths.min())}, {int(lengths.max())}]")
+        index = torch.arange(T, device=frames.device)
+        tokens = self.embed_frames(frames[None], index[None])
+        mask = index[None, :] < lengths.to(frames.device)[:, None]
+        return self._encode_tokens(tokens, mask, len(lengths))
 
     def decode(self, z: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """z (B, K, d_z), query frame indices (B, Tq) -> reconstructed frames (B, Tq, in_dim)."""

@@ -95,6 +95,20 @@ class FrozenHistoryEncoder(nn.Module):
         mu, _ = self.vae.encode(frames.to(param), None if mask is None else mask.to(param.device))
         return mu
 
+    @torch.no_grad()
+    def encode_prefixes(self, frames: torch.Tensor, lengths, chunk: int = 128) -> torch.Tensor:
+        """One normalised history (T, C) and prefix lengths (P,) -> the posterior mean of each frames[:n],
+        (P, K, d_z), as `encode_frames` gives it for that prefix alone; `chunk` prefixes at a time."""
+        if frames.ndim != 2 or frames.shape[-1] != self.channels:
+            raise ValueError(f"encode_prefixes: expected (T, {self.channels}), got {tuple(frames.shape)}")
+        if frames.shape[0] > self.vae.cfg.max_frames:
+            raise ValueError(f"encode_prefixes: {frames.shape[0]} frames exceed the VAE's position scale "
+                             f"max_frames={self.vae.cfg.max_frames} (train a VAE with a larger model.net.max_frames)")
+        param = next(self.vae.parameters())
+        frames, lengths = frames.to(param), torch.as_tensor(lengths, dtype=torch.long)
+        means = [self.vae.encode_prefixes(frames, lengths[i:i + chunk])[0] for i in range(0, len(lengths), chunk)]
+        return torch.cat(means) if means else frames.new_zeros(0, self.num_latents, self.latent_dim)
+
     def streaming(self, batch_size: int | None = None):
         """An online encoder over this VAE that caches past frames (equal to `encode_frames` to 1e-5)."""
         from fmvla.modules.force_vae_streaming import StreamingForceEncoder
