@@ -6,13 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_vla_stage2 import stage2_config
 
 from fmvla.lit.vla_datamodule import VLADataModule
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.training import run_training
-
-from test_vla_stage2 import stage2_config
 
 
 def test_prefix_encoding_equals_encoding_each_prefix_alone():
