@@ -44,6 +44,9 @@ class Budget:
     trials_per_target: int
     workers: int = 2
     max_episode_s: float | None = None
+    # FM-VLA's VAE latents cached with this many pre-pad draws per demo (data.memory_cache_draws); 0: encoded in
+    # every step. Off in the real budgets until it is shown to learn as well (experiments/README.md)
+    latent_draws: int = 0
     # expected wall seconds per job on 2 cores (experiments/README.md, "Quickstart end to end"): the
     # progress line's estimate until the job's own progress gives a better one
     expected_s: tuple = (("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2700.0), ("fm_vla", 2700.0),
@@ -74,7 +77,7 @@ FULL = Budget("full", demos=100, vae_steps=600, policy_steps=4000, trials_per_ta
 QUICK = Budget("quick", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=6,
                expected_s=(("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2100.0), ("fm_vla", 2100.0),
                            ("tables", 30.0)))
-TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0,
+TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0, latent_draws=2,
               expected_s=(("demonstrations", 20.0), ("force_vae", 20.0), ("pi05", 30.0), ("fm_vla", 30.0),
                           ("tables", 5.0)),
               extra_stage1=("data.batch_size=2", "data.prepad_max=50", "model.net.width=32", "model.net.self_blocks=1",
@@ -267,8 +270,9 @@ def stages(out: Path, b: Budget) -> list[Stage]:
     def row_argv(row: str) -> list[str]:
         # FM-VLA, the longer of the two, evaluates once pi0.5 is done: its rollouts get both cores
         workers = CORES if row == "fm_vla" else 1
+        cached = [f"data.memory_cache_draws={b.latent_draws}"] if row == "fm_vla" and b.latent_draws else []
         argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
-                *SHORT_PREFIX, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
+                *SHORT_PREFIX, *cached, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
                 f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true",
                 f"evaluation.trials={trials}", f"evaluation.workers={workers}", *b.extra_stage2,
                 *resume(row_dir(row))]

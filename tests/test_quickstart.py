@@ -20,6 +20,8 @@ def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done
     fm = next(v for k, v in rows.items() if "FM-VLA (VAE, ours)" in k)
     pi = next(v for k, v in rows.items() if "0.5 (no history)" in k)
     assert "/3)" in fm and "/3)" in pi  # evaluated cells, e.g. "33.3 (1/3)", not "–"
+    overrides = (out / "table" / "fm_vla" / ".hydra" / "overrides.yaml").read_text()
+    assert "data.memory_cache_draws=2" in overrides and "backbone.tokenizer=words" in overrides  # the tiny budget's
 
     # the report: the two rows with intervals and p, a figure, a summary with the time per stage
     summary = json.loads((out / "quickstart.json").read_text())
