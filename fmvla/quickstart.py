@@ -47,10 +47,9 @@ class Budget:
     # FM-VLA's VAE latents cached with this many pre-pad draws per demo (data.memory_cache_draws); 0: encoded in
     # every step. Off in the real budgets until it is shown to learn as well (experiments/README.md)
     latent_draws: int = 0
-    # expected wall seconds per job on 2 cores (experiments/README.md, "Quickstart end to end"): the
-    # progress line's estimate until the job's own progress gives a better one
-    expected_s: tuple = (("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2700.0), ("fm_vla", 2700.0),
-                         ("tables", 30.0))
+    # expected wall seconds per job on 2 cores: the progress line's estimate until the job's own progress
+    # gives a better one
+    expected_s: tuple = ()
     extra_stage1: tuple = ()
     extra_stage2: tuple = ()
 
@@ -73,9 +72,13 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-FULL = Budget("full", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=12)
-QUICK = Budget("quick", demos=100, vae_steps=600, policy_steps=4000, trials_per_target=6,
-               expected_s=(("demonstrations", 630.0), ("force_vae", 210.0), ("pi05", 2100.0), ("fm_vla", 2100.0),
+# FULL's times are the ones measured for it on 2 cores (experiments/README.md, session 16: "candidate A");
+# QUICK's are those rates scaled to its sizes
+FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=6000, trials_per_target=12,
+              expected_s=(("demonstrations", 500.0), ("force_vae", 570.0), ("pi05", 900.0), ("fm_vla", 1140.0),
+                          ("tables", 30.0)))
+QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
+               expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
                            ("tables", 30.0)))
 TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1, max_episode_s=3.0, latent_draws=2,
               expected_s=(("demonstrations", 20.0), ("force_vae", 20.0), ("pi05", 30.0), ("fm_vla", 30.0),
@@ -341,7 +344,7 @@ def last_screen(out: Path, s: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     size = ap.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="fewer evaluation trials: see the pipeline turn")
+    size.add_argument("--quick", action="store_true", help="a shorter run (~20 min): see the pipeline turn")
     size.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every stage)")
     ap.add_argument("--out", default=None, help="where runs, evaluations and the report go (default: "
                     "outputs/quickstart, or outputs/quickstart_<quick|tiny>)")
