@@ -1,5 +1,5 @@
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: fmvla.lit.checkpointing.BestAndLatestCheckpoint  # last.ckpt: the latest step, not the best
   dirpath: ${paths.output_dir}/checkpoints
   filename: best
   monitor: ${optimized_metric}

@@ -245,3 +245,15 @@ def test_per_task_normalisation_gives_each_task_its_own_scale_through_stage1_and
     both = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(path), str(loud)], num_workers=0)
     with pytest.raises(ValueError, match="normalises per task.*\\['buttons', 'cups'\\]"):
         both.setup()
+
+
+def test_last_checkpoint_is_the_latest_step_even_when_the_best_is_older(tiny_dataset, tmp_path):
+    """A run resumed from last.ckpt continues where it stopped, not from its best validation (Lightning 2.6
+    alone rewrites last.ckpt only with a new best). With lr 0 every validation ties, so the first stays the best."""
+    path, _ = tiny_dataset
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path), "data.steps_per_epoch=2",
+                                "trainer.max_steps=6", "model.decode_frames=16", "model.lr=0.0"], tmp_path)
+    result = run_training(cfg)
+    steps = {name: torch.load(result[f"{name}_checkpoint"], map_location="cpu", weights_only=False)["global_step"]
+             for name in ("best", "last")}
+    assert steps == {"best": 2, "last": 6}
