@@ -344,7 +344,7 @@ def last_screen(out: Path, s: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     size = ap.add_mutually_exclusive_group()
-    size.add_argument("--quick", action="store_true", help="a shorter run (~20 min): see the pipeline turn")
+    size.add_argument("--quick", action="store_true", help="a shorter run (~20 min by the measured rates): see the pipeline turn")
     size.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every stage)")
     ap.add_argument("--out", default=None, help="where runs, evaluations and the report go (default: "
                     "outputs/quickstart, or outputs/quickstart_<quick|tiny>)")
