@@ -49,19 +49,8 @@ class CachedLatentDataset(Dataset):
     def demos(self):
         return self.base.demos
 
-    @property
-    def normalizers(self):
-        return self.base.normalizers
-
-    @property
-    def train(self) -> bool:
-        return self.base.train
-
     def sampler(self, num_samples: int, seed: int = 0):
         return self.base.sampler(num_samples, seed)
-
-    def locate(self, i: int) -> tuple[int, int]:
-        return self.base.locate(i)
 
     def __len__(self) -> int:
         return len(self.base)

@@ -81,6 +81,11 @@ class FrozenHistoryEncoder(nn.Module):
         raw = check_history(raw, self.channels, f"{self.pipeline.stream} history")
         return self.normalizer_for(task).normalize(self.pipeline.process(raw))
 
+    def _check_length(self, frames: int, caller: str) -> None:
+        if frames > self.vae.cfg.max_frames:
+            raise ValueError(f"{caller}: {frames} frames exceed the VAE's position scale "
+                             f"max_frames={self.vae.cfg.max_frames} (train a VAE with a larger model.net.max_frames)")
+
     @torch.no_grad()
     def encode_frames(self, frames: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised frames (B, T, C) (+ mask True = valid) -> posterior means (B, K, d_z)."""
@@ -88,9 +93,7 @@ class FrozenHistoryEncoder(nn.Module):
             raise ValueError(f"encode_frames: expected (B, T, {self.channels}), got {tuple(frames.shape)}")
         if frames.shape[1] == 0:
             raise ValueError("encode_frames: empty history (T = 0)")
-        if frames.shape[1] > self.vae.cfg.max_frames:
-            raise ValueError(f"encode_frames: {frames.shape[1]} frames exceed the VAE's position scale "
-                             f"max_frames={self.vae.cfg.max_frames} (train a VAE with a larger model.net.max_frames)")
+        self._check_length(frames.shape[1], "encode_frames")
         param = next(self.vae.parameters())
         mu, _ = self.vae.encode(frames.to(param), None if mask is None else mask.to(param.device))
         return mu
@@ -101,9 +104,7 @@ class FrozenHistoryEncoder(nn.Module):
         (P, K, d_z), as `encode_frames` gives it for that prefix alone; `chunk` prefixes at a time."""
         if frames.ndim != 2 or frames.shape[-1] != self.channels:
             raise ValueError(f"encode_prefixes: expected (T, {self.channels}), got {tuple(frames.shape)}")
-        if frames.shape[0] > self.vae.cfg.max_frames:
-            raise ValueError(f"encode_prefixes: {frames.shape[0]} frames exceed the VAE's position scale "
-                             f"max_frames={self.vae.cfg.max_frames} (train a VAE with a larger model.net.max_frames)")
+        self._check_length(frames.shape[0], "encode_prefixes")
         param = next(self.vae.parameters())
         frames, lengths = frames.to(param), torch.as_tensor(lengths, dtype=torch.long)
         means = [self.vae.encode_prefixes(frames, lengths[i:i + chunk])[0] for i in range(0, len(lengths), chunk)]
