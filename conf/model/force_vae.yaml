@@ -34,4 +34,8 @@ betas: [0.9, 0.95]
 weight_decay: 0.01  # not stated by the paper: torch's AdamW default
 warmup_steps: 1000
 decode_frames: null  # null: reconstruct every frame; N: a random subset of N frames per item (CPU presets)
+# with decode_frames: the share of those frames drawn in proportion to the frame's deviation from its
+# episode's median (contacts), the rest uniformly; 0 is uniform (beyond the paper: fmvla.lit.vae_module)
+decode_contact_share: 0.0
+decode_unbiased: true  # importance weights keep the loss an estimate of the full MSE; false leans it to contacts
 plot_every_n_epochs: 1

@@ -32,10 +32,38 @@ def random_query_index(mask: torch.Tensor, num_queries: int, generator=None) -> 
     return (u * lengths).long().clamp_max(lengths - 1)
 
 
+def contact_query_index(frames: torch.Tensor, mask: torch.Tensor, num_queries: int, contact_share: float,
+                        unbiased: bool = True, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, num_queries) frame indices and (B, num_queries) loss weights, drawn from a mixture of the uniform
+    density over each item's valid frames (1 - contact_share) and one proportional to the frame's
+    deviation from its episode's median (contact_share).
+
+    Contacts are a few percent of an episode's frames, so a uniform subset holds a handful of them per
+    item; this draws them ~contact_share of the time. With `unbiased` the weights are the importance
+    ratios (uniform / mixture), so the weighted loss still estimates the full masked MSE (the paper's
+    objective) with less variance where the error is; without, they are ones (the loss leans to contacts)."""
+    if not 0.0 <= contact_share <= 1.0:
+        raise ValueError(f"model.decode_contact_share must be in [0, 1], got {contact_share}")
+    valid = mask.to(frames.dtype)
+    lengths = valid.sum(dim=1, keepdim=True).clamp_min(1.0)
+    baseline = torch.nanmedian(frames.masked_fill(~mask[..., None], float("nan")), dim=1, keepdim=True).values
+    deviation = (frames - baseline.nan_to_num(0.0)).abs().sum(dim=-1) * valid
+    contact = deviation / deviation.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    # an item with no deviation at all (a flat history) falls back to uniform
+    contact = torch.where(deviation.sum(dim=1, keepdim=True) > 0, contact, valid / lengths)
+    density = (1.0 - contact_share) * valid / lengths + contact_share * contact
+    index = torch.multinomial(density, num_queries, replacement=True, generator=generator)
+    if not unbiased:
+        return index, torch.ones_like(index, dtype=frames.dtype)
+    weight = (1.0 / lengths) / torch.gather(density, 1, index)
+    return index, weight
+
+
 class HistoryVAEModule(L.LightningModule):
     def __init__(self, *, net: dict | None = None, beta: float = 1e-3, free_bits: float = 0.5,
                  lr: float = 3e-4, betas=(0.9, 0.95), weight_decay: float = 0.01, warmup_steps: int = 1000,
-                 decode_frames: int | None = None, pipeline: dict | None = None, plot_every_n_epochs: int = 1,
+                 decode_frames: int | None = None, decode_contact_share: float = 0.0,
+                 decode_unbiased: bool = True, pipeline: dict | None = None, plot_every_n_epochs: int = 1,
                  kind: str = "force_vae", run_config: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
@@ -52,7 +80,11 @@ class HistoryVAEModule(L.LightningModule):
         frames, mask = batch
         mu, logvar = self.vae.encode(frames, mask)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
-        if query_frames:
+        if query_frames and self.hparams.decode_contact_share > 0:
+            index, q_mask = contact_query_index(frames, mask, query_frames, self.hparams.decode_contact_share,
+                                                self.hparams.decode_unbiased)
+            target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
+        elif query_frames:
             index = random_query_index(mask, query_frames)
             target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
             q_mask = torch.ones_like(index, dtype=torch.bool)

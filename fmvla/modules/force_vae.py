@@ -201,6 +201,7 @@ def kl_per_dim(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
 def vae_loss(recon, target, mask, mu, logvar, beta: float = 1e-3, free_bits: float = 0.5):
     """Masked reconstruction MSE over valid frames + beta * mean_kj max(KL_kj, free_bits).
 
+    `mask` is bool (valid frames) or float per-frame weights (a weighted mean: importance-sampled queries).
     Below the floor a dimension's KL term is constant, so it gets no gradient (no posterior collapse)."""
     valid = mask[..., None].to(recon.dtype)
     recon_loss = ((recon - target).pow(2) * valid).sum() / (valid.sum() * target.shape[-1]).clamp_min(1.0)

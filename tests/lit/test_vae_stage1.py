@@ -164,6 +164,45 @@ def test_random_query_index_stays_inside_each_items_valid_frames():
     assert len(torch.unique(idx[2])) > 40  # spread over the whole valid range
 
 
+def test_contact_queries_draw_the_contact_frames_and_their_weights_keep_the_full_mse():
+    from fmvla.lit.vae_module import contact_query_index
+
+    frames = torch.zeros(2, 200, 6)
+    frames[:, :, 2] = 0.3  # a constant baseline the median removes
+    frames[0, 100:110, 2] += 2.0  # one contact: 10 of 150 valid frames
+    mask = torch.zeros(2, 200, dtype=torch.bool)
+    mask[0, :150] = True
+    mask[1, :40] = True  # item 1 is flat: its draws fall back to uniform
+    gen = torch.Generator().manual_seed(0)
+    index, weight = contact_query_index(frames, mask, 4000, 0.5, generator=gen)
+    assert index.shape == weight.shape == (2, 4000)
+    assert index[0].max() < 150 and index[1].max() < 40
+    in_contact = ((index[0] >= 100) & (index[0] < 110)).float().mean()
+    assert 0.5 < in_contact < 0.6  # half drawn on the contact + its uniform share (10/150 of the other half)
+    assert torch.allclose(weight[1], torch.ones(4000))
+    # the self-normalised importance-weighted mean of any per-frame error equals its mean over valid frames
+    err = torch.rand(2, 200, generator=gen)
+    err[0, 100:110] += 5.0
+    est = (torch.gather(err, 1, index) * weight).sum(1) / weight.sum(1)
+    exact = (err * mask).sum(1) / mask.sum(1)
+    assert torch.allclose(est, exact, rtol=0.05)
+    uniform_draws = torch.gather(err[0:1], 1, torch.randint(0, 150, (1, 4000), generator=gen))
+    assert abs(est[0] - exact[0]) < 3 * uniform_draws.std() / 4000 ** 0.5
+    _, ones = contact_query_index(frames, mask, 8, 0.5, unbiased=False)
+    assert torch.equal(ones, torch.ones(2, 8))
+    with pytest.raises(ValueError, match="decode_contact_share"):
+        contact_query_index(frames, mask, 8, 1.5)
+
+
+def test_stage1_trains_with_contact_queries(tiny_dataset, tmp_path):
+    path, _ = tiny_dataset
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path), "model.net.num_latents=4",
+                                "data.steps_per_epoch=2", "trainer.max_steps=2", "model.decode_frames=16",
+                                "model.decode_contact_share=0.5"], tmp_path)
+    result = run_training(cfg)
+    assert result["global_step"] == 2 and np.isfinite(result["metrics"]["train/recon"])
+
+
 def test_event_window_scores_tell_a_drawn_contact_from_a_baseline():
     from dataclasses import dataclass
 
