@@ -14,6 +14,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from fmvla.lit.recon_metrics import event_recon_scores
 from fmvla.lit.schedules import adamw_with_warmup
@@ -32,11 +33,32 @@ def random_query_index(mask: torch.Tensor, num_queries: int, generator=None) -> 
     return (u * lengths).long().clamp_max(lengths - 1)
 
 
+def running_median(frames: torch.Tensor, mask: torch.Tensor, window: int) -> torch.Tensor:
+    """(B, T, C) median of each item's valid frames over a centred window of ~`window` frames.
+
+    Taken on a grid of every `window // 20`-th frame and interpolated between grid points: a spike shorter
+    than half the window leaves it at the baseline, while slow drifts (a force channel wandering as the
+    arm moves) follow it."""
+    step = max(window // 20, 1)
+    half = max(window // (2 * step), 1)
+    grid = frames.masked_fill(~mask[..., None], float("nan"))[:, ::step].transpose(1, 2)  # (B, C, T')
+    padded = F.pad(grid, (half, half), value=float("nan"))
+    median = padded.unfold(-1, 2 * half + 1, 1).nanmedian(dim=-1).values
+    position = torch.arange(frames.shape[1], device=frames.device, dtype=frames.dtype) / step
+    lo = position.floor().long().clamp_max(median.shape[-1] - 1)
+    hi = (lo + 1).clamp_max(median.shape[-1] - 1)
+    at_lo, at_hi = median[..., lo], median[..., hi]
+    at_hi = torch.where(torch.isnan(at_hi), at_lo, at_hi)  # past an item's last valid grid point: hold it
+    frac = position - lo.to(frames.dtype)
+    return (at_lo + (at_hi - at_lo) * frac).transpose(1, 2).nan_to_num(0.0)
+
+
 def contact_query_index(frames: torch.Tensor, mask: torch.Tensor, num_queries: int, contact_share: float,
-                        unbiased: bool = True, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+                        unbiased: bool = True, window: int = 61,
+                        generator=None) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, num_queries) frame indices and (B, num_queries) loss weights, drawn from a mixture of the uniform
     density over each item's valid frames (1 - contact_share) and one proportional to the frame's
-    deviation from its episode's median (contact_share).
+    deviation from its running median over `window` frames (contact_share).
 
     Contacts are a few percent of an episode's frames, so a uniform subset holds a handful of them per
     item; this draws them ~contact_share of the time. With `unbiased` the weights are the importance
@@ -46,11 +68,10 @@ def contact_query_index(frames: torch.Tensor, mask: torch.Tensor, num_queries: i
         raise ValueError(f"model.decode_contact_share must be in [0, 1], got {contact_share}")
     valid = mask.to(frames.dtype)
     lengths = valid.sum(dim=1, keepdim=True).clamp_min(1.0)
-    baseline = torch.nanmedian(frames.masked_fill(~mask[..., None], float("nan")), dim=1, keepdim=True).values
-    deviation = (frames - baseline.nan_to_num(0.0)).abs().sum(dim=-1) * valid
-    contact = deviation / deviation.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    deviation = (frames - running_median(frames, mask, window)).abs().sum(dim=-1) * valid
+    total = deviation.sum(dim=1, keepdim=True)
     # an item with no deviation at all (a flat history) falls back to uniform
-    contact = torch.where(deviation.sum(dim=1, keepdim=True) > 0, contact, valid / lengths)
+    contact = torch.where(total > 0, deviation / total.clamp_min(1e-12), valid / lengths)
     density = (1.0 - contact_share) * valid / lengths + contact_share * contact
     index = torch.multinomial(density, num_queries, replacement=True, generator=generator)
     if not unbiased:
@@ -81,8 +102,9 @@ class HistoryVAEModule(L.LightningModule):
         mu, logvar = self.vae.encode(frames, mask)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
         if query_frames and self.hparams.decode_contact_share > 0:
+            window = int(2.0 * float(self.pipeline.get("rate", 30.0))) + 1  # 2 s: a press spike lasts ~0.3 s
             index, q_mask = contact_query_index(frames, mask, query_frames, self.hparams.decode_contact_share,
-                                                self.hparams.decode_unbiased)
+                                                self.hparams.decode_unbiased, window)
             target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
         elif query_frames:
             index = random_query_index(mask, query_frames)

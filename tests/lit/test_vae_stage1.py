@@ -168,7 +168,8 @@ def test_contact_queries_draw_the_contact_frames_and_their_weights_keep_the_full
     from fmvla.lit.vae_module import contact_query_index
 
     frames = torch.zeros(2, 200, 6)
-    frames[:, :, 2] = 0.3  # a constant baseline the median removes
+    frames[:, :, 2] = 0.3  # a constant baseline the running median removes
+    frames[0, :, 0] = torch.linspace(-0.2, 0.2, 200)  # a slow drift it follows
     frames[0, 100:110, 2] += 2.0  # one contact: 10 of 150 valid frames
     mask = torch.zeros(2, 200, dtype=torch.bool)
     mask[0, :150] = True
