@@ -33,6 +33,7 @@ lr: 3.0e-4
 betas: [0.9, 0.95]
 weight_decay: 0.01  # not stated by the paper: torch's AdamW default
 warmup_steps: 1000
+lr_decay_fraction: 0.0  # 0: the paper's warm-up then constant LR; f: a linear decay to 0 over the last f of max_steps
 decode_frames: null  # null: reconstruct every frame; N: a random subset of N frames per item (CPU presets)
 # with decode_frames: the share of those frames drawn in proportion to the frame's deviation from its
 # episode's median (contacts), the rest uniformly; 0 is uniform (beyond the paper: fmvla.lit.vae_module)

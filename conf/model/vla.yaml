@@ -19,3 +19,4 @@ lr: 5.0e-5  # paper (Table 5): AdamW, 1k warm-up, peak 5e-5, no decay
 betas: [0.9, 0.95]
 weight_decay: 1.0e-10  # openpi's AdamW default
 warmup_steps: 1000
+lr_decay_fraction: 0.0  # 0: the paper's warm-up then constant LR; f: a linear decay to 0 over the last f of max_steps

@@ -5,14 +5,31 @@ from __future__ import annotations
 import torch
 
 
-def warmup_constant(optimizer: torch.optim.Optimizer, warmup_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
-    """Linear warm-up to the peak LR over `warmup_steps`, then constant (the paper's WSD without decay)."""
+def warmup_stable_decay(optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int | None = None,
+                        decay_fraction: float = 0.0) -> torch.optim.lr_scheduler.LambdaLR:
+    """Linear warm-up to the peak LR over `warmup_steps`, constant, then (decay_fraction > 0) a linear decay
+    to zero over the last decay_fraction of `total_steps`. decay_fraction 0 is the paper's schedule
+    (warm-up then constant)."""
     warmup = max(int(warmup_steps), 0)
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min(1.0, (step + 1) / warmup) if warmup else 1.0)
+    if not 0.0 <= decay_fraction <= 1.0:
+        raise ValueError(f"model.lr_decay_fraction must be in [0, 1], got {decay_fraction}")
+    if decay_fraction and (total_steps is None or total_steps <= 0):
+        raise ValueError(f"model.lr_decay_fraction={decay_fraction} needs trainer.max_steps > 0 "
+                         f"(the decay ends there), got {total_steps}")
+    decay_start = total_steps - decay_fraction * total_steps if decay_fraction else float("inf")
+
+    def factor(step: int) -> float:
+        ramp = min(1.0, (step + 1) / warmup) if warmup else 1.0
+        if step < decay_start:
+            return ramp
+        return ramp * max(0.0, (total_steps - step) / (total_steps - decay_start))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-def adamw_with_warmup(params, *, lr: float, betas=(0.9, 0.95), weight_decay: float = 0.0, warmup_steps: int = 1000):
-    """The Lightning `configure_optimizers` answer: AdamW + per-step warm-up/constant schedule."""
+def adamw_with_warmup(params, *, lr: float, betas=(0.9, 0.95), weight_decay: float = 0.0, warmup_steps: int = 1000,
+                      total_steps: int | None = None, decay_fraction: float = 0.0):
+    """The Lightning `configure_optimizers` answer: AdamW + the per-step warm-up / constant / decay schedule."""
     optimizer = torch.optim.AdamW(params, lr=lr, betas=tuple(betas), weight_decay=weight_decay)
-    return {"optimizer": optimizer,
-            "lr_scheduler": {"scheduler": warmup_constant(optimizer, warmup_steps), "interval": "step"}}
+    scheduler = warmup_stable_decay(optimizer, warmup_steps, total_steps, decay_fraction)
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -83,9 +83,9 @@ def contact_query_index(frames: torch.Tensor, mask: torch.Tensor, num_queries: i
 class HistoryVAEModule(L.LightningModule):
     def __init__(self, *, net: dict | None = None, beta: float = 1e-3, free_bits: float = 0.5,
                  lr: float = 3e-4, betas=(0.9, 0.95), weight_decay: float = 0.01, warmup_steps: int = 1000,
-                 decode_frames: int | None = None, decode_contact_share: float = 0.0,
-                 decode_unbiased: bool = True, pipeline: dict | None = None, plot_every_n_epochs: int = 1,
-                 kind: str = "force_vae", run_config: dict | None = None):
+                 lr_decay_fraction: float = 0.0, decode_frames: int | None = None,
+                 decode_contact_share: float = 0.0, decode_unbiased: bool = True, pipeline: dict | None = None,
+                 plot_every_n_epochs: int = 1, kind: str = "force_vae", run_config: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
         self.net_config = dataclass_from_dict(ForceVAEConfig, net, "model.net")
@@ -135,7 +135,8 @@ class HistoryVAEModule(L.LightningModule):
     def configure_optimizers(self):
         h = self.hparams
         return adamw_with_warmup(self.parameters(), lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
-                                 warmup_steps=h.warmup_steps)
+                                 warmup_steps=h.warmup_steps, total_steps=self.trainer.max_steps,
+                                 decay_fraction=h.lr_decay_fraction)
 
     # ----------------------------------------------------------------- plots
     @torch.no_grad()

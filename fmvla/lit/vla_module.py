@@ -44,7 +44,8 @@ def out_of_memory_message(batch_size: int, backbone: dict) -> str:
 
 class VLAModule(L.LightningModule):
     def __init__(self, *, policy: dict, backbone: dict, lr: float = 5e-5, betas=(0.9, 0.95),
-                 weight_decay: float = 1e-10, warmup_steps: int = 1000, data_meta: dict | None = None,
+                 weight_decay: float = 1e-10, warmup_steps: int = 1000, lr_decay_fraction: float = 0.0,
+                 data_meta: dict | None = None,
                  run_config: dict | None = None, vae_net: dict | None = None, vae_pipeline: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
@@ -119,7 +120,8 @@ class VLAModule(L.LightningModule):
         h = self.hparams
         params = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
         return adamw_with_warmup(params, lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
-                                 warmup_steps=h.warmup_steps)
+                                 warmup_steps=h.warmup_steps, total_steps=self.trainer.max_steps,
+                                 decay_fraction=h.lr_decay_fraction)
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         """Resuming: the memory encoder must be the one the checkpoint was trained with."""

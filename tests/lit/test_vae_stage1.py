@@ -204,6 +204,32 @@ def test_stage1_trains_with_contact_queries(tiny_dataset, tmp_path):
     assert result["global_step"] == 2 and np.isfinite(result["metrics"]["train/recon"])
 
 
+def test_the_lr_schedule_warms_up_holds_and_decays_to_zero_over_its_last_fraction():
+    from fmvla.lit.schedules import adamw_with_warmup
+
+    param = torch.nn.Parameter(torch.zeros(1))
+    sched = adamw_with_warmup([param], lr=1.0, warmup_steps=10, total_steps=100, decay_fraction=0.2)["lr_scheduler"]
+    factor = sched["scheduler"].lr_lambdas[0]
+    assert [factor(s) for s in (0, 9, 50, 79)] == [0.1, 1.0, 1.0, 1.0]
+    assert factor(80) == 1.0 and factor(90) == pytest.approx(0.5) and factor(99) == pytest.approx(0.05)
+    assert factor(100) == 0.0
+    constant = adamw_with_warmup([param], lr=1.0, warmup_steps=10)["lr_scheduler"]["scheduler"].lr_lambdas[0]
+    assert constant(10_000) == 1.0  # the paper's: no decay
+    with pytest.raises(ValueError, match="needs trainer.max_steps"):
+        adamw_with_warmup([param], lr=1.0, warmup_steps=10, total_steps=-1, decay_fraction=0.2)
+
+
+def test_a_stage1_run_with_lr_decay_ends_at_zero_lr(tiny_dataset, tmp_path):
+    path, _ = tiny_dataset
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path), "model.net.num_latents=4",
+                                "data.steps_per_epoch=2", "trainer.max_steps=4", "model.decode_frames=16",
+                                "model.warmup_steps=1", "model.lr_decay_fraction=0.5"], tmp_path)
+    result = run_training(cfg)
+    ckpt = torch.load(result["last_checkpoint"], map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 4
+    assert ckpt["lr_schedulers"][0]["_last_lr"] == [0.0]
+
+
 def test_event_window_scores_tell_a_drawn_contact_from_a_baseline():
     from dataclasses import dataclass
 
