@@ -36,7 +36,7 @@ warmup_steps: 1000
 lr_decay_fraction: 0.0  # 0: the paper's warm-up then constant LR; f: a linear decay to 0 over the last f of max_steps
 decode_frames: null  # null: reconstruct every frame; N: a random subset of N frames per item (CPU presets)
 # with decode_frames: the share of those frames drawn in proportion to the frame's deviation from its
-# episode's median (contacts), the rest uniformly; 0 is uniform (beyond the paper: fmvla.lit.vae_module)
+# running median over 2 s (contacts), the rest uniformly; 0 is uniform (beyond the paper: fmvla.lit.vae_module)
 decode_contact_share: 0.0
 decode_unbiased: true  # importance weights keep the loss an estimate of the full MSE; false leans it to contacts
 plot_every_n_epochs: 1
