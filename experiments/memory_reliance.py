@@ -1,0 +1,112 @@
+"""Does a trained Stage-2 policy use its memory? Its flow loss on held-out windows with the window's own
+memory against the memory of another window of the same task whose event count so far differs.
+
+A policy that reads the count from its memory tokens predicts the actions after an event (press again or
+go home) better with its own memory, so swapping in a wrong-count memory raises its loss there; a policy
+that ignores the memory scores the same either way. Same flow time and noise for both (per item and
+repeat), windows spread evenly over the validation demos, grouped by the events so far.
+
+  python experiments/memory_reliance.py --run outputs/<stage-2 run> [--ckpt best|last|PATH] [--items 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fmvla.data.vla_dataset import vla_collate  # noqa: E402
+from fmvla.policy.runtime import load_policy  # noqa: E402
+from fmvla.training import build  # noqa: E402
+
+
+def memory_features(model, batch: dict) -> torch.Tensor:
+    """The memory encoder's output for a batch: the cached latent if the item carries one."""
+    if "memory_latent" in batch:
+        return batch["memory_latent"]
+    branch = model.memory
+    return branch.kind.encode(branch.encoder, batch)
+
+
+def item_count(item: dict) -> int:
+    counts = [int(v) for v in item["events_so_far"].values() if int(v) >= 0]
+    if not counts:
+        raise ValueError("memory_reliance: the validation windows carry no event counts (events_so_far)")
+    return counts[0]
+
+
+@torch.no_grad()
+def reliance(model, dataset, items: int, repeats: int, seed: int) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    index = np.linspace(0, len(dataset) - 1, min(items, len(dataset))).round().astype(int)
+    batches = [vla_collate([dataset[int(i)]]) for i in index]
+    counts = np.array([item_count(dataset[int(i)]) for i in index])
+    feats = [memory_features(model, b) for b in batches]
+    rows = []
+    for j, batch in enumerate(batches):
+        others = np.flatnonzero(counts != counts[j])
+        if not len(others):
+            continue
+        other = feats[int(rng.choice(others))]
+        losses = {"own": 0.0, "swapped": 0.0}
+        for r in range(repeats):
+            for name, latent in (("own", feats[j]), ("swapped", other)):
+                gen = torch.Generator().manual_seed(seed * 100003 + j * 101 + r)  # paired: same t and noise
+                loss, _ = model.loss(dict(batch, memory_latent=latent), generator=gen)
+                losses[name] += float(loss) / repeats
+        rows.append({"count": int(counts[j]), **losses})
+    return rows
+
+
+def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0) -> list[dict]:
+    """The Stage-2 data config (cfg.data of the run) and a checkpoint -> one row per validation window."""
+    datamodule = build(data_cfg)
+    datamodule.setup("fit")
+    model = load_policy(ckpt).model.eval()
+    if model.memory is None:
+        raise SystemExit(f"memory_reliance: {ckpt} has no memory branch (memory.encoder is none)")
+    return reliance(model, datamodule.valid_set, items, repeats, seed)
+
+
+def summarise(rows: list[dict]) -> str:
+    lines = ["| events so far | windows | loss, own memory | loss, another count's memory | ratio |",
+             "| --- | --- | --- | --- | --- |"]
+    groups = [("0", [r for r in rows if r["count"] == 0]), (">= 1", [r for r in rows if r["count"] >= 1]),
+              ("all", rows)]
+    for name, group in groups:
+        if not group:
+            continue
+        own = float(np.mean([r["own"] for r in group]))
+        swapped = float(np.mean([r["swapped"] for r in group]))
+        lines.append(f"| {name} | {len(group)} | {own:.4f} | {swapped:.4f} | {swapped / max(own, 1e-12):.3f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True, help="a Stage-2 run folder (its .hydra/config.yaml builds the data)")
+    ap.add_argument("--ckpt", default="best", help="best | last | a checkpoint path")
+    ap.add_argument("--items", type=int, default=256, help="validation windows, spread evenly")
+    ap.add_argument("--repeats", type=int, default=4, help="flow times and noises per window")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    run = Path(args.run)
+    config = run / ".hydra" / "config.yaml"
+    if not config.is_file():
+        raise SystemExit(f"memory_reliance: {config} not found (--run must be a train.py run folder)")
+    ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
+    torch.set_num_threads(1)
+    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed)
+    print(f"{ckpt}: {len(rows)} validation windows, {args.repeats} flow draws each")
+    print(summarise(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,37 @@
+"""experiments/memory_reliance.py on a real (tiny) FM-VLA run: paired losses, and the swap reaches the policy."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import torch
+from test_vla_stage2 import stage2_config
+
+from fmvla.paths import REPO_ROOT
+from fmvla.training import run_training
+
+sys.path.insert(0, str(REPO_ROOT / "experiments"))
+
+import memory_reliance  # noqa: E402
+
+
+def test_swapping_the_memory_changes_nothing_through_a_zero_projector_and_something_through_a_trained_one(
+        tiny_dataset, tiny_vae_checkpoints, tmp_path):
+    cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=3",
+                        "data.steps_per_epoch=3", "model.warmup_steps=1")
+    ckpt = run_training(cfg)["last_checkpoint"]
+    trained = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2)
+    assert trained and {r["count"] for r in trained} >= {0, 1}  # windows before and after a click
+    assert all(np.isfinite(r["own"]) and np.isfinite(r["swapped"]) for r in trained)
+    assert any(abs(r["swapped"] - r["own"]) > 1e-7 for r in trained)  # a trained projector passes the memory on
+
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    for key in ("policy.memory.proj.weight", "policy.memory.proj.bias"):
+        state["state_dict"][key].zero_()  # the zero-init projector of an untrained run: the memory cannot matter
+    zeroed = tmp_path / "zero_projector.ckpt"
+    torch.save(state, zeroed)
+    rows = memory_reliance.measure(cfg.data, zeroed, items=12, repeats=2)
+    assert [r["own"] for r in rows] == [r["swapped"] for r in rows]  # paired draws: exactly equal
+    table = memory_reliance.summarise(rows)
+    assert "| all | " in table and table.count("\n") >= 3
