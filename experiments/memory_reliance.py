@@ -75,8 +75,10 @@ def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0) -
 
 
 def summarise(rows: list[dict]) -> str:
-    lines = ["| events so far | windows | loss, own memory | loss, another count's memory | ratio |",
-             "| --- | --- | --- | --- | --- |"]
+    """Per group: mean losses, their ratio, and the paired difference's mean +- its standard error (the
+    windows differ far more between each other than the two memories do, so only the pairing resolves it)."""
+    lines = ["| events so far | windows | loss, own memory | loss, another count's memory | ratio "
+             "| difference (+- s.e.) |", "| --- | --- | --- | --- | --- | --- |"]
     groups = [("0", [r for r in rows if r["count"] == 0]), (">= 1", [r for r in rows if r["count"] >= 1]),
               ("all", rows)]
     for name, group in groups:
@@ -84,7 +86,10 @@ def summarise(rows: list[dict]) -> str:
             continue
         own = float(np.mean([r["own"] for r in group]))
         swapped = float(np.mean([r["swapped"] for r in group]))
-        lines.append(f"| {name} | {len(group)} | {own:.4f} | {swapped:.4f} | {swapped / max(own, 1e-12):.3f} |")
+        diff = np.array([r["swapped"] - r["own"] for r in group])
+        se = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+        lines.append(f"| {name} | {len(group)} | {own:.4f} | {swapped:.4f} | {swapped / max(own, 1e-12):.3f} "
+                     f"| {diff.mean():+.4f} +- {se:.4f} |")
     return "\n".join(lines)
 
 

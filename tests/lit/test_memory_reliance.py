@@ -34,4 +34,4 @@ def test_swapping_the_memory_changes_nothing_through_a_zero_projector_and_someth
     rows = memory_reliance.measure(cfg.data, zeroed, items=12, repeats=2)
     assert [r["own"] for r in rows] == [r["swapped"] for r in rows]  # paired draws: exactly equal
     table = memory_reliance.summarise(rows)
-    assert "| all | " in table and table.count("\n") >= 3
+    assert "| all | " in table and table.count("\n") >= 3 and "+0.0000 +- 0.0000" in table
