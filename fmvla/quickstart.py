@@ -45,7 +45,7 @@ class Budget:
     workers: int = 2
     max_episode_s: float | None = None
     # FM-VLA's VAE latents cached with this many pre-pad draws per demo (data.memory_cache_draws); 0: encoded in
-    # every step. Off in the real budgets until it is shown to learn as well (experiments/README.md)
+    # every step (at 8000 steps cached latents scored 15/36 against 12/36 encoded, 1.33x the steps/min)
     latent_draws: int = 0
     # expected wall seconds per job on 2 cores: the progress line's estimate until the job's own progress
     # gives a better one
@@ -72,10 +72,12 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL's times are the ones measured for it on 2 cores (experiments/README.md, session 16: "candidate A");
-# QUICK's are those rates scaled to its sizes
-FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=6000, trials_per_target=12,
-              expected_s=(("demonstrations", 500.0), ("force_vae", 570.0), ("pi05", 900.0), ("fm_vla", 1140.0),
+# FULL: the sizes with which FM-VLA beat pi0.5 (13/36 vs 3/36, p = 0.005; experiments/README.md, session 17):
+# 16000 Stage-2 steps, where pi0.5 at 6000-8000 steps still matched N by chance as often as FM-VLA. Its times
+# are the rates measured for those jobs on 2 cores (demos and VAE: session 16's candidate A; the policies
+# ~650 and ~625 steps/min side by side, FM-VLA from cached latents); QUICK's are those rates at its sizes
+FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
+              expected_s=(("demonstrations", 500.0), ("force_vae", 570.0), ("pi05", 1780.0), ("fm_vla", 1760.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
