@@ -45,8 +45,9 @@ def item_count(item: dict) -> int:
 def reliance(model, dataset, items: int, repeats: int, seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     index = np.linspace(0, len(dataset) - 1, min(items, len(dataset))).round().astype(int)
-    batches = [vla_collate([dataset[int(i)]]) for i in index]
-    counts = np.array([item_count(dataset[int(i)]) for i in index])
+    chosen = [dataset[int(i)] for i in index]
+    batches = [vla_collate([item]) for item in chosen]
+    counts = np.array([item_count(item) for item in chosen])
     feats = [memory_features(model, b) for b in batches]
     rows = []
     for j, batch in enumerate(batches):
