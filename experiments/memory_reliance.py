@@ -26,14 +26,6 @@ from fmvla.policy.runtime import load_policy  # noqa: E402
 from fmvla.training import build  # noqa: E402
 
 
-def memory_features(model, batch: dict) -> torch.Tensor:
-    """The memory encoder's output for a batch: the cached latent if the item carries one."""
-    if "memory_latent" in batch:
-        return batch["memory_latent"]
-    branch = model.memory
-    return branch.kind.encode(branch.encoder, batch)
-
-
 def item_count(item: dict) -> int:
     counts = [int(v) for v in item["events_so_far"].values() if int(v) >= 0]
     if not counts:
@@ -48,7 +40,7 @@ def reliance(model, dataset, items: int, repeats: int, seed: int) -> list[dict]:
     chosen = [dataset[int(i)] for i in index]
     batches = [vla_collate([item]) for item in chosen]
     counts = np.array([item_count(item) for item in chosen])
-    feats = [memory_features(model, b) for b in batches]
+    feats = [model.memory.features(b) for b in batches]
     rows = []
     for j, batch in enumerate(batches):
         others = np.flatnonzero(counts != counts[j])

@@ -75,7 +75,8 @@ class Budget:
 # FULL: the sizes with which FM-VLA beat pi0.5 (13/36 vs 3/36, p = 0.005; experiments/README.md, session 17):
 # 16000 Stage-2 steps, where pi0.5 at 6000-8000 steps still matched N by chance as often as FM-VLA. Its times
 # are the rates measured for those jobs on 2 cores (demos and VAE: session 16's candidate A; the policies
-# ~650 and ~625 steps/min side by side, FM-VLA from cached latents); QUICK's are those rates at its sizes
+# ~650 and ~625 steps/min side by side, FM-VLA from cached latents); QUICK's are candidate A's rates at
+# its sizes
 FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
               expected_s=(("demonstrations", 500.0), ("force_vae", 570.0), ("pi05", 1780.0), ("fm_vla", 1760.0),
                           ("tables", 30.0)))

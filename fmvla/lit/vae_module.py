@@ -101,15 +101,15 @@ class HistoryVAEModule(L.LightningModule):
         frames, mask = batch
         mu, logvar = self.vae.encode(frames, mask)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if self.training else mu
-        if query_frames and self.hparams.decode_contact_share > 0:
-            window = int(2.0 * float(self.pipeline.get("rate", 30.0))) + 1  # 2 s: a press spike lasts ~0.3 s
-            index, q_mask = contact_query_index(frames, mask, query_frames, self.hparams.decode_contact_share,
-                                                self.hparams.decode_unbiased, window)
+        if query_frames:
+            if self.hparams.decode_contact_share > 0:
+                window = int(2.0 * float(self.pipeline.get("rate", 30.0))) + 1  # 2 s: a press spike lasts ~0.3 s
+                index, q_mask = contact_query_index(frames, mask, query_frames, self.hparams.decode_contact_share,
+                                                    self.hparams.decode_unbiased, window)
+            else:
+                index = random_query_index(mask, query_frames)
+                q_mask = torch.ones_like(index, dtype=torch.bool)
             target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
-        elif query_frames:
-            index = random_query_index(mask, query_frames)
-            target = torch.gather(frames, 1, index[..., None].expand(-1, -1, frames.shape[-1]))
-            q_mask = torch.ones_like(index, dtype=torch.bool)
         else:
             index = torch.arange(frames.shape[1], device=frames.device).expand(frames.shape[0], -1)
             target, q_mask = frames, mask

@@ -64,12 +64,14 @@ class MemoryBranch(nn.Module):
         self.num_tokens = self.encoder.num_tokens
         self.proj = zero_linear(self.encoder.out_dim, width)
 
-    def forward(self, batch: dict) -> Tensor:
+    def features(self, batch: dict) -> Tensor:
+        """The memory encoder's output, before the projector."""
         if "memory_latent" in batch:  # the online policy's streaming encoder (VAE, GRU) already summarised the history
-            feats = batch["memory_latent"]
-        else:
-            feats = self.kind.encode(self.encoder, batch)
-        return self.proj(feats.to(self.proj.weight.dtype))
+            return batch["memory_latent"]
+        return self.kind.encode(self.encoder, batch)
+
+    def forward(self, batch: dict) -> Tensor:
+        return self.proj(self.features(batch).to(self.proj.weight.dtype))
 
 
 class VLAPolicy(nn.Module):
