@@ -57,14 +57,19 @@ def reliance(model, dataset, items: int, repeats: int, seed: int) -> list[dict]:
     return rows
 
 
-def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0) -> list[dict]:
-    """The Stage-2 data config (cfg.data of the run) and a checkpoint -> one row per validation window."""
+def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, split: str = "valid") -> list[dict]:
+    """The Stage-2 data config (cfg.data of the run) and a checkpoint -> one row per window of `split`
+    (valid: held-out demos; train: the demos it was trained on, as training reads them, pre-pad included:
+    reliance there far above the held-out one is a policy that tells its training demos apart by memory)."""
+    if split not in ("valid", "train"):
+        raise ValueError(f"memory_reliance: split={split!r}, expected 'valid' or 'train'")
     datamodule = build(data_cfg)
     datamodule.setup("fit")
     model = load_policy(ckpt).model.eval()
     if model.memory is None:
         raise SystemExit(f"memory_reliance: {ckpt} has no memory branch (memory.encoder is none)")
-    return reliance(model, datamodule.valid_set, items, repeats, seed)
+    dataset = datamodule.valid_set if split == "valid" else datamodule.train_set
+    return reliance(model, dataset, items, repeats, seed)
 
 
 def summarise(rows: list[dict]) -> str:
@@ -90,7 +95,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="a Stage-2 run folder (its .hydra/config.yaml builds the data)")
     ap.add_argument("--ckpt", default="best", help="best | last | a checkpoint path")
-    ap.add_argument("--items", type=int, default=256, help="validation windows, spread evenly")
+    ap.add_argument("--items", type=int, default=256, help="windows, spread evenly over the split")
+    ap.add_argument("--split", default="valid", choices=("valid", "train"), help="held-out or training demos")
     ap.add_argument("--repeats", type=int, default=4, help="flow times and noises per window")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -100,8 +106,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"memory_reliance: {config} not found (--run must be a train.py run folder)")
     ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
     torch.set_num_threads(1)
-    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed)
-    print(f"{ckpt}: {len(rows)} validation windows, {args.repeats} flow draws each")
+    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split)
+    print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each")
     print(summarise(rows))
     return 0
 

@@ -96,6 +96,7 @@ ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
 # per CPU-second of the sim preset's bytes + 16 state bins (experiments/README.md, "a shorter prefix")
 SHORT_PREFIX = ("backbone.tokenizer=words", "model.policy.state_tokens=continuous")
 CORES = 2  # the machine the budgets are sized for: at most this many one-thread jobs run at once
+RECORD_PATH = REPO_ROOT / "experiments" / "tables" / "quickstart.json"  # make run RECORD=1: the measured run
 
 
 class StageFailed(RuntimeError):
@@ -351,8 +352,8 @@ def main(argv=None) -> int:
     size.add_argument("--tiny", action="store_true", help="seconds-scale budgets (a smoke test of every stage)")
     ap.add_argument("--out", default=None, help="where runs, evaluations and the report go (default: "
                     "outputs/quickstart, or outputs/quickstart_<quick|tiny>)")
-    ap.add_argument("--record", action="store_true",
-                    help="also write the summary to experiments/tables/quickstart.json (the measured run)")
+    ap.add_argument("--record", nargs="?", const=str(RECORD_PATH), default=None, metavar="PATH",
+                    help=f"also write the summary to PATH (default {RECORD_PATH.relative_to(REPO_ROOT)}: the measured run)")
     for key, what in (("demos", "buttons demonstrations"), ("vae_steps", "Stage-1 steps"),
                       ("policy_steps", "Stage-2 steps per row"), ("trials_per_target", "trials per N per row")):
         ap.add_argument(f"--{key.replace('_', '-')}", type=int, default=None,
@@ -385,7 +386,9 @@ def main(argv=None) -> int:
     if args.record:
         from fmvla.utils import write_json_atomic
 
-        write_json_atomic(REPO_ROOT / "experiments" / "tables" / "quickstart.json", summary, indent=2)
+        record = Path(args.record)
+        record.parent.mkdir(parents=True, exist_ok=True)  # a fresh clone has no experiments/tables yet
+        write_json_atomic(record, summary, indent=2)
     print(last_screen(out, summary))
     return 0
 

@@ -10,7 +10,9 @@ from fmvla.quickstart import main
 
 def test_quickstart_runs_every_step_at_tiny_scale_then_resumes_from_what_is_done(tmp_path, capsys):
     out = tmp_path / "qs"
-    assert main(["--tiny", "--out", str(out)]) == 0
+    record = tmp_path / "not" / "yet" / "quickstart.json"  # as on a fresh clone: no experiments/tables
+    assert main(["--tiny", "--out", str(out), "--record", str(record)]) == 0
+    assert json.loads(record.read_text()) == json.loads((out / "quickstart.json").read_text())
     assert (out / "data" / "buttons.hdf5").is_file() and (out / "checkpoints" / "force_vae.ckpt").is_file()
     for row in ("pi05", "fm_vla"):
         metrics = json.loads((out / "table" / row / "eval" / "metrics.json").read_text())

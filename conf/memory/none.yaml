@@ -23,3 +23,6 @@ visual_stride_s: 1.5
 # cached (beyond the paper): they attend to the prefix and to each other only, conditioned on t = 0 at every
 # step, so one pass per policy call puts them in the KV cache and the Euler steps only read them (lower latency)
 attention: joint
+# beyond the paper: std of Gaussian noise on the memory encoder's output (the VAE's posterior means) in
+# training steps only; 0 is the paper's recipe
+latent_noise: 0.0

@@ -10,6 +10,8 @@
   force_window      TA-VLA: one token of recent wrench taps BEFORE the noisy actions, and a
                     future-force chunk appended to the flow target
   visual_frames     pi-MEM: frames per camera (1 = current only); stride in seconds
+  latent_noise      std of Gaussian noise on the memory encoder's output in training steps only (0: the
+                    paper's; the VAE's latents are KL-regularised towards N(0, 1), so the unit is theirs)
   row               the Table-1 row id its evaluations report as
 """
 
@@ -48,8 +50,11 @@ class MemoryConfig:
     visual_frames: int = 1
     visual_stride_s: float = 1.5
     attention: str = "joint"
+    latent_noise: float = 0.0  # std of N(0, s^2) added to the memory encoder's output, training only (beyond the paper)
 
     def __post_init__(self):
+        if not self.latent_noise >= 0:
+            raise ValueError(f"memory.latent_noise: expected a std >= 0, got {self.latent_noise!r}")
         if self.row == BASELINE_ROW and self.name != "none":
             raise ValueError(f"memory ({self.name}): row {BASELINE_ROW!r} is the memoryless baseline's (conf/memory/"
                              f"none.yaml, which every variant's defaults start from): set `row:` in "

@@ -63,6 +63,7 @@ class MemoryBranch(nn.Module):
         self.encoder = self.kind.build(cfg, vae)
         self.num_tokens = self.encoder.num_tokens
         self.proj = zero_linear(self.encoder.out_dim, width)
+        self.noise = float(cfg.memory.latent_noise)
 
     def features(self, batch: dict) -> Tensor:
         """The memory encoder's output, before the projector."""
@@ -71,7 +72,10 @@ class MemoryBranch(nn.Module):
         return self.kind.encode(self.encoder, batch)
 
     def forward(self, batch: dict) -> Tensor:
-        return self.proj(self.features(batch).to(self.proj.weight.dtype))
+        features = self.features(batch).to(self.proj.weight.dtype)
+        if self.training and self.noise > 0:  # a policy that could tell training demos apart by their memory
+            features = features + self.noise * torch.randn_like(features)
+        return self.proj(features)
 
 
 class VLAPolicy(nn.Module):

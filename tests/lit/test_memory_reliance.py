@@ -25,6 +25,8 @@ def test_swapping_the_memory_changes_nothing_through_a_zero_projector_and_someth
     assert trained and {r["count"] for r in trained} >= {0, 1}  # windows before and after a click
     assert all(np.isfinite(r["own"]) and np.isfinite(r["swapped"]) for r in trained)
     assert any(abs(r["swapped"] - r["own"]) > 1e-7 for r in trained)  # a trained projector passes the memory on
+    on_train = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, split="train")
+    assert on_train and [r["own"] for r in on_train] != [r["own"] for r in trained]  # other windows: other losses
 
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     for key in ("policy.memory.proj.weight", "policy.memory.proj.bias"):

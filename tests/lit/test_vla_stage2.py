@@ -156,6 +156,27 @@ def test_zero_init_variant_equals_none_and_ignores_its_memory(variant, tiny_vae_
     assert not torch.allclose(model.sample_actions(batch, noise=noise), model.sample_actions(other, noise=noise))
 
 
+def test_latent_noise_perturbs_the_memory_tokens_in_training_steps_only(tiny_vae_checkpoints):
+    from fmvla.policy.config import MemoryConfig
+
+    memory = dict(_memories(tiny_vae_checkpoints)["fm_vae"], latent_noise=0.5)
+    model = _policy(memory, _vae_for(memory))
+    with torch.no_grad():
+        model.memory.proj.weight.normal_(0, 0.5)  # the zero-init projector would hide any noise
+    clean = _policy(_memories(tiny_vae_checkpoints)["fm_vae"], _vae_for(memory))
+    clean.load_state_dict(model.state_dict())
+    batch = _batch()
+    with torch.no_grad():
+        torch.testing.assert_close(model.memory(batch), clean.memory(batch))  # eval: the paper's posterior means
+        model.train()
+        first, second = model.memory(batch), model.memory(batch)
+        diff = (first - clean.memory(batch)) @ torch.linalg.pinv(model.memory.proj.weight).T
+    assert not torch.allclose(first, second)  # a fresh draw each step
+    assert 0.4 < float(diff.std()) < 0.6  # the configured std, in the encoder's units
+    with pytest.raises(ValueError, match="memory.latent_noise"):
+        MemoryConfig(latent_noise=-0.1)
+
+
 def test_fourier_state_bins_start_ordinal_and_the_policy_trains_with_them():
     from fmvla.policy.model import FourierBinEmbedding
 
