@@ -2,7 +2,7 @@
 Wilson intervals and Fisher's one-sided p, as markdown, a PNG (bars per N beside one FM-VLA trial's wrench
 trace with its clicks) and a JSON summary (wall time per stage, each row's successes and trials, p).
 
-Reads the rows' `<run>/eval/metrics.json` (fmvla.eval.runner) and their eval/plots/*.png."""
+Reads the rows' `<run>/eval/metrics.json` and `trials.jsonl` (fmvla.eval.runner) and FM-VLA's trial plots."""
 
 from __future__ import annotations
 
@@ -20,6 +20,22 @@ def load_row(run_dir: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no evaluation of this row (its Stage-2 run did not finish)")
     return json.loads(path.read_text())
+
+
+def trial_plot(eval_dir: Path) -> Path | None:
+    """The wrench plot to show of an evaluation's plotted trials (the first `videos` ones): a success
+    before a failure, then the trial with the most memory events (clicks), then the first."""
+    records = []
+    trials = eval_dir / "trials.jsonl"
+    if trials.is_file():
+        for line in trials.read_text().splitlines():
+            r = json.loads(line) if line.strip() else {}
+            if r.get("wrench_plot") and (eval_dir / r["wrench_plot"]).is_file():
+                records.append(r)
+    if not records:
+        return None
+    best = min(records, key=lambda r: (not r.get("success"), -sum((r.get("events") or {}).values()), r["index"]))
+    return eval_dir / best["wrench_plot"]
 
 
 def _cell(successes: int, trials: int) -> str:
@@ -98,12 +114,11 @@ def write_report(run_dirs: dict[str, Path], labels: dict[str, str], out: Path, s
     """quickstart.md, quickstart.png and quickstart.json (+ `extra` entries) into `out`; returns the summary."""
     s = summary({row: load_row(d) for row, d in run_dirs.items()})
     s.update(extra)
-    plots = sorted(p for p in (Path(run_dirs[METHOD]) / "eval" / "plots").glob("*.png")
-                   if not p.name.startswith(".")) if METHOD in run_dirs else []  # not a writer's temp file
+    plot = trial_plot(Path(run_dirs[METHOD]) / "eval") if METHOD in run_dirs else None
     s["stages"] = stages
     s["wall_s"] = round(sum(v["wall_s"] for v in stages.values()), 1)
     s["files"] = {"table": str(out / "quickstart.md"), "figure": str(out / "quickstart.png")}
     write_text_atomic(out / "quickstart.md", markdown(s, labels))
-    figure(s, labels, plots[0] if plots else None, out / "quickstart.png")
+    figure(s, labels, plot, out / "quickstart.png")
     write_json_atomic(out / "quickstart.json", s, indent=2)
     return s
