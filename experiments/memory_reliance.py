@@ -7,6 +7,8 @@ that ignores the memory scores the same either way. Same flow time and noise for
 repeat), windows spread evenly over the validation demos, grouped by the events so far.
 
   python experiments/memory_reliance.py --run outputs/<stage-2 run> [--ckpt best|last|PATH] [--items 256]
+      [--split valid|train] [--swap memory|state_window]
+--swap state_window swaps FM-VLA's short state-window token instead (the recent motion, not the count).
 """
 
 from __future__ import annotations
@@ -33,31 +35,42 @@ def item_count(item: dict) -> int:
     return counts[0]
 
 
+SWAPS = ("memory", "state_window")  # what is swapped: the long memory's features, or the short state-window token's taps
+
+
 @torch.no_grad()
-def reliance(model, dataset, items: int, repeats: int, seed: int) -> list[dict]:
+def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "memory") -> list[dict]:
+    if swap not in SWAPS:
+        raise ValueError(f"memory_reliance: swap={swap!r}, expected one of {SWAPS}")
+    if (model.memory if swap == "memory" else model.state_window_proj) is None:
+        raise ValueError(f"memory_reliance: the policy has no {swap} input to swap")
     rng = np.random.default_rng(seed)
     index = np.linspace(0, len(dataset) - 1, min(items, len(dataset))).round().astype(int)
     chosen = [dataset[int(i)] for i in index]
     batches = [vla_collate([item]) for item in chosen]
     counts = np.array([item_count(item) for item in chosen])
-    feats = [model.memory.features(b) for b in batches]
+    if swap == "memory":
+        key, values = "memory_latent", [model.memory.features(b) for b in batches]
+    else:
+        key, values = "state_window", [b["state_window"] for b in batches]
     rows = []
     for j, batch in enumerate(batches):
         others = np.flatnonzero(counts != counts[j])
         if not len(others):
             continue
-        other = feats[int(rng.choice(others))]
+        other = values[int(rng.choice(others))]
         losses = {"own": 0.0, "swapped": 0.0}
         for r in range(repeats):
-            for name, latent in (("own", feats[j]), ("swapped", other)):
+            for name, value in (("own", values[j]), ("swapped", other)):
                 gen = torch.Generator().manual_seed(seed * 100003 + j * 101 + r)  # paired: same t and noise
-                loss, _ = model.loss(dict(batch, memory_latent=latent), generator=gen)
+                loss, _ = model.loss(dict(batch, **{key: value}), generator=gen)
                 losses[name] += float(loss) / repeats
         rows.append({"count": int(counts[j]), **losses})
     return rows
 
 
-def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, split: str = "valid") -> list[dict]:
+def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, split: str = "valid",
+            swap: str = "memory") -> list[dict]:
     """The Stage-2 data config (cfg.data of the run) and a checkpoint -> one row per window of `split`
     (valid: held-out demos; train: the demos it was trained on, as training reads them, pre-pad included:
     reliance there far above the held-out one is a policy that tells its training demos apart by memory)."""
@@ -66,10 +79,10 @@ def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, s
     datamodule = build(data_cfg)
     datamodule.setup("fit")
     model = load_policy(ckpt).model.eval()
-    if model.memory is None:
-        raise SystemExit(f"memory_reliance: {ckpt} has no memory branch (memory.encoder is none)")
+    if (model.memory if swap == "memory" else model.state_window_proj) is None:
+        raise SystemExit(f"memory_reliance: {ckpt} has no {swap} input (memory.encoder / memory.state_window)")
     dataset = datamodule.valid_set if split == "valid" else datamodule.train_set
-    return reliance(model, dataset, items, repeats, seed)
+    return reliance(model, dataset, items, repeats, seed, swap)
 
 
 def summarise(rows: list[dict]) -> str:
@@ -97,6 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ckpt", default="best", help="best | last | a checkpoint path")
     ap.add_argument("--items", type=int, default=256, help="windows, spread evenly over the split")
     ap.add_argument("--split", default="valid", choices=("valid", "train"), help="held-out or training demos")
+    ap.add_argument("--swap", default="memory", choices=SWAPS,
+                    help="swap the long memory (default) or the short state-window token's taps")
     ap.add_argument("--repeats", type=int, default=4, help="flow times and noises per window")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -106,8 +121,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"memory_reliance: {config} not found (--run must be a train.py run folder)")
     ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
     torch.set_num_threads(1)
-    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split)
-    print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each")
+    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap)
+    print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each, {args.swap} swapped")
     print(summarise(rows))
     return 0
 

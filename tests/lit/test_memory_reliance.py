@@ -27,6 +27,9 @@ def test_swapping_the_memory_changes_nothing_through_a_zero_projector_and_someth
     assert any(abs(r["swapped"] - r["own"]) > 1e-7 for r in trained)  # a trained projector passes the memory on
     on_train = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, split="train")
     assert on_train and [r["own"] for r in on_train] != [r["own"] for r in trained]  # other windows: other losses
+    window = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, swap="state_window")
+    assert [r["own"] for r in window] == [r["own"] for r in trained]  # the same windows and draws ...
+    assert [r["swapped"] for r in window] != [r["swapped"] for r in trained]  # ... another input swapped
 
     state = torch.load(ckpt, map_location="cpu", weights_only=False)
     for key in ("policy.memory.proj.weight", "policy.memory.proj.bias"):
