@@ -72,13 +72,12 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL: the sizes with which FM-VLA beat pi0.5 (13/36 vs 3/36, p = 0.005; experiments/README.md, session 17):
-# 16000 Stage-2 steps, where pi0.5 at 6000-8000 steps still matched N by chance as often as FM-VLA. Its times
-# are the rates measured for those jobs on 2 cores (demos and VAE: session 16's candidate A; the policies
-# ~650 and ~625 steps/min side by side, FM-VLA from cached latents); QUICK's are candidate A's rates at
-# its sizes
+# FULL: the sizes at which FM-VLA led pi0.5 in every pair measured (16000 Stage-2 steps: 13/36 vs 3/36 and,
+# from a fresh clone, 11/36 vs 7/36; experiments/README.md, "Quickstart end to end"); at 6000-8000 steps
+# pi0.5 still matched N by chance as often as FM-VLA. Its times are that fresh-clone run's, job by job on
+# 2 cores; QUICK's are session 16's candidate-A rates at its sizes
 FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
-              expected_s=(("demonstrations", 500.0), ("force_vae", 570.0), ("pi05", 1780.0), ("fm_vla", 1760.0),
+              expected_s=(("demonstrations", 360.0), ("force_vae", 540.0), ("pi05", 1770.0), ("fm_vla", 2010.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
