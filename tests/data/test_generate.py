@@ -268,3 +268,28 @@ def test_other_tasks_generate_tiny_datasets(task, tmp_path):
     assert ep.success and ep.events  # the task's ground-truth event counters are stored per step
     png = tmp_path / "plot.png"
     assert cli_main(["plot", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 5000
+
+
+def test_a_pool_broken_by_ctrl_c_reads_as_the_interrupt_and_one_broken_without_it_as_an_error():
+    """The race the Ctrl-C test above can lose: a worker exits on SIGINT and breaks the pool before the
+    parent has handled its own SIGINT."""
+    import threading
+    from concurrent.futures import Future
+    from concurrent.futures.process import BrokenProcessPool
+
+    from fmvla.data.generate import _result, _sigint_seen
+
+    broken = Future()
+    broken.set_exception(BrokenProcessPool("a worker died"))
+    seen = threading.Event()
+    seen.set()
+    with pytest.raises(KeyboardInterrupt):
+        _result(broken, seen)
+    with pytest.raises(BrokenProcessPool):
+        _result(broken, threading.Event())  # no Ctrl-C: an error, after a second's grace
+
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt), _sigint_seen() as interrupted:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(1.0)  # the handler runs here
+    assert interrupted.is_set() and signal.getsignal(signal.SIGINT) is before
