@@ -95,15 +95,16 @@ def _run_seed(seed: int) -> tuple[int, bool, str | None, int]:
 def _sigint_seen():
     """An Event set when SIGINT reaches this process (the previous handler still runs: KeyboardInterrupt)."""
     seen = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
-        yield seen  # signal handlers can only be set from the main thread
-        return
     previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous == signal.SIG_IGN:
+        yield seen  # handlers can only be set from the main thread; an ignored SIGINT stays ignored
+        return
 
     def on_sigint(signum, frame):
         seen.set()
         if callable(previous):
             previous(signum, frame)
+        raise KeyboardInterrupt  # SIG_DFL (or a handler that returned): stop, as Ctrl-C would
 
     signal.signal(signal.SIGINT, on_sigint)
     try:

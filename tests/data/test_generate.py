@@ -288,8 +288,14 @@ def test_a_pool_broken_by_ctrl_c_reads_as_the_interrupt_and_one_broken_without_i
     with pytest.raises(BrokenProcessPool):
         _result(broken, threading.Event())  # no Ctrl-C: an error, after a second's grace
 
-    before = signal.getsignal(signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt), _sigint_seen() as interrupted:
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(1.0)  # the handler runs here
-    assert interrupted.is_set() and signal.getsignal(signal.SIGINT) is before
+    ambient = signal.getsignal(signal.SIGINT)  # whatever the tests before left
+    try:
+        for before in (signal.default_int_handler, signal.SIG_DFL):  # Python's own; a process's default
+            signal.signal(signal.SIGINT, before)
+            with pytest.raises(KeyboardInterrupt), _sigint_seen() as interrupted:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)  # the handler runs here
+            assert interrupted.is_set() and signal.getsignal(signal.SIGINT) == before
+    finally:
+        if ambient is not None:  # None: a handler not set from Python, which cannot be put back
+            signal.signal(signal.SIGINT, ambient)
