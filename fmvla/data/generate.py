@@ -102,9 +102,9 @@ def _sigint_seen():
 
     def on_sigint(signum, frame):
         seen.set()
-        if callable(previous):
-            previous(signum, frame)
-        raise KeyboardInterrupt  # SIG_DFL (or a handler that returned): stop, as Ctrl-C would
+        if not callable(previous):
+            raise KeyboardInterrupt  # SIG_DFL: stop, as Ctrl-C would
+        previous(signum, frame)
 
     signal.signal(signal.SIGINT, on_sigint)
     try:
