@@ -58,6 +58,8 @@ def exit_on_interrupt(code: int = 130) -> None:
     queue when Ctrl-C comes prints a KeyboardInterrupt traceback."""
     import signal
 
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # a background job (nohup, `&`): the parent ignores it too
+        return
     signal.signal(signal.SIGINT, lambda signum, frame: os._exit(code))
 
 

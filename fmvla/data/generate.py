@@ -10,17 +10,13 @@ OpenGL state must not cross a fork), and each builds its env once.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import shutil
-import signal
 import sys
-import threading
 import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -91,40 +87,6 @@ def _run_seed(seed: int) -> tuple[int, bool, str | None, int]:
     return seed, ep.success, ep.failure_reason, ep.num_steps
 
 
-@contextlib.contextmanager
-def _sigint_seen():
-    """An Event set when SIGINT reaches this process (the previous handler still runs: KeyboardInterrupt)."""
-    seen = threading.Event()
-    previous = signal.getsignal(signal.SIGINT)
-    if threading.current_thread() is not threading.main_thread() or previous == signal.SIG_IGN:
-        yield seen  # handlers can only be set from the main thread; an ignored SIGINT stays ignored
-        return
-
-    def on_sigint(signum, frame):
-        seen.set()
-        if not callable(previous):
-            raise KeyboardInterrupt  # SIG_DFL: stop, as Ctrl-C would
-        previous(signum, frame)
-
-    signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield seen
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _result(fut, interrupted: threading.Event):
-    """A finished episode's result. Ctrl-C reaches the workers too (exit_on_interrupt), and one that exits
-    first breaks the pool, sometimes before this process has handled its own SIGINT: a pool broken within
-    a second of a Ctrl-C reads as the interrupt; one broken without it stays an error."""
-    try:
-        return fut.result()
-    except BrokenProcessPool:
-        if interrupted.wait(timeout=1.0):
-            raise KeyboardInterrupt from None
-        raise
-
-
 def generate_dataset(
     *,
     task: str,
@@ -180,34 +142,33 @@ def generate_dataset(
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                initargs=(task, env_kwargs, expert_config, str(parts_dir)))
-    with _sigint_seen() as interrupted:
-        try:
-            seed_iter = seeds()
-            in_flight = set()
-            while len(successes) < num_demos or in_flight:
-                while len(successes) + len(in_flight) < num_demos and len(in_flight) < 2 * workers:
-                    in_flight.add(pool.submit(_run_seed, next(seed_iter)))
-                finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    seed, ok, reason, _ = _result(fut, interrupted)
-                    report.attempted += 1
-                    if ok:
-                        successes.add(seed)
-                        bar.update(1 if len(successes) <= num_demos else 0)
-                    else:
-                        report.failed += 1
-                        reasons[reason or "failed"] += 1
-                    bar.set_postfix(failed=report.failed)
-                if report.attempted >= 20 and report.failed > max_failure_rate * report.attempted:
-                    raise RuntimeError(
-                        f"{task}: the expert failed {report.failed} of {report.attempted} episodes ({dict(reasons)}); "
-                        f"finished episodes are kept in {parts_dir}"
-                    )
-        except BaseException:  # Ctrl-C or an error: drop the queued episodes instead of running them all first
-            pool.shutdown(wait=False, cancel_futures=True)
-            print(f"generate {task}: stopped; {len(successes)} finished episodes are kept in {parts_dir} (the "
-                  "same command continues from them)", file=sys.stderr)
-            raise
+    try:
+        seed_iter = seeds()
+        in_flight = set()
+        while len(successes) < num_demos or in_flight:
+            while len(successes) + len(in_flight) < num_demos and len(in_flight) < 2 * workers:
+                in_flight.add(pool.submit(_run_seed, next(seed_iter)))
+            finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                seed, ok, reason, _ = fut.result()
+                report.attempted += 1
+                if ok:
+                    successes.add(seed)
+                    bar.update(1 if len(successes) <= num_demos else 0)
+                else:
+                    report.failed += 1
+                    reasons[reason or "failed"] += 1
+                bar.set_postfix(failed=report.failed)
+            if report.attempted >= 20 and report.failed > max_failure_rate * report.attempted:
+                raise RuntimeError(
+                    f"{task}: the expert failed {report.failed} of {report.attempted} episodes ({dict(reasons)}); "
+                    f"finished episodes are kept in {parts_dir}"
+                )
+    except BaseException:  # Ctrl-C or an error: drop the queued episodes instead of running them all first
+        pool.shutdown(wait=False, cancel_futures=True)
+        print(f"generate {task}: stopped; {len(successes)} finished episodes are kept in {parts_dir} (the "
+              "same command continues from them)", file=sys.stderr)
+        raise
     pool.shutdown()
     bar.close()
 

@@ -72,8 +72,9 @@ def _start_generation(tmp_path, num_demos: int, workers: int):
     out = tmp_path / "buttons.hdf5"
     cmd = [sys.executable, str(REPO_ROOT / "generate.py"), f"num_demos={num_demos}", f"workers={workers}",
            f"out={out}", "progress=false", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    # Ctrl-C handled as in a terminal, also when the suite itself runs as a background job (which ignores it)
     proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+                            stderr=subprocess.PIPE, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return proc, out, parts_dir_for(out)
 
 
@@ -269,33 +270,3 @@ def test_other_tasks_generate_tiny_datasets(task, tmp_path):
     png = tmp_path / "plot.png"
     assert cli_main(["plot", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 5000
 
-
-def test_a_pool_broken_by_ctrl_c_reads_as_the_interrupt_and_one_broken_without_it_as_an_error():
-    """The race the Ctrl-C test above can lose: a worker exits on SIGINT and breaks the pool before the
-    parent has handled its own SIGINT."""
-    import threading
-    from concurrent.futures import Future
-    from concurrent.futures.process import BrokenProcessPool
-
-    from fmvla.data.generate import _result, _sigint_seen
-
-    broken = Future()
-    broken.set_exception(BrokenProcessPool("a worker died"))
-    seen = threading.Event()
-    seen.set()
-    with pytest.raises(KeyboardInterrupt):
-        _result(broken, seen)
-    with pytest.raises(BrokenProcessPool):
-        _result(broken, threading.Event())  # no Ctrl-C: an error, after a second's grace
-
-    ambient = signal.getsignal(signal.SIGINT)  # whatever the tests before left
-    try:
-        for before in (signal.default_int_handler, signal.SIG_DFL):  # Python's own; a process's default
-            signal.signal(signal.SIGINT, before)
-            with pytest.raises(KeyboardInterrupt), _sigint_seen() as interrupted:
-                os.kill(os.getpid(), signal.SIGINT)
-                time.sleep(1.0)  # the handler runs here
-            assert interrupted.is_set() and signal.getsignal(signal.SIGINT) == before
-    finally:
-        if ambient is not None:  # None: a handler not set from Python, which cannot be put back
-            signal.signal(signal.SIGINT, ambient)
