@@ -31,7 +31,7 @@ from fmvla.training import build  # noqa: E402
 def item_count(item: dict) -> int:
     counts = [int(v) for v in item["events_so_far"].values() if int(v) >= 0]
     if not counts:
-        raise ValueError("memory_reliance: the validation windows carry no event counts (events_so_far)")
+        raise ValueError("memory_reliance: the windows carry no event counts (events_so_far)")
     return counts[0]
 
 
@@ -43,7 +43,7 @@ def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "m
     if swap not in SWAPS:
         raise ValueError(f"memory_reliance: swap={swap!r}, expected one of {SWAPS}")
     if (model.memory if swap == "memory" else model.state_window_proj) is None:
-        raise ValueError(f"memory_reliance: the policy has no {swap} input to swap")
+        raise ValueError(f"memory_reliance: the policy has no {swap} input to swap (memory.encoder / memory.state_window)")
     rng = np.random.default_rng(seed)
     index = np.linspace(0, len(dataset) - 1, min(items, len(dataset))).round().astype(int)
     chosen = [dataset[int(i)] for i in index]
@@ -79,8 +79,6 @@ def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, s
     datamodule = build(data_cfg)
     datamodule.setup("fit")
     model = load_policy(ckpt).model.eval()
-    if (model.memory if swap == "memory" else model.state_window_proj) is None:
-        raise SystemExit(f"memory_reliance: {ckpt} has no {swap} input (memory.encoder / memory.state_window)")
     dataset = datamodule.valid_set if split == "valid" else datamodule.train_set
     return reliance(model, dataset, items, repeats, seed, swap)
 
@@ -121,7 +119,10 @@ def main(argv=None) -> int:
         raise SystemExit(f"memory_reliance: {config} not found (--run must be a train.py run folder)")
     ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
     torch.set_num_threads(1)
-    rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap)
+    try:
+        rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap)
+    except ValueError as e:  # a checkpoint without the input to swap, windows without event counts
+        raise SystemExit(f"{e} ({ckpt})") from None
     print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each, {args.swap} swapped")
     print(summarise(rows))
     return 0

@@ -73,7 +73,7 @@ class MemoryBranch(nn.Module):
 
     def forward(self, batch: dict) -> Tensor:
         features = self.features(batch).to(self.proj.weight.dtype)
-        if self.training and self.noise > 0:  # a policy that could tell training demos apart by their memory
+        if self.training and self.noise > 0:  # memory.latent_noise: a training-only regulariser, beyond the paper
             features = features + self.noise * torch.randn_like(features)
         return self.proj(features)
 

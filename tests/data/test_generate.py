@@ -269,4 +269,3 @@ def test_other_tasks_generate_tiny_datasets(task, tmp_path):
     assert ep.success and ep.events  # the task's ground-truth event counters are stored per step
     png = tmp_path / "plot.png"
     assert cli_main(["plot", str(out), "--out", str(png)]) == 0 and png.stat().st_size > 5000
-
