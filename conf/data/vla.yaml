@@ -18,6 +18,10 @@ num_workers: 2
 # N >= 1: a frozen VAE's latents computed once per demo and N pre-pad draws before training, not in every
 # step (fmvla/lit/latent_cache.py); 0: encoded in the step, a fresh pre-pad per read (the paper)
 memory_cache_draws: 0
+# > 1: training windows from 1.5 s before to 3 s after a memory event (a click, a wipe round, a cup lift:
+# events/<name> in the data) are drawn this many times as often as the others (1: uniform, the paper)
+near_event_weight: 1.0
+near_event_window_s: [1.5, 3.0]
 prepad_max_frames: 1000  # training noise pre-pad of long histories (paper); a frozen VAE brings its own (its checkpoint)
 prepad_sigma: 0.05
 seed: ${seed}

@@ -20,3 +20,4 @@ betas: [0.9, 0.95]
 weight_decay: 1.0e-10  # openpi's AdamW default
 warmup_steps: 1000
 lr_decay_fraction: 0.0  # 0: the paper's warm-up then constant LR; f: a linear decay to 0 over the last f of max_steps
+compile_training: false  # true: training steps run the joint transformer through torch.compile (validation and inference stay eager)

@@ -437,6 +437,33 @@ def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer], cfg: WindowConfig
 # ----------------------------------------------------------------------------- dataset
 
 
+@dataclass(frozen=True)
+class EventSampling:
+    """Draw training windows near memory events more often: the obs steps from `before_s` before an event
+    (a chunk starting there already holds what follows it) to `after_s` after it, where what to do next
+    depends on how many events came before, weigh `weight` times the others."""
+
+    weight: float = 1.0
+    before_s: float = 1.5
+    after_s: float = 3.0
+
+    def __post_init__(self):
+        if not self.weight >= 1.0:
+            raise ValueError(f"data.near_event_weight must be >= 1 (1: uniform), got {self.weight}")
+        if self.before_s < 0 or self.after_s < 0:
+            raise ValueError(f"data.near_event_window_s must be two seconds >= 0 (before, after), "
+                             f"got {[self.before_s, self.after_s]}")
+
+    def mask(self, d: _Demo) -> np.ndarray:
+        """(T,) True at the obs steps of demo d within the window of any of its events."""
+        near = np.zeros(d.T, bool)
+        before, after = int(round(self.before_s * d.control_rate)), int(round(self.after_s * d.control_rate))
+        for counts in d.events.values():
+            for step in np.flatnonzero(np.diff(counts) > 0) + 1:
+                near[max(step - before, 0): step + after + 1] = True
+        return near
+
+
 def _t(x, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
 
@@ -477,12 +504,21 @@ class VLAWindowDataset(Dataset):
         d = int(np.searchsorted(self._ends, i, side="right"))
         return d, int(i - (self._ends[d - 1] if d else 0))
 
-    def sampling_weights(self) -> torch.Tensor:
-        """Per-item task-balanced weights (Stage 1's inverse-frequency sampling, over items)."""
-        return task_weights([d.task for d in self.demos for _ in range(d.T)])
+    def sampling_weights(self, near_event: EventSampling | None = None) -> torch.Tensor:
+        """Per-item task-balanced weights (Stage 1's inverse-frequency sampling, over items); with
+        `near_event`, the items near one of the demo's memory events weigh `near_event.weight` times more."""
+        weights = task_weights([d.task for d in self.demos for _ in range(d.T)])
+        if near_event is None or near_event.weight == 1.0:
+            return weights
+        near = np.concatenate([near_event.mask(d) for d in self.demos])
+        if not near.any():
+            files = sorted({d.path for d in self.demos})
+            raise ValueError(f"data.near_event_weight={near_event.weight}: no demo of {files} records an event "
+                             f"(events/<name> in the file), so there is nothing to sample near")
+        return weights * torch.from_numpy(np.where(near, near_event.weight, 1.0))
 
-    def sampler(self, num_samples: int, seed: int = 0) -> WeightedRandomSampler:
-        return WeightedRandomSampler(self.sampling_weights(), num_samples, replacement=True,
+    def sampler(self, num_samples: int, seed: int = 0, near_event: EventSampling | None = None) -> WeightedRandomSampler:
+        return WeightedRandomSampler(self.sampling_weights(near_event), num_samples, replacement=True,
                                      generator=torch.Generator().manual_seed(seed))
 
     def __getitem__(self, i: int) -> dict:

@@ -49,8 +49,8 @@ class CachedLatentDataset(Dataset):
     def demos(self):
         return self.base.demos
 
-    def sampler(self, num_samples: int, seed: int = 0):
-        return self.base.sampler(num_samples, seed)
+    def sampler(self, num_samples: int, seed: int = 0, near_event=None):
+        return self.base.sampler(num_samples, seed, near_event)
 
     def __len__(self) -> int:
         return len(self.base)

@@ -19,6 +19,7 @@ from fmvla.data import store
 from fmvla.data.vla_dataset import (
     LONG_HISTORY_NORMALIZERS,
     LONG_HISTORY_STREAMS,
+    EventSampling,
     VLAWindowDataset,
     WindowConfig,
     fit_vla_normalizers,
@@ -96,7 +97,8 @@ class VLADataModule(L.LightningDataModule):
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
                  prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None,
-                 action_repr: str = "delta", memory_cache_draws: int = 0):
+                 action_repr: str = "delta", memory_cache_draws: int = 0, near_event_weight: float = 1.0,
+                 near_event_window_s=(1.5, 3.0)):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
@@ -113,6 +115,10 @@ class VLADataModule(L.LightningDataModule):
         self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)
         self.num_workers, self.seed = int(num_workers), int(seed)
         self.memory_cache_draws = int(memory_cache_draws)
+        if len(near_event_window_s) != 2:
+            raise ValueError(f"data.near_event_window_s must be [seconds before, seconds after] an event, "
+                             f"got {list(near_event_window_s)}")
+        self.near_event = EventSampling(float(near_event_weight), *(float(s) for s in near_event_window_s))
         kind = memory_kind(self.memory)
         if self.memory_cache_draws and not (kind is not None and kind.uses_vae_checkpoint):
             raise ValueError(f"data.memory_cache_draws={self.memory_cache_draws}: only a frozen VAE's latents can be "
@@ -168,7 +174,7 @@ class VLADataModule(L.LightningDataModule):
         return {"data_meta": self.data_meta()}
 
     def train_dataloader(self) -> DataLoader:
-        sampler = self.train_set.sampler(self.steps_per_epoch * self.batch_size, self.seed)
+        sampler = self.train_set.sampler(self.steps_per_epoch * self.batch_size, self.seed, self.near_event)
         return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=vla_collate,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 

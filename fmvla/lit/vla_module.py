@@ -45,7 +45,7 @@ def out_of_memory_message(batch_size: int, backbone: dict) -> str:
 class VLAModule(L.LightningModule):
     def __init__(self, *, policy: dict, backbone: dict, lr: float = 5e-5, betas=(0.9, 0.95),
                  weight_decay: float = 1e-10, warmup_steps: int = 1000, lr_decay_fraction: float = 0.0,
-                 data_meta: dict | None = None,
+                 data_meta: dict | None = None, compile_training: bool = False,
                  run_config: dict | None = None, vae_net: dict | None = None, vae_pipeline: dict | None = None):
         super().__init__()
         self.save_hyperparameters()
@@ -79,6 +79,11 @@ class VLAModule(L.LightningModule):
                   "params_trainable": sum(p.numel() for p in self.policy.parameters() if p.requires_grad)}
         for logger in self.loggers:
             logger.log_hyperparams(counts)
+
+    def on_train_start(self) -> None:
+        # after the callbacks' setup (the EMA callback copies the module there), so no copy holds the compiled function
+        if self.hparams.compile_training:
+            self.policy.compile_for_training()
 
     def training_step(self, batch, batch_idx):
         try:

@@ -79,6 +79,8 @@ class MemoryBranch(nn.Module):
 
 
 class VLAPolicy(nn.Module):
+    _train_joint = None  # compile_for_training: the joint transformer's compiled forward (False: eager)
+
     def __init__(self, cfg: PolicyConfig, backbone: BackboneConfig, vae: nn.Module | None = None,
                  tokenizer=None):
         super().__init__()
@@ -229,6 +231,24 @@ class VLAPolicy(nn.Module):
                                      use_cache=True)
         return cache
 
+    def compile_for_training(self) -> bool:
+        """Run the joint transformer of training steps (grad on, train mode) through torch.compile; validation
+        and inference stay eager. A plain function attribute, not a submodule: state dicts and checkpoints are
+        unchanged. Returns whether it is compiled: on CPU, inductor needs a C++ compiler, and without one
+        training stays eager (with a warning) rather than failing at its first step."""
+        if self._train_joint is None:
+            import shutil
+
+            if torch.cuda.is_available() or shutil.which("g++") or shutil.which("c++"):
+                self._train_joint = torch.compile(self.joint.forward)
+            else:
+                import warnings
+
+                warnings.warn("model.compile_training=true: no C++ compiler (g++ / c++) on PATH, which torch.compile "
+                              "needs on CPU; training runs eager", stacklevel=2)
+                self._train_joint = False
+        return bool(self._train_joint)
+
     @property
     def cached_memory(self) -> bool:
         return self.cfg.memory.attention == "cached"
@@ -258,7 +278,9 @@ class VLAPolicy(nn.Module):
             p_mask = torch.cat([p_mask, torch.zeros(B, Lp, Ls, dtype=torch.bool, device=x_t.device)], dim=2)
             mask = torch.cat([p_mask, s_mask], dim=1)
             positions = torch.cat([p_pos, suffix_pos], dim=1)
-            _, out, _ = self.joint(prefix, suffix, mask, positions, cond=cond)
+            compiled = self._train_joint and self.training and torch.is_grad_enabled()
+            joint = self._train_joint if compiled else self.joint
+            _, out, _ = joint(prefix, suffix, mask, positions, cond=cond)
         return self.action_out_proj(out[:, n_front: n_front + H]).float()
 
     # ----------------------------------------------------------------- training / inference

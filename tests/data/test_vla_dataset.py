@@ -15,6 +15,7 @@ from fmvla.data import store
 from fmvla.data.history_dataset import fit_normalizer, load_histories
 from fmvla.data.vla_dataset import (
     FIELDS,
+    EventSampling,
     VLAWindowDataset,
     WindowConfig,
     denormalize_actions,
@@ -244,6 +245,43 @@ def test_collate_pads_histories_and_sampler_balances_tasks(tiny_dataset, norms, 
     w = ds.sampling_weights()
     tasks = np.array([d.task for d in ds.demos for _ in range(d.T)])
     assert len(w) == len(ds) and w[tasks == "buttons"].sum() == pytest.approx(w[tasks == "other"].sum())
+
+
+def test_near_event_sampling_weighs_the_window_around_each_event(tiny_dataset, norms, tmp_path):
+    cfg = WindowConfig(fields={"state_window"}, obs="lowdim")
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", cfg, norms, train=True)
+    near = EventSampling(weight=4.0, before_s=0.5, after_s=1.0)
+    uniform, weighted = ds.sampling_weights(), ds.sampling_weights(near)
+    assert torch.equal(ds.sampling_weights(EventSampling()), uniform)
+    start = 0
+    for d in ds.demos:
+        clicks = np.flatnonzero(np.diff(d.events["click"]) > 0) + 1
+        assert len(clicks) == d.target  # the expert pressed as asked: there are events to sample near
+        rate = d.control_rate
+        t = np.arange(d.T)
+        expected = np.zeros(d.T, bool)
+        for step in clicks:  # 0.5 s before to 1 s after, at the demo's control rate
+            expected |= (t >= step - round(0.5 * rate)) & (t <= step + round(1.0 * rate))
+        ratio = (weighted[start:start + d.T] / uniform[start:start + d.T]).numpy()
+        np.testing.assert_allclose(ratio, np.where(expected, 4.0, 1.0))
+        start += d.T
+    drawn = torch.tensor(list(ds.sampler(4000, seed=1, near_event=near)))
+    mask = torch.from_numpy(np.concatenate([near.mask(d) for d in ds.demos]))
+    share = mask[drawn].double().mean().item()
+    base = mask.double().mean().item()
+    assert share == pytest.approx(4 * base / (4 * base + 1 - base), abs=0.03)  # what the weights imply
+
+    quiet = copy_of(tiny_dataset[0], tmp_path, "no_events.hdf5")
+    with h5py.File(quiet, "r+") as f:
+        for name in store.demo_names(f["data"]):
+            del f["data"][name]["events"]
+    ds = VLAWindowDataset([quiet], "train", cfg, norms, train=True)
+    with pytest.raises(ValueError, match=r"near_event_weight=4.0.*no_events.hdf5"):
+        ds.sampling_weights(near)
+    with pytest.raises(ValueError, match="near_event_weight must be >= 1"):
+        EventSampling(weight=0.5)
+    with pytest.raises(ValueError, match="near_event_window_s"):
+        EventSampling(weight=2.0, before_s=-1.0)
 
 
 def _pattern(t: int, v: int, h: int = 4, w: int = 6) -> np.ndarray:

@@ -177,6 +177,52 @@ def test_latent_noise_perturbs_the_memory_tokens_in_training_steps_only(tiny_vae
         MemoryConfig(latent_noise=-0.1)
 
 
+def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_compiled(tiny_vae_checkpoints):
+    memory = _memories(tiny_vae_checkpoints)["fm_vae"]
+    model = _policy(memory, _vae_for(memory))
+    _open_gates(model)
+    with torch.no_grad():
+        model.memory.proj.weight.normal_(0, 0.1)  # the memory path carries gradient too
+    eager = copy.deepcopy(model)
+    model.train(), eager.train()
+    assert model.compile_for_training() and model.compile_for_training()  # idempotent
+    assert set(model.state_dict()) == set(eager.state_dict())  # no new keys: checkpoints are unchanged
+    batch = _batch()
+    losses = []
+    for m in (model, eager):
+        loss, _ = m.loss(batch, generator=torch.Generator().manual_seed(5))
+        loss.backward()
+        losses.append(loss.detach())
+    torch.testing.assert_close(losses[0], losses[1], rtol=1e-4, atol=1e-6)
+    grads = {n: p.grad for n, p in eager.named_parameters() if p.grad is not None}
+    assert grads
+    for name, p in model.named_parameters():
+        if name in grads:
+            torch.testing.assert_close(p.grad, grads[name], rtol=1e-3, atol=1e-5, msg=name)
+        elif p.grad is not None:  # the compiled graph gives zeros where eager gives None (outputs nothing reads)
+            assert not p.grad.any(), name
+
+    compiled, calls = model._train_joint, []
+    model._train_joint = lambda *a, **k: calls.append(1) or compiled(*a, **k)
+    model.loss(batch)
+    assert len(calls) == 1  # a training step goes through it
+    with torch.no_grad():
+        model.loss(batch)  # validation-like: no grad
+    model.eval()
+    model.loss(batch)
+    model.sample_actions(batch, num_steps=2)
+    assert len(calls) == 1  # nothing else does
+
+
+def test_compiled_training_runs_end_to_end(tiny_dataset, tiny_vae_checkpoints, tmp_path):
+    cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=3",
+                        "model.compile_training=true", "data.steps_per_epoch=3")
+    result = run_training(cfg)
+    assert result["global_step"] == 3 and np.isfinite(result["metrics"]["train/loss"])
+    state = torch.load(result["last_checkpoint"], map_location="cpu", weights_only=False)["state_dict"]
+    assert state and not any("_orig_mod" in k or "_train_joint" in k for k in state)
+
+
 def test_fourier_state_bins_start_ordinal_and_the_policy_trains_with_them():
     from fmvla.policy.model import FourierBinEmbedding
 
