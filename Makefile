@@ -53,11 +53,12 @@ lint: install ## ruff over the code
 run: install ## quickstart: buttons demos -> Force-VAE -> FM-VLA + pi0.5 -> report (QUICK=1: shorter; RECORD=1: write experiments/tables/quickstart.json; ARGS="--policy-steps 12000": another budget)
 	$(PY) -m fmvla.quickstart $(if $(QUICK),--quick) $(if $(RECORD),--record) $(ARGS)
 
-bench: install ## benchmarks: env steps/s, demos/min; streaming vs full Force-VAE encode; FM-VLA's overhead by part; Stage-2 samples/s per Table-1 row; Stage-2 speed per prefix layout
+bench: install ## benchmarks: env steps/s, demos/min; streaming vs full Force-VAE encode; FM-VLA's overhead by part; Stage-2 samples/s per Table-1 row, eager and compiled; Stage-2 speed per prefix layout
 	$(PY) experiments/bench_env.py --tasks buttons wipe cups
 	$(PY) experiments/bench_vae_streaming.py
 	$(PY) experiments/bench_policy.py --part breakdown --presets sim
 	$(PY) experiments/bench_policy.py --part train --presets sim
+	$(PY) experiments/bench_policy.py --part train --rows fm_vae --compile
 	$(PY) experiments/bench_prefix.py --rounds 6
 
 clean: ## remove generated data, outputs and caches (keeps .venv)

@@ -7,6 +7,8 @@ train    One AdamW step (forward + backward + step) per Table-1 row at the sim p
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
          noise pre-pad. Median over rounds in which the rows take turns (a shared machine's load hits all);
          a row whose steps used --budget-s sits out the rest once it has 3 (the packed GRU: ~40 s a step).
+         --compile also times each row with the joint transformer through torch.compile (model.compile_training),
+         in the same rounds, and prints the speed-up; --rows picks memories (none on lowdim is always timed).
 latency  One `sample_actions` call (batch 1, 10 Euler steps, KV-cached prefix), obs rgb, 3 views, per variant:
            pi05                  `none`
            fm_vla                what the robot pays: streaming-encoder update with one call's new frames
@@ -31,6 +33,7 @@ breakdown  The fm_vae overhead from its parts, each timed alone: the prefix (vis
     python experiments/bench_policy.py [--part train|latency|breakdown|all] [--presets sim pi05] [--repeats N]
                                        [--variants ...] [--threads 1] [--device cpu|cuda] [--json out.json]
                                        [--quick] [--warmup N] [--budget-s S] [--autocast]
+                                       [--rows MEMORY ...] [--compile]
 
 On CUDA every timed call is bracketed by torch.cuda.synchronize(). Inference weights are bf16 on CUDA and for
 pi05 (fp32 for sim on CPU); the frozen VAE stays fp32 (its full encode is not bf16-safe). `--autocast` runs fp32
@@ -56,6 +59,7 @@ from torch import nn
 from fmvla.config import memory_config, memory_names, memory_rows
 from fmvla.data.vla_dataset import LONG_HISTORY_FIELDS
 from fmvla.eval.table import ROW_BY_ID
+from fmvla.lit.schedules import adamw_with_warmup
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.modules.pi05.config import BackboneConfig, backbone_preset
@@ -126,6 +130,8 @@ class TrainRow:
     steps: int
     batch: int = 0
     ratio: float = float("nan")
+    compiled: bool = False  # the joint transformer through torch.compile (model.compile_training)
+    speedup: float = float("nan")  # compiled: the eager step's ms over this one's
 
     @property
     def samples_per_s(self) -> float:
@@ -363,13 +369,16 @@ def take_turns(fns: dict, repeats: int, warmup: int, device: torch.device, budge
 
 
 # ---------------------------------------------------------------------------------------------- train part
-def train_step_fn(memory: str, obs: str, setup: Setup):
+def train_step_fn(memory: str, obs: str, setup: Setup, compiled: bool = False):
     sizes, device = setup.sizes, setup.device
     cfg = policy_config(memory, obs, sizes)
     backbone = backbone_preset("sim")
+    torch.manual_seed(0)  # the eager and the compiled copy of a row start from the same weights
     model = VLAPolicy(cfg, backbone, random_vae(cfg, sizes.vae_net)).to(device).train()
+    if compiled and not model.compile_for_training():
+        raise SystemExit("--compile: torch.compile cannot run here (no C++ compiler on PATH)")
     params = [p for p in model.parameters() if p.requires_grad]  # the frozen VAE has none
-    opt = torch.optim.AdamW(params, lr=3e-4, betas=(0.9, 0.95), weight_decay=1e-10)  # VLAModule's defaults
+    opt = adamw_with_warmup(params, lr=3e-4, weight_decay=1e-10, warmup_steps=0)["optimizer"]  # as VLAModule's
     frames = cfg.memory.visual_frames if cfg.memory.visual_frames > 1 else None
     batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames)
 
@@ -383,15 +392,32 @@ def train_step_fn(memory: str, obs: str, setup: Setup):
     return step
 
 
-def run_train(setup: Setup, repeats: int, warmup: int) -> list[TrainRow]:
-    torch.manual_seed(0)
-    fns = {row: train_step_fn(*row, setup) for row in train_rows()}
+def selected_rows(memories_wanted: list[str] | None) -> list[tuple[str, str]]:
+    rows = train_rows()
+    if not memories_wanted:
+        return rows
+    unknown = sorted(set(memories_wanted) - {m for m, _ in rows})
+    if unknown:
+        raise SystemExit(f"--rows: unknown memories {unknown}; choose from {sorted({m for m, _ in rows})}")
+    return [(m, obs) for m, obs in rows if m in memories_wanted or (m == "none" and obs == "lowdim")]
+
+
+def run_train(setup: Setup, repeats: int, warmup: int, rows_wanted: list[str] | None = None,
+              compile_too: bool = False) -> list[TrainRow]:
+    """Each selected row's step time (`none` on lowdim always: the reference); with compile_too each row also
+    compiled, the two taking turns in the same rounds, so their ratio is paired against the machine's load."""
+    modes = (False, True) if compile_too else (False,)
+    keys = [(m, obs, c) for m, obs in selected_rows(rows_wanted) for c in modes]
+    fns = {(m, obs, c): train_step_fn(m, obs, setup, compiled=c) for m, obs, c in keys}
     times = take_turns(fns, repeats, warmup, setup.device, setup.budget_s)
-    rows = [TrainRow(m, obs, statistics.median(times[(m, obs)]), len(times[(m, obs)]), batch=setup.sizes.batch)
-            for m, obs in train_rows()]
-    base = {r.obs: r.ms for r in rows if r.memory == "none"}
+    rows = [TrainRow(m, obs, statistics.median(times[(m, obs, c)]), len(times[(m, obs, c)]), batch=setup.sizes.batch,
+                     compiled=c) for m, obs, c in keys]
+    base = {(r.obs, r.compiled): r.ms for r in rows if r.memory == "none"}
+    eager = {(r.memory, r.obs): r.ms for r in rows if not r.compiled}
     for r in rows:
-        r.ratio = r.ms / base[r.obs]
+        r.ratio = r.ms / base.get((r.obs, r.compiled), float("nan"))
+        if r.compiled:
+            r.speedup = eager[(r.memory, r.obs)] / r.ms
     return rows
 
 
@@ -399,7 +425,14 @@ def format_train(rows: list[TrainRow]) -> str:
     lines = ["| memory | paper row | obs | steps | ms/step (median) | ratio vs none (same obs) | samples/s |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {r.memory} | {r.paper_row} | {r.obs} | {r.steps} | {r.ms:.1f} | {r.ratio:.2f}x | {r.samples_per_s:.1f} |"
-              for r in rows]
+              for r in rows if not r.compiled]
+    compiled = [r for r in rows if r.compiled]
+    if compiled:
+        lines += ["", "compiled (model.compile_training=true), timed in the same rounds as the eager rows above:", "",
+                  "| memory | paper row | obs | steps | ms/step (median) | samples/s | speed-up over eager |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [f"| {r.memory} | {r.paper_row} | {r.obs} | {r.steps} | {r.ms:.1f} | {r.samples_per_s:.1f} | "
+                  f"{r.speedup:.2f}x |" for r in compiled]
     return "\n".join(lines)
 
 
@@ -634,6 +667,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "Fails today: gemma.attention fills autocast-bf16 logits with float32's min")
     p.add_argument("--json", type=Path, default=None, help="write the latency rows here (fmvla.eval.table)")
     p.add_argument("--quick", action="store_true", help="tiny histories/encoders, batch 2, 2 rounds; sim only")
+    p.add_argument("--rows", nargs="+", default=None, metavar="MEMORY",
+                   help="train part: only these memories (conf/memory names; none on lowdim is always timed)")
+    p.add_argument("--compile", action="store_true",
+                   help="train part: also time each row compiled (model.compile_training), in the same rounds")
     return p.parse_args(argv)
 
 
@@ -665,7 +702,7 @@ def main(argv=None) -> dict:
     out = {"train": [], "latency": [], "stream_ms": {}, "breakdown": {}}
     if args.part in ("train", "all"):
         start = time.perf_counter()
-        out["train"] = run_train(setup, repeats("train"), warmup("train"))
+        out["train"] = run_train(setup, repeats("train"), warmup("train"), args.rows, args.compile)
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
               f"{sizes.history_frames}-frame histories, median of up to {repeats('train')} rounds (a row sits out "

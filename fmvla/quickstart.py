@@ -94,6 +94,9 @@ ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
 # both rows' prefix: one id per instruction word and one continuous state token, ~1.8x the Stage-2 samples
 # per CPU-second of the sim preset's bytes + 16 state bins (experiments/README.md, "a shorter prefix")
 SHORT_PREFIX = ("backbone.tokenizer=words", "model.policy.state_tokens=continuous")
+# both rows' training steps through torch.compile: the same model and loss, more steps per CPU-second
+# (experiments/README.md, "Stage-2 step time"); without a C++ compiler they run eager, with a warning
+COMPILED = ("model.compile_training=true",)
 CORES = 2  # the machine the budgets are sized for: at most this many one-thread jobs run at once
 RECORD_PATH = REPO_ROOT / "experiments" / "tables" / "quickstart.json"  # make run RECORD=1: the measured run
 
@@ -278,7 +281,7 @@ def stages(out: Path, b: Budget) -> list[Stage]:
         workers = CORES if row == "fm_vla" else 1
         cached = [f"data.memory_cache_draws={b.latent_draws}"] if row == "fm_vla" and b.latent_draws else []
         argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
-                *SHORT_PREFIX, *cached, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
+                *SHORT_PREFIX, *COMPILED, *cached, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
                 f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true",
                 f"evaluation.trials={trials}", f"evaluation.workers={workers}", *b.extra_stage2,
                 *resume(row_dir(row))]

@@ -139,3 +139,18 @@ def test_the_gpu_check_runs_at_tiny_size_on_cpu(capsys):
     rows = [line for line in out.splitlines() if line.startswith(("| none |", "| fm_vae |"))]
     assert len(rows) == 4 and all(float(row.split("|")[3]) > 0 for row in rows)  # samples/s of each setting
     assert "inference latency, preset sim" in out and "fm_vae overhead by part" in out
+
+
+def test_rows_selection_and_the_compiled_table_pair_each_row_with_its_eager_step():
+    bench = load_bench()
+    assert bench.selected_rows(["fm_vae"]) == [("none", "lowdim"), ("fm_vae", "lowdim")]  # none: the reference
+    assert bench.selected_rows(None) == bench.train_rows()
+    with pytest.raises(SystemExit, match="unknown memories.*fm_vea"):
+        bench.selected_rows(["fm_vea"])
+    rows = [bench.TrainRow("none", "lowdim", 100.0, 3, batch=16, ratio=1.0),
+            bench.TrainRow("none", "lowdim", 50.0, 3, batch=16, ratio=1.0, compiled=True, speedup=2.0)]
+    text = bench.format_train(rows)
+    eager, compiled = _table_rows(text, "| memory | paper row | obs | steps | ms/step (median) | ratio"), \
+        _table_rows(text, "| memory | paper row | obs | steps | ms/step (median) | samples/s | speed-up")
+    assert eager == [["none", "pi05", "lowdim", "3", "100.0", "1.00x", "160.0"]]
+    assert compiled == [["none", "pi05", "lowdim", "3", "50.0", "320.0", "2.00x"]]

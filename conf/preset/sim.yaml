@@ -23,7 +23,7 @@ data:
 
 callbacks:
   weight_ema:  # measured on buttons: see experiments/README.md (Stage-2 CPU recipe)
-    _target_: lightning.pytorch.callbacks.EMAWeightAveraging
+    _target_: fmvla.lit.weight_ema.ForeachEMAWeightAveraging  # the same EMA, one foreach update per dtype
     decay: 0.995  # ~200-step horizon: a few-thousand-step run needs a short one
     update_starting_at_step: ${model.warmup_steps}
 

@@ -219,6 +219,28 @@ def test_the_lr_schedule_warms_up_holds_and_decays_to_zero_over_its_last_fractio
         adamw_with_warmup([param], lr=1.0, warmup_steps=10, total_steps=-1, decay_fraction=0.2)
 
 
+def test_adamw_is_fused_on_cpu_and_steps_as_the_loop_implementation():
+    from fmvla.lit.schedules import adamw_with_warmup
+
+    torch.manual_seed(0)
+    weights = [torch.randn(5, 3), torch.randn(7)]
+    runs = {}
+    for name in ("fused", "loop"):
+        params = [torch.nn.Parameter(w.clone()) for w in weights]
+        opt = (adamw_with_warmup(params, lr=0.1, weight_decay=0.01, warmup_steps=0)["optimizer"] if name == "fused"
+               else torch.optim.AdamW(params, lr=0.1, betas=(0.9, 0.95), weight_decay=0.01, foreach=False))
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(5):
+            for p in params:
+                p.grad = torch.randn(p.shape, generator=gen)
+            opt.step()
+        runs[name] = (opt, params)
+    assert runs["fused"][0].defaults["fused"] is True
+    for fused, loop in zip(runs["fused"][1], runs["loop"][1]):
+        torch.testing.assert_close(fused, loop)
+        assert not torch.equal(fused, torch.zeros_like(fused))
+
+
 def test_a_stage1_run_with_lr_decay_ends_at_zero_lr(tiny_dataset, tmp_path):
     path, _ = tiny_dataset
     cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path), "model.net.num_latents=4",
