@@ -24,7 +24,7 @@ def test_foreach_ema_equals_lightnings_per_tensor_ema():
         cb.setup(None, module, "fit")
         averages[name] = cb._average_model
     assert averages["foreach"].multi_avg_fn is not None and averages["foreach"].avg_fn is None
-    for step in range(6):
+    for _ in range(6):
         with torch.no_grad():
             for p in module.parameters():
                 p.add_(torch.randn_like(p))
