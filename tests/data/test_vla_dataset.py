@@ -358,3 +358,21 @@ def test_stage2_data_of_another_task_is_refused_at_start(tiny_dataset):
         VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])], task="wipe")
     same = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])], task="buttons")
     assert same.paths == [tiny_dataset[0]]
+
+
+def test_the_datamodule_samples_training_windows_near_events_as_configured(tiny_dataset):
+    from fmvla.lit.vla_datamodule import VLADataModule
+
+    memory = {"name": "none", "encoder": "none"}
+    kwargs = dict(memory=memory, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])], num_workers=0,
+                  batch_size=4, steps_per_epoch=2)
+    weights = {}
+    for w in (1.0, 3.0):
+        dm = VLADataModule(near_event_weight=w, near_event_window_s=[0.5, 1.0], **kwargs)
+        dm.setup()
+        weights[w] = dm.train_dataloader().sampler.weights
+    near = torch.from_numpy(np.concatenate([EventSampling(3.0, 0.5, 1.0).mask(d) for d in dm.train_set.demos]))
+    assert near.any() and not near.all()
+    torch.testing.assert_close(weights[3.0] / weights[1.0], torch.where(near, 3.0, 1.0).double())
+    with pytest.raises(ValueError, match=r"near_event_window_s must be \[seconds before, seconds after\]"):
+        VLADataModule(near_event_weight=2.0, near_event_window_s=[1.0], **kwargs)
