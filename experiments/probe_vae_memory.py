@@ -124,18 +124,27 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, classes: int, l2: float = 1e-2, i
     return lambda z: ((torch.tensor((z - mean) / std) @ w + b).argmax(1)).numpy()
 
 
-def cross_validated_accuracy(x, y, episodes, folds: int = 2, seed: int = 0) -> float:
+def cross_validated_predictions(x, y, episodes, folds: int = 2, seed: int = 0) -> np.ndarray:
+    """Each cut's predicted count from the probe fitted on the other folds' episodes."""
     unique = np.unique(episodes)
     rng = np.random.default_rng(seed)
     fold_of = dict(zip(rng.permutation(unique), np.arange(len(unique)) % folds))
     fold = np.array([fold_of[e] for e in episodes])
     classes = int(y.max()) + 1
-    correct = 0
+    predicted = np.zeros_like(y)
     for k in range(folds):
         train, test = fold != k, fold == k
-        predict = fit_logistic(x[train], y[train], classes)
-        correct += int((predict(x[test]) == y[test]).sum())
-    return correct / len(y)
+        predicted[test] = fit_logistic(x[train], y[train], classes)(x[test])
+    return predicted
+
+
+def cross_validated_accuracy(x, y, episodes, folds: int = 2, seed: int = 0) -> float:
+    return float((cross_validated_predictions(x, y, episodes, folds, seed) == y).mean())
+
+
+def accuracy_per_count(predicted: np.ndarray, y: np.ndarray) -> dict[int, float]:
+    """Per true count so far: the share of its cuts the probe got right (where a policy must tell 1 from 2)."""
+    return {int(c): float((predicted[y == c] == c).mean()) for c in np.unique(y)}
 
 
 def length_features(prefixes) -> np.ndarray:
@@ -163,8 +172,11 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
         y, ep = labels[sel], episodes[sel]
         row = {"samples": int(sel.sum()), "episodes": int(len(np.unique(ep))),
                "majority": float(np.bincount(y).max() / len(y)), "contacts_drawn": drawn.get(task, float("nan"))}
+        row["per_count"] = {}
         for name, x in feats.items():
-            row[name] = cross_validated_accuracy(x[sel], y, ep, seed=seed)
+            predicted = cross_validated_predictions(x[sel], y, ep, seed=seed)
+            row[name] = float((predicted == y).mean())
+            row["per_count"][name] = accuracy_per_count(predicted, y)
         results["tasks"][task] = row
     return results
 
@@ -177,6 +189,13 @@ def format_table(results: dict) -> str:
                      f"{100 * r['length']:.1f}% | {100 * r['force_vae+length']:.1f}% | "
                      f"{100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% | "
                      f"{100 * r['contacts_drawn']:.1f}% |")
+    for task, r in results["tasks"].items():
+        counts = sorted(r["per_count"]["force_vae"])
+        lines += ["", f"{task}: right per true count so far (cuts of each count)", "",
+                  "| probe | " + " | ".join(f"{c} so far" for c in counts) + " |",
+                  "| --- |" + " --- |" * len(counts)]
+        for name in ("force_vae", "length", "force_vae+length"):
+            lines.append(f"| {name} | " + " | ".join(f"{100 * r['per_count'][name][c]:.1f}%" for c in counts) + " |")
     return "\n".join(lines)
 
 

@@ -20,8 +20,17 @@ def test_probe_reports_every_baseline_per_task(tiny_vae_checkpoints, tiny_datase
     for key in ("force_vae", "length", "force_vae+length", "random_encoder", "majority"):
         assert 0.0 <= row[key] <= 1.0
     assert row["contacts_drawn"] <= 1.0  # an untrained decoder can explain less than nothing (negative)
+    labels = probe_vae_memory.probe_samples(probe_vae_memory.load_history_encoder(tiny_vae_checkpoints["force"]),
+                                            [str(tiny_dataset[0])], "train", 1.0)[1]
+    for name in ("force_vae", "length", "force_vae+length"):
+        per_count = row["per_count"][name]
+        assert sorted(per_count) == sorted(set(labels.tolist()))
+        # the per-count shares, weighted by each count's cuts, are the overall accuracy
+        weighted = sum(per_count[c] * (labels == c).sum() for c in per_count) / len(labels)
+        assert abs(weighted - row[name]) < 1e-9
     table = probe_vae_memory.format_table(results)
-    assert table.count("\n") == 2 and "| buttons |" in table
+    assert "| buttons |" in table and "buttons: right per true count so far" in table
+    assert table.count("| force_vae |") == 1 and table.count("| length |") == 1
 
 
 def test_probe_reads_a_state_vae_from_its_joint_state_stream(tiny_vae_checkpoints, tiny_dataset):
