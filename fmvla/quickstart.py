@@ -72,12 +72,12 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL: the sizes at which FM-VLA led pi0.5 in every pair measured (16000 Stage-2 steps: 13/36 vs 3/36 and,
-# from a fresh clone, 11/36 vs 7/36; experiments/README.md, "Quickstart end to end"); at 6000-8000 steps
-# pi0.5 still matched N by chance as often as FM-VLA. Its times are that fresh-clone run's, job by job on
-# 2 cores; QUICK's are session 16's candidate-A rates at its sizes
-FULL = Budget("full", demos=150, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
-              expected_s=(("demonstrations", 360.0), ("force_vae", 540.0), ("pi05", 1770.0), ("fm_vla", 2010.0),
+# FULL: the paper's 350 buttons demos, a 3500-step VAE and 16000 Stage-2 steps, where FM-VLA led pi0.5 16/36
+# to 3/36 (experiments/README.md, "350 demos"); with 150 demos it led by only 4-10 trials of 36 and pi0.5
+# matched N by chance too often. Its times are the job-by-job rates with compiled Stage-2 steps, on 2 cores;
+# QUICK's are session 16's candidate-A rates at its sizes
+FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
+              expected_s=(("demonstrations", 840.0), ("force_vae", 540.0), ("pi05", 1500.0), ("fm_vla", 1600.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
