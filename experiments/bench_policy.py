@@ -378,7 +378,7 @@ def train_step_fn(memory: str, obs: str, setup: Setup, compiled: bool = False):
     if compiled and not model.compile_for_training():
         raise SystemExit("--compile: torch.compile cannot run here (no C++ compiler on PATH)")
     params = [p for p in model.parameters() if p.requires_grad]  # the frozen VAE has none
-    opt = adamw_with_warmup(params, lr=3e-4, weight_decay=1e-10, warmup_steps=0)["optimizer"]  # as VLAModule's
+    opt = adamw_with_warmup(params, lr=3e-4, weight_decay=1e-10, warmup_steps=0, fused=True)["optimizer"]  # as a sim run's
     frames = cfg.memory.visual_frames if cfg.memory.visual_frames > 1 else None
     batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames)
 

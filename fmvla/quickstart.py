@@ -74,10 +74,10 @@ class Budget:
 
 # FULL: the paper's 350 buttons demos, a 3500-step VAE and 16000 Stage-2 steps, where FM-VLA led pi0.5 16/36
 # to 3/36 (experiments/README.md, "350 demos"); with 150 demos it led by only 4-10 trials of 36 and pi0.5
-# matched N by chance too often. Its times are the job-by-job rates with compiled Stage-2 steps, on 2 cores;
-# QUICK's are session 16's candidate-A rates at its sizes
+# matched N by chance too often. Its times are its timed fresh-clone run's, job by job on 2 cores (53.4 min
+# with the install; FM-VLA 13/36 vs pi0.5 4/36); QUICK's are session 16's candidate-A rates at its sizes
 FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
-              expected_s=(("demonstrations", 840.0), ("force_vae", 540.0), ("pi05", 1500.0), ("fm_vla", 1600.0),
+              expected_s=(("demonstrations", 780.0), ("force_vae", 540.0), ("pi05", 1650.0), ("fm_vla", 1740.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
@@ -88,7 +88,9 @@ TINY = Budget("tiny", demos=3, vae_steps=3, policy_steps=3, trials_per_target=1,
               extra_stage1=("data.batch_size=2", "data.prepad_max=50", "model.net.width=32", "model.net.self_blocks=1",
                             "data.steps_per_epoch=3", "data.num_workers=0"),
               extra_stage2=("data.batch_size=2", "data.steps_per_epoch=3", "data.num_workers=0",
-                            "data.val_items=4"))
+                            "data.val_items=4", "backbone.lm.depth=1", "backbone.expert.depth=1",
+                            # compiling costs more than 3 steps gain (tests/lit/test_vla_stage2.py runs it)
+                            "model.compile_training=false"))
 
 ROWS = {"pi05": "pi0.5 (no memory)", "fm_vla": "FM-VLA (force memory)"}
 # both rows' prefix: one id per instruction word and one continuous state token, ~1.8x the Stage-2 samples

@@ -17,7 +17,7 @@ import torch
 from torch.nn import functional as F
 
 from fmvla.lit.recon_metrics import event_recon_scores
-from fmvla.lit.schedules import adamw_with_warmup
+from fmvla.lit.schedules import adamw_with_warmup, fused_adamw_fits
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig, vae_loss
 from fmvla.modules.history_encoder import CHECKPOINT_KEY
 from fmvla.utils import dataclass_from_dict
@@ -136,7 +136,7 @@ class HistoryVAEModule(L.LightningModule):
         h = self.hparams
         return adamw_with_warmup(self.parameters(), lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
                                  warmup_steps=h.warmup_steps, total_steps=self.trainer.max_steps,
-                                 decay_fraction=h.lr_decay_fraction)
+                                 decay_fraction=h.lr_decay_fraction, fused=fused_adamw_fits(self.trainer))
 
     # ----------------------------------------------------------------- plots
     @torch.no_grad()

@@ -13,7 +13,7 @@ from dataclasses import asdict
 import lightning as L
 import torch
 
-from fmvla.lit.schedules import adamw_with_warmup
+from fmvla.lit.schedules import adamw_with_warmup, fused_adamw_fits
 from fmvla.modules.force_vae import ForceVAEConfig
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.pretrained import (
@@ -126,7 +126,7 @@ class VLAModule(L.LightningModule):
         params = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
         return adamw_with_warmup(params, lr=h.lr, betas=h.betas, weight_decay=h.weight_decay,
                                  warmup_steps=h.warmup_steps, total_steps=self.trainer.max_steps,
-                                 decay_fraction=h.lr_decay_fraction)
+                                 decay_fraction=h.lr_decay_fraction, fused=fused_adamw_fits(self.trainer))
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         """Resuming: the memory encoder must be the one the checkpoint was trained with."""

@@ -219,7 +219,7 @@ def test_the_lr_schedule_warms_up_holds_and_decays_to_zero_over_its_last_fractio
         adamw_with_warmup([param], lr=1.0, warmup_steps=10, total_steps=-1, decay_fraction=0.2)
 
 
-def test_adamw_is_fused_on_cpu_and_steps_as_the_loop_implementation():
+def test_fused_adamw_steps_as_the_loop_implementation_and_only_full_precision_runs_use_it():
     from fmvla.lit.schedules import adamw_with_warmup
 
     torch.manual_seed(0)
@@ -227,7 +227,7 @@ def test_adamw_is_fused_on_cpu_and_steps_as_the_loop_implementation():
     runs = {}
     for name in ("fused", "loop"):
         params = [torch.nn.Parameter(w.clone()) for w in weights]
-        opt = (adamw_with_warmup(params, lr=0.1, weight_decay=0.01, warmup_steps=0)["optimizer"] if name == "fused"
+        opt = (adamw_with_warmup(params, lr=0.1, weight_decay=0.01, warmup_steps=0, fused=True)["optimizer"] if name == "fused"
                else torch.optim.AdamW(params, lr=0.1, betas=(0.9, 0.95), weight_decay=0.01, foreach=False))
         gen = torch.Generator().manual_seed(1)
         for _ in range(5):
@@ -236,6 +236,13 @@ def test_adamw_is_fused_on_cpu_and_steps_as_the_loop_implementation():
             opt.step()
         runs[name] = (opt, params)
     assert runs["fused"][0].defaults["fused"] is True
+    assert not adamw_with_warmup(weights[:1], lr=0.1)["optimizer"].defaults["fused"]  # only when asked
+    # mixed precision clips gradients through Lightning's unscaling, which refuses a fused optimizer
+    from types import SimpleNamespace
+
+    from fmvla.lit.schedules import fused_adamw_fits
+    assert fused_adamw_fits(SimpleNamespace(precision="32-true"))
+    assert not fused_adamw_fits(SimpleNamespace(precision="bf16-mixed"))
     for fused, loop in zip(runs["fused"][1], runs["loop"][1]):
         torch.testing.assert_close(fused, loop)
         assert not torch.equal(fused, torch.zeros_like(fused))

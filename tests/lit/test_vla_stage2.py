@@ -178,8 +178,19 @@ def test_latent_noise_perturbs_the_memory_tokens_in_training_steps_only(tiny_vae
 
 
 def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_compiled(tiny_vae_checkpoints):
+    import dataclasses
+
+    from fmvla.modules.pi05.config import backbone_preset
+    from fmvla.policy.config import PolicyConfig
+    from fmvla.policy.model import VLAPolicy
+
     memory = _memories(tiny_vae_checkpoints)["fm_vae"]
-    model = _policy(memory, _vae_for(memory))
+    sim = backbone_preset("sim")  # one layer per stream: compiling the sim preset's four takes ~4x as long
+    shallow = dataclasses.replace(sim, lm=dataclasses.replace(sim.lm, depth=1),
+                                  expert=dataclasses.replace(sim.expert, depth=1))
+    torch.manual_seed(0)
+    model = VLAPolicy(PolicyConfig.from_dict({"obs": "lowdim", "lowdim_dim": 7, "memory": memory}), shallow,
+                      _vae_for(memory)).eval()
     _open_gates(model)
     with torch.no_grad():
         model.memory.proj.weight.normal_(0, 0.1)  # the memory path carries gradient too
@@ -216,7 +227,8 @@ def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_co
 
 def test_compiled_training_runs_end_to_end(tiny_dataset, tiny_vae_checkpoints, tmp_path):
     cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=3",
-                        "model.compile_training=true", "data.steps_per_epoch=3")
+                        "model.compile_training=true", "data.steps_per_epoch=3", "backbone.lm.depth=1",
+                        "backbone.expert.depth=1")
     result = run_training(cfg)
     assert result["global_step"] == 3 and np.isfinite(result["metrics"]["train/loss"])
     state = torch.load(result["last_checkpoint"], map_location="cpu", weights_only=False)["state_dict"]
