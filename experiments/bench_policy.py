@@ -415,7 +415,7 @@ def run_train(setup: Setup, repeats: int, warmup: int, rows_wanted: list[str] | 
     base = {(r.obs, r.compiled): r.ms for r in rows if r.memory == "none"}
     eager = {(r.memory, r.obs): r.ms for r in rows if not r.compiled}
     for r in rows:
-        r.ratio = r.ms / base.get((r.obs, r.compiled), float("nan"))
+        r.ratio = r.ms / base.get((r.obs, r.compiled), float("nan"))  # an rgb row picked without none on rgb
         if r.compiled:
             r.speedup = eager[(r.memory, r.obs)] / r.ms
     return rows

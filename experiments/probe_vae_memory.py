@@ -138,10 +138,6 @@ def cross_validated_predictions(x, y, episodes, folds: int = 2, seed: int = 0) -
     return predicted
 
 
-def cross_validated_accuracy(x, y, episodes, folds: int = 2, seed: int = 0) -> float:
-    return float((cross_validated_predictions(x, y, episodes, folds, seed) == y).mean())
-
-
 def accuracy_per_count(predicted: np.ndarray, y: np.ndarray) -> dict[int, float]:
     """Per true count so far: the share of its cuts the probe got right (where a policy must tell 1 from 2)."""
     return {int(c): float((predicted[y == c] == c).mean()) for c in np.unique(y)}

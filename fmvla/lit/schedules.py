@@ -30,7 +30,7 @@ def warmup_stable_decay(optimizer: torch.optim.Optimizer, warmup_steps: int, tot
 def fused_adamw_fits(trainer) -> bool:
     """Whether the run can use fused AdamW: it unscales gradients itself, which Lightning's mixed-precision
     plugins refuse alongside gradient clipping, so full-precision runs only."""
-    return str(getattr(trainer, "precision", "")) in ("32-true", "32", "64-true", "64")
+    return trainer.precision in ("32-true", "64-true")
 
 
 def adamw_with_warmup(params, *, lr: float, betas=(0.9, 0.95), weight_decay: float = 0.0, warmup_steps: int = 1000,
@@ -39,8 +39,7 @@ def adamw_with_warmup(params, *, lr: float, betas=(0.9, 0.95), weight_decay: flo
     fused: the fused implementation where the parameters allow it (CPU and CUDA floats): the same update, one
     kernel instead of a loop over tensors (timed in experiments/README.md, "Stage-2 step time")."""
     params = list(params)
-    tensors = [p for group in params for p in (group["params"] if isinstance(group, dict) else [group])]
-    fused = fused and bool(tensors) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in tensors)
+    fused = fused and bool(params) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
     optimizer = torch.optim.AdamW(params, lr=lr, betas=tuple(betas), weight_decay=weight_decay, fused=fused or None)
     scheduler = warmup_stable_decay(optimizer, warmup_steps, total_steps, decay_fraction)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

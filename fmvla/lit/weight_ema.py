@@ -1,8 +1,8 @@
 """The EMA of the weights (preset/sim), updated with one foreach lerp per dtype group.
 
-Lightning's EMAWeightAveraging updates tensor by tensor in Python (`avg_fn`), which took ~10% of a sim-size
-Stage-2 step on CPU (experiments/README.md, "Stage-2 step time"). The same average, decay * ema + (1 - decay) *
-current, as torch's multi-tensor EMA.
+Lightning's EMAWeightAveraging updates tensor by tensor in Python (`avg_fn`); this is the same average,
+decay * ema + (1 - decay) * current, as torch's multi-tensor EMA (timed in experiments/README.md, "Stage-2 step
+time").
 """
 
 from __future__ import annotations

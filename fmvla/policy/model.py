@@ -21,6 +21,9 @@ future_wrench (B,H,6).
 
 from __future__ import annotations
 
+import shutil
+import warnings
+
 import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
@@ -237,13 +240,9 @@ class VLAPolicy(nn.Module):
         unchanged. Returns whether it is compiled: on CPU, inductor needs a C++ compiler, and without one
         training stays eager (with a warning) rather than failing at its first step."""
         if self._train_joint is None:
-            import shutil
-
             if torch.cuda.is_available() or shutil.which("g++") or shutil.which("c++"):
                 self._train_joint = torch.compile(self.joint.forward)
             else:
-                import warnings
-
                 warnings.warn("model.compile_training=true: no C++ compiler (g++ / c++) on PATH, which torch.compile "
                               "needs on CPU; training runs eager", stacklevel=2)
                 self._train_joint = False
