@@ -72,12 +72,13 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL: the paper's 350 buttons demos, a 3500-step VAE and 16000 Stage-2 steps, where FM-VLA led pi0.5 16/36
-# to 3/36 (experiments/README.md, "350 demos"); with 150 demos it led by only 4-10 trials of 36 and pi0.5
-# matched N by chance too often. Its times are its timed fresh-clone run's, job by job on 2 cores (53.4 min
-# with the install; FM-VLA 13/36 vs pi0.5 4/36); QUICK's are session 16's candidate-A rates at its sizes
-FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
-              expected_s=(("demonstrations", 780.0), ("force_vae", 540.0), ("pi05", 1650.0), ("fm_vla", 1740.0),
+# FULL: the paper's 350 buttons demos, a 2500-step VAE and 10000 Stage-2 steps. At 16000 steps and a 3500-step
+# VAE FM-VLA led pi0.5 16/36 to 3/36 job by job and 13/36 to 4/36 in a timed fresh-clone run of 53.4 min; the
+# shorter budget is that run less ~9 min (experiments/README.md, "350 demos" and the timed runs); with 150
+# demos FM-VLA led by only 4-10 trials of 36. Its times are estimates from that run's rates until its own timed
+# run; QUICK's are session 16's candidate-A rates at its sizes
+FULL = Budget("full", demos=350, vae_steps=2500, policy_steps=10000, trials_per_target=12, latent_draws=4,
+              expected_s=(("demonstrations", 780.0), ("force_vae", 390.0), ("pi05", 1250.0), ("fm_vla", 1270.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
