@@ -72,13 +72,13 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL: the paper's 350 buttons demos, a 2500-step VAE and 10000 Stage-2 steps. At 16000 steps and a 3500-step
-# VAE FM-VLA led pi0.5 16/36 to 3/36 job by job and 13/36 to 4/36 in a timed fresh-clone run of 53.4 min; the
-# shorter budget is that run less ~9 min (experiments/README.md, "350 demos" and the timed runs); with 150
-# demos FM-VLA led by only 4-10 trials of 36. Its times are estimates from that run's rates until its own timed
-# run; QUICK's are session 16's candidate-A rates at its sizes
-FULL = Budget("full", demos=350, vae_steps=2500, policy_steps=10000, trials_per_target=12, latent_draws=4,
-              expected_s=(("demonstrations", 780.0), ("force_vae", 390.0), ("pi05", 1250.0), ("fm_vla", 1270.0),
+# FULL: the paper's 350 buttons demos, a 3500-step VAE and 16000 Stage-2 steps, where FM-VLA led pi0.5 16/36
+# to 3/36 (experiments/README.md, "350 demos"); with 150 demos it led by only 4-10 trials of 36, and with a
+# 2500-step VAE and 10000 steps FM-VLA's validation loss was still falling and it scored 6/36 against 7/36.
+# Its times are its timed fresh-clone run's, job by job on 2 cores (53.4 min with the install; FM-VLA 13/36
+# vs pi0.5 4/36), which a run rescales by its own pace (Pace); QUICK's are session 16's candidate-A rates
+FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
+              expected_s=(("demonstrations", 780.0), ("force_vae", 540.0), ("pi05", 1650.0), ("fm_vla", 1740.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),
@@ -158,9 +158,26 @@ def _remaining(elapsed: float, fraction: float, start_fraction: float, expected:
     return max(expected * (1 - start_fraction) - elapsed, 0.0)
 
 
+class Pace:
+    """This machine's speed against the one the budgets' expected times come from: the measured over the
+    expected wall seconds of the jobs this run has finished from their start. It scales the expected
+    time of what has not started yet (2-core machines here have differed ~2x)."""
+
+    def __init__(self):
+        self.measured_s = self.expected_s = 0.0
+
+    def add(self, measured_s: float, expected_s: float) -> None:
+        self.measured_s += measured_s
+        self.expected_s += expected_s
+
+    @property
+    def factor(self) -> float:
+        return min(max(self.measured_s / self.expected_s, 0.2), 5.0) if self.expected_s > 0 else 1.0
+
+
 class _Running:
-    def __init__(self, job: Job):
-        self.job, self.start, self.start_fraction = job, time.monotonic(), job.progress()
+    def __init__(self, job: Job, pace: Pace):
+        self.job, self.start, self.start_fraction, self.pace = job, time.monotonic(), job.progress(), pace
         argv = job.argv()
         job.log.parent.mkdir(parents=True, exist_ok=True)
         print(f"$ {_show(argv)}\n  (output: {job.log})", flush=True)
@@ -168,7 +185,8 @@ class _Running:
             self.proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=f, stderr=subprocess.STDOUT)
 
     def remaining(self) -> float:
-        return _remaining(time.monotonic() - self.start, self.job.progress(), self.start_fraction, self.job.expected_s)
+        return _remaining(time.monotonic() - self.start, self.job.progress(), self.start_fraction,
+                          self.job.expected_s * self.pace.factor)
 
 
 def _critical_path(jobs: dict[str, Job], own: dict[str, float]) -> float:
@@ -184,14 +202,17 @@ def _critical_path(jobs: dict[str, Job], own: dict[str, float]) -> float:
     return max((left(k) for k in jobs), default=0.0)
 
 
-def expected_wall(jobs: dict[str, Job]) -> float:
-    """The expected seconds of a stage's jobs, none started yet."""
-    return _critical_path(jobs, {k: j.expected_s for k, j in jobs.items()})
+def expected_wall(jobs: dict[str, Job], factor: float = 1.0) -> float:
+    """The expected seconds of a stage's jobs, none started yet, at `factor` times the budget's times."""
+    return _critical_path(jobs, {k: factor * j.expected_s for k, j in jobs.items()})
 
 
-def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = CORES) -> dict:
+def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = CORES,
+              pace: Pace | None = None) -> dict:
     """Run a stage's jobs, each once the jobs it comes after are done, at most `cores` cores' worth at once,
-    with a progress line every poll_s; -> {"wall_s", "skipped", "jobs": {key: {"wall_s", "skipped"}}}."""
+    with a progress line every poll_s (its time left at `pace`, which each job finished from its start
+    updates); -> {"wall_s", "skipped", "jobs": {key: {"wall_s", "skipped"}}}."""
+    pace = pace if pace is not None else Pace()
     head, short = f"[{index}/{total}] {stage.title}", f"[{index}/{total}] {stage.key}"
     jobs = {j.key: j for j in stage.jobs()}
     results = {k: {"wall_s": 0.0, "skipped": True} for k, j in jobs.items() if j.done()}
@@ -199,7 +220,8 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = 
         print(f"\n=== {head}: done before, skipped", flush=True)
         return {"wall_s": 0.0, "skipped": True, "jobs": results}
     todo = {k: j for k, j in jobs.items() if k not in results}
-    print(f"\n=== {head} (expected ~{expected_wall(todo) / 60:.0f} min)", flush=True)
+    at_pace = f", at {pace.factor:.1f}x the budget's times as measured so far" if abs(pace.factor - 1) > 0.1 else ""
+    print(f"\n=== {head} (expected ~{expected_wall(todo, pace.factor) / 60:.0f} min{at_pace})", flush=True)
     running: dict[str, _Running] = {}
     start = time.monotonic()
     failed = None
@@ -208,7 +230,7 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = 
             for key, job in list(todo.items()):  # start what may start
                 ready = all(a in results for a in job.after)
                 if ready and sum(r.job.cores for r in running.values()) + job.cores <= max(cores, job.cores):
-                    running[key] = _Running(todo.pop(key))
+                    running[key] = _Running(todo.pop(key), pace)
             time.sleep(poll_s)
             for key, r in list(running.items()):
                 code = r.proc.poll()
@@ -219,6 +241,8 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = 
                     failed = (r.job, code)
                     break
                 results[key] = {"wall_s": round(time.monotonic() - r.start, 1), "skipped": False}
+                if r.start_fraction == 0:  # a resumed job's wall covers only part of its expected time
+                    pace.add(results[key]["wall_s"], r.job.expected_s)
                 print(f"  {short}: {key} done in {results[key]['wall_s'] / 60:.1f} min", flush=True)
             if failed:
                 break
@@ -228,7 +252,8 @@ def run_stage(stage: Stage, index: int, total: int, poll_s: float, cores: int = 
                 raise StageFailed(f"stage {index}/{total} '{stage.title}': jobs {sorted(todo)} wait on jobs that "
                                   "are not in the stage")
             left = {k: r.job for k, r in running.items()} | todo
-            own = {k: r.remaining() for k, r in running.items()} | {k: j.expected_s for k, j in todo.items()}
+            own = {k: r.remaining() for k, r in running.items()} | {k: pace.factor * j.expected_s
+                                                                     for k, j in todo.items()}
             shown = ", ".join(f"{k} {100 * r.job.progress():.0f}%" for k, r in running.items())
             print(f"  {short}: {(time.monotonic() - start) / 60:5.1f} min, {shown or 'starting'}, "
                   f"~{_critical_path(left, own) / 60:.0f} min left", flush=True)
@@ -375,12 +400,13 @@ def main(argv=None) -> int:
         return 2
     plan = stages(out, b)
     expected = sum(expected_wall({j.key: j for j in stage.jobs()}) for stage in plan)
-    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{expected / 60:.0f} min on 2 cores; "
+    print(f"quickstart ({b.name}): {len(plan)} stages, expected ~{expected / 60:.0f} min on the budget's 2-core machine "
+          "(the progress lines re-estimate at this machine's pace); "
           f"output under {out}/", flush=True)
-    results = {}
+    results, pace = {}, Pace()
     try:
         for i, stage in enumerate(plan, 1):
-            results[stage.key] = run_stage(stage, i, len(plan), poll_s=2.0 if args.tiny else 30.0)
+            results[stage.key] = run_stage(stage, i, len(plan), poll_s=2.0 if args.tiny else 30.0, pace=pace)
     except StageFailed as e:
         print(f"\nquickstart stopped: {e}\nfix the cause and re-run: finished stages are kept", file=sys.stderr)
         return 1

@@ -82,3 +82,26 @@ def test_a_resized_budget_scales_its_expected_times_and_bad_sizes_are_refused(tm
     assert main(["--tiny", "--policy-steps", "0", "--out", str(tmp_path / "qs")]) == 2
     assert "--policy-steps=0: expected a positive integer" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
+
+
+def test_the_pace_of_finished_jobs_scales_the_expected_time_of_later_ones(tmp_path, capsys):
+    import sys
+
+    from fmvla.quickstart import Job, Pace, Stage, run_stage
+
+    pace = Pace()
+    assert pace.factor == 1.0  # nothing measured yet: the budget's own times
+
+    def job(key, seconds, expected_s, after=()):
+        done = tmp_path / f"{key}.done"
+        argv = [sys.executable, "-c", f"import time, pathlib; time.sleep({seconds}); pathlib.Path({str(done)!r}).touch()"]
+        return Job(key, lambda: argv, tmp_path / f"{key}.log", lambda: float(done.is_file()), done.is_file,
+                   expected_s, after=after)
+
+    # a real job that takes >= 1 s where the budget expected 0.1 s: this machine is slower than the budget's
+    first = run_stage(Stage("first", "first", lambda: [job("a", 1.0, 0.1)]), 1, 2, poll_s=0.05, pace=pace)
+    assert first["jobs"]["a"]["wall_s"] >= 1.0 and pace.factor >= 5.0 - 1e-9  # clamped at 5x
+    capsys.readouterr()
+    run_stage(Stage("second", "second", lambda: [job("b", 0.0, 60.0)]), 2, 2, poll_s=0.05, pace=pace)
+    assert "expected ~5 min, at 5.0x the budget's times" in capsys.readouterr().out  # 60 s at 5x
+    assert pace.factor == 0.2  # b took seconds of its expected minute: the pace comes down (clamped at 0.2x)

@@ -17,8 +17,9 @@ C = 6 x number of arms):
 Actions. The stored actions are OSC_POSE deltas relative to the current end-effector pose (+ the gripper
 command), i.e. already pi0.5's "delta actions relative to the current state": with the default
 `action_repr="delta"` nothing is subtracted here. `action_repr="chunk_relative"` expresses each step's
-position command as the goal it set relative to the hand's position at the chunk's start
-(fmvla.data.action_repr), normalised per chunk step (the statistics are (H, 14)).
+position command as the goal it set relative to the hand's position at the chunk's start, and
+`"chunk_absolute"` as that goal in the world frame (fmvla.data.action_repr); both goal chunks are
+normalised per chunk step (the statistics are (H, 14)).
 Past the episode end a chunk is padded with the hold action (zero motion, the last gripper command: what
 the robot does once the task is over) and `action_pad_mask` is True on the real steps only.
 
@@ -48,7 +49,14 @@ import torch
 from torch.utils.data import Dataset, WeightedRandomSampler
 
 from fmvla.data import store
-from fmvla.data.action_repr import check_action_repr, commanded_goals, hand_positions, to_chunk_relative
+from fmvla.data.action_repr import (
+    check_action_repr,
+    chunk_origin,
+    commanded_goals,
+    hand_positions,
+    is_goal_repr,
+    to_goal_chunk,
+)
 from fmvla.data.history_dataset import pad_collate, read_stream, task_weights
 from fmvla.data.wrench_pipeline import QuantileNormalizer, noise_prepad, process_stream
 from fmvla.shapes import ACTION_DIM, ARMS, EEF_POSE_DIM
@@ -97,7 +105,7 @@ class WindowConfig:
     ema_alpha: float = 0.3
     prepad_max_frames: int = 1000  # noise pre-pad length ~ U{0..max} frames at history_rate (~10 s)
     prepad_sigma: float = 0.05
-    action_repr: str = "delta"  # or "chunk_relative" (fmvla.data.action_repr)
+    action_repr: str = "delta"  # or "chunk_relative" / "chunk_absolute" (fmvla.data.action_repr)
 
     def __post_init__(self):
         # Hydra hands over ListConfigs: normalise to plain immutable containers first.
@@ -217,9 +225,9 @@ class _Demo:
     object_state: np.ndarray | None = None  # (T, D)
     wrench: np.ndarray | None = None  # (M, C) processed 30 Hz frames of cfg.arms
     joint_history: np.ndarray | None = None  # (M', 16) processed 30 Hz joint_state
-    hold: np.ndarray | None = None  # (14,) normalised hold action, set by _normalise (raw for chunk_relative)
-    hand_pos: np.ndarray | None = None  # (T, 2, 3) both hands' positions at each obs (chunk_relative)
-    goals: np.ndarray | None = None  # (T, 2, 3) the position goal each step commanded (chunk_relative)
+    hold: np.ndarray | None = None  # (14,) normalised hold action, set by _normalise (raw for goal chunks)
+    hand_pos: np.ndarray | None = None  # (T, 2, 3) both hands' positions at each obs (goal chunks)
+    goals: np.ndarray | None = None  # (T, 2, 3) the position goal each step commanded (goal chunks)
 
     @property
     def T(self) -> int:
@@ -311,20 +319,20 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
         d.joint_history = process_stream(joint_state, control_rate, cfg.history_rate, cfg.ema_alpha)
     if object_state:
         d.object_state = _object_state(f, path, demo, cfg.lowdim_hand_relative)
-    if cfg.action_repr == "chunk_relative":
+    if is_goal_repr(cfg.action_repr):
         if "obs/eef_pose" not in g:
-            raise store.DatasetError(f"{path}: {demo} has no 'obs/eef_pose' (needed by action_repr=chunk_relative)")
+            raise store.DatasetError(f"{path}: {demo} has no 'obs/eef_pose' (needed by action_repr={cfg.action_repr})")
         d.hand_pos = hand_positions(g["obs/eef_pose"][()])
         d.goals = commanded_goals(actions, d.hand_pos)
     return d
 
 
-def relative_chunk(d: _Demo, t: int, horizon: int) -> np.ndarray:
-    """The raw chunk_relative chunk (H, 14) from obs t: padded past the end with the hold action, whose goal
-    is the last commanded one (the hand stays where the demo left it)."""
+def goal_chunk(d: _Demo, t: int, horizon: int, action_repr: str) -> np.ndarray:
+    """The raw goal chunk (H, 14) from obs t (chunk_relative or chunk_absolute): padded past the end with the
+    hold action, whose goal is the last commanded one (the hand stays where the demo left it)."""
     idx, real = chunk_indices(t, horizon, d.T)
     actions = np.where(real[:, None], d.actions[idx], hold_action(d.actions[-1]))
-    return to_chunk_relative(actions, d.goals[idx], d.hand_pos[t])
+    return to_goal_chunk(actions, d.goals[idx], chunk_origin(action_repr, d.hand_pos[t]))
 
 
 def _load_file(path, split: str, cfg: WindowConfig, *, check_cams: bool, **needs) -> tuple[list[_Demo], dict]:
@@ -371,15 +379,15 @@ def _load(paths, split: str, cfg: WindowConfig, *, everything: bool) -> list[_De
 # ----------------------------------------------------------------------------- normalisers
 
 
-RELATIVE_FIT_STRIDE = 3  # obs steps between the chunks the chunk_relative statistics are fitted on
+GOAL_FIT_STRIDE = 3  # obs steps between the chunks the goal-chunk statistics are fitted on
 
 
 def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str, QuantileNormalizer]:
     out = {}
     for k in keys:
-        if k == "action" and cfg.action_repr == "chunk_relative":  # per chunk step: (H, 14) statistics
-            chunks = [relative_chunk(d, t, cfg.action_horizon).astype(np.float32) for d in demos
-                      for t in range(0, d.T, RELATIVE_FIT_STRIDE)]
+        if k == "action" and is_goal_repr(cfg.action_repr):  # per chunk step: (H, 14) statistics
+            chunks = [goal_chunk(d, t, cfg.action_horizon, cfg.action_repr).astype(np.float32) for d in demos
+                      for t in range(0, d.T, GOAL_FIT_STRIDE)]
             out[k] = QuantileNormalizer.fit(np.stack(chunks))
         else:
             out[k] = QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos]))
@@ -414,22 +422,22 @@ def denormalize_actions(actions, normalizers):
 
 def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer], cfg: WindowConfig) -> _Demo:
     """A copy of the demo with every array the model sees normalised (float32), done once at load
-    (chunk_relative actions depend on the chunk's start: they are normalised per item)."""
+    (goal chunks are built per item, so they are normalised per item)."""
     out = {}
-    relative = cfg.action_repr == "chunk_relative"
-    if relative and np.asarray(norms["action"].q01).shape != (cfg.action_horizon, ACTION_DIM):
-        raise ValueError(f"action_repr=chunk_relative needs per-step action statistics of shape "
+    goals = is_goal_repr(cfg.action_repr)
+    if goals and np.asarray(norms["action"].q01).shape != (cfg.action_horizon, ACTION_DIM):
+        raise ValueError(f"action_repr={cfg.action_repr} needs per-step action statistics of shape "
                          f"{(cfg.action_horizon, ACTION_DIM)}, got {np.asarray(norms['action'].q01).shape} (a delta run's?)")
     for key, attr in NORM_SOURCES.items():
         x = getattr(d, attr)
-        if x is None or (relative and key == "action"):
+        if x is None or (goals and key == "action"):
             continue
         q = np.asarray(norms[key].q01)
         if q.shape != x.shape[1:]:
             raise ValueError(f"normalizer '{key}' has {q.shape} channels, {d.path}: {d.name} '{attr}' has "
                              f"{x.shape[1:]} (e.g. a 1-arm Stage-1 wrench normaliser with two arms)")
         out[attr] = norms[key].normalize(x).astype(np.float32)
-    if not relative:
+    if not goals:
         out["hold"] = norms["action"].normalize(hold_action(d.actions[-1])).astype(np.float32)
     return dataclasses.replace(d, **out)
 
@@ -564,8 +572,9 @@ class VLAWindowDataset(Dataset):
 
     def _base(self, d: _Demo, t: int) -> dict:
         idx, real = chunk_indices(t, self.cfg.action_horizon, d.T)
-        if self.cfg.action_repr == "chunk_relative":
-            actions = self.normalizers["action"].normalize(relative_chunk(d, t, self.cfg.action_horizon))
+        if is_goal_repr(self.cfg.action_repr):
+            actions = self.normalizers["action"].normalize(goal_chunk(d, t, self.cfg.action_horizon,
+                                                                       self.cfg.action_repr))
         else:
             actions = np.where(real[:, None], d.actions[idx], d.hold)
         return {

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fmvla.data.action_repr import hand_positions, to_env_action
+from fmvla.data.action_repr import chunk_origin, hand_positions, is_goal_repr, to_env_action
 from fmvla.data.online_wrench import OnlineWrenchProcessor
 from fmvla.data.vla_dataset import (
     denormalize_actions,
@@ -140,7 +140,7 @@ class Policy:
 
     @property
     def chunk_start(self) -> np.ndarray | None:
-        """The hand positions (2, 3) the latest chunk_relative chunk is relative to."""
+        """The origin (2, 3) of the latest goal chunk's positions (`fmvla.data.action_repr.chunk_origin`)."""
         return self._chunk_start
 
     @property
@@ -150,15 +150,15 @@ class Policy:
     @torch.no_grad()
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
         """The next chunk from the buffered history, (H, action_dim), denormalised: env actions (clipped to
-        the action space) for action_repr=delta; for chunk_relative, rows that `env_action` converts."""
+        the action space) for action_repr=delta; for the goal representations, rows that `env_action` converts."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
         actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
-        if self.action_repr == "chunk_relative":
+        if is_goal_repr(self.action_repr):
             if self._hands is None:
-                raise ValueError("action_repr=chunk_relative needs obs['eef_pose'] (the hands' poses)")
-            self._chunk_start = self._hands
+                raise ValueError(f"action_repr={self.action_repr} needs obs['eef_pose'] (the hands' poses)")
+            self._chunk_start = chunk_origin(self.action_repr, self._hands)
             return actions
         return np.clip(actions, -1.0, 1.0)  # the env's action space
 

@@ -16,9 +16,10 @@ the memory sees the steps between replans:
                                   # since the step before
      "seed": int}                 # optional: the flow-matching noise, for a reproducible chunk
 
-    reply: {"actions": (H, 14), "action_repr": "delta" | "chunk_relative", "chunk_start": (2, 3) hand
-            positions (chunk_relative only: row k is turned into the env action with
-            fmvla.data.action_repr.to_env_action), "server_timing": {"infer_ms": ..., "total_ms": ...}}
+    reply: {"actions": (H, 14), "action_repr": "delta" | "chunk_relative" | "chunk_absolute", "chunk_start":
+            (2, 3) the chunk's origin (goal chunks only: the chunk-start hand positions, or zeros for
+            chunk_absolute; row k is turned into the env action with fmvla.data.action_repr.to_env_action),
+            "server_timing": {"infer_ms": ..., "total_ms": ...}}
 
 A bad request (not a map, a missing key, a wrong shape, NaN) is answered with a text message that names
 the field, before anything of it reaches the policy, and the connection goes on serving. If the policy
@@ -36,6 +37,7 @@ from http import HTTPStatus
 import numpy as np
 import torch
 
+from fmvla.data.action_repr import is_goal_repr
 from fmvla.policy.runtime import Policy, load_policy
 from fmvla.serve import wire
 from fmvla.shapes import EEF_POSE_DIM
@@ -67,7 +69,7 @@ def check_step(step, i: int, policy: Policy) -> None:
         raise RequestError(f"{where}: expected a map of observation arrays, got {type(step).__name__}")
     cfg = policy.cfg
     _array(step, "joint_state", where, (cfg.state_dim,))
-    if cfg.obs == "lowdim" or policy.action_repr == "chunk_relative":
+    if cfg.obs == "lowdim" or is_goal_repr(policy.action_repr):
         _array(step, "eef_pose", where, (EEF_POSE_DIM,))
     if cfg.obs == "lowdim":
         _array(step, "object_state", where, (None,))
@@ -125,7 +127,7 @@ def handle_request(policy: Policy, request) -> dict:
     done = time.perf_counter()
     reply = {"actions": np.asarray(actions, dtype=np.float64), "action_repr": policy.action_repr,
              "server_timing": {"infer_ms": 1e3 * (done - infer_start), "total_ms": 1e3 * (done - start)}}
-    if policy.action_repr == "chunk_relative":
+    if is_goal_repr(policy.action_repr):
         reply["chunk_start"] = np.asarray(policy.chunk_start, dtype=np.float64)
     return reply
 

@@ -542,30 +542,34 @@ def test_word_tokens_and_one_continuous_state_token_train_and_the_loaded_policy_
     assert np.isfinite(policy.act(obs)).all()
 
 
-def test_chunk_relative_actions_train_and_the_loaded_policy_acts_through_the_same_conversion(
-        tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path):
-    from fmvla.data.action_repr import hand_positions, to_env_action
+@pytest.mark.parametrize("action_repr", ["chunk_relative", "chunk_absolute"])
+def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversion(
+        tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path, action_repr):
+    from fmvla.data.action_repr import chunk_origin, hand_positions, to_env_action
     from fmvla.eval.runner import evaluate
     from fmvla.policy.runtime import load_policy
     from fmvla.tasks.registry import make_env
 
-    cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "data.action_repr=chunk_relative",
+    cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, f"data.action_repr={action_repr}",
                         "trainer.max_steps=2", "data.steps_per_epoch=2")
     ckpt = run_training(cfg)["last_checkpoint"]
     policy = load_policy(ckpt)
-    assert policy.action_repr == "chunk_relative" and policy.window["action_repr"] == "chunk_relative"
+    assert policy.action_repr == action_repr and policy.window["action_repr"] == action_repr
     env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
     obs = env.reset(seed=123)
     policy.reset()
     chunk = policy.act(obs)
-    start = hand_positions(obs["eef_pose"])
+    origin = chunk_origin(action_repr, hand_positions(obs["eef_pose"]))
+    np.testing.assert_array_equal(policy.chunk_start, origin)
     for row in chunk[:4]:
         action = policy.env_action(row, obs)
-        np.testing.assert_array_equal(action, to_env_action(row, start, hand_positions(obs["eef_pose"])))
+        np.testing.assert_array_equal(action, to_env_action(row, origin, hand_positions(obs["eef_pose"])))
         assert np.abs(action).max() <= 1.0
         obs, _, done, _ = env.step(action)
         policy.observe(obs)
     env.close()
+    if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
+        return
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=2,
                        progress=False)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
