@@ -47,6 +47,9 @@ class Budget:
     # FM-VLA's VAE latents cached with this many pre-pad draws per demo (data.memory_cache_draws); 0: encoded in
     # every step (at 8000 steps cached latents scored 15/36 against 12/36 encoded, 1.33x the steps/min)
     latent_draws: int = 0
+    # both rows: training windows near a click drawn this many times as often (data.near_event_weight; 1: uniform)
+    near_event_weight: float = 1.0
+    seed: int = 0  # both rows' training seed (a repeat of a budget at another seed changes only this)
     # expected wall seconds per job on 2 cores: the progress line's estimate until the job's own progress
     # gives a better one
     expected_s: tuple = ()
@@ -56,15 +59,17 @@ class Budget:
     def expected(self, job: str) -> float:
         return dict(self.expected_s)[job]
 
-    def resized(self, **sizes: int | None) -> Budget:
-        """This budget with some of demos / vae_steps / policy_steps / trials_per_target changed (None keeps
-        one), named '<name>-custom', its expected times scaled with what drives them."""
+    def resized(self, **sizes: float | None) -> Budget:
+        """This budget with some of demos / vae_steps / policy_steps / trials_per_target / near_event_weight /
+        seed changed (None keeps one), named '<name>-custom', its expected times scaled with what drives them."""
         sizes = {k: v for k, v in sizes.items() if v is not None and v != getattr(self, k)}
         if not sizes:
             return self
         for key, value in sizes.items():
-            if value < 1:
-                raise StageFailed(f"--{key.replace('_', '-')}={value}: expected a positive integer")
+            least, what = {"near_event_weight": (1.0, "a number >= 1 (1: uniform)"),
+                           "seed": (0, "an integer >= 0")}.get(key, (1, "a positive integer"))
+            if not value >= least:
+                raise StageFailed(f"--{key.replace('_', '-')}={value}: expected {what}")
         driver = {"demonstrations": "demos", "force_vae": "vae_steps", "pi05": "policy_steps",
                   "fm_vla": "policy_steps"}
         expected = tuple((job, s * sizes[driver[job]] / getattr(self, driver[job]) if driver.get(job) in sizes
@@ -310,6 +315,7 @@ def stages(out: Path, b: Budget) -> list[Stage]:
         cached = [f"data.memory_cache_draws={b.latent_draws}"] if row == "fm_vla" and b.latent_draws else []
         argv = [py, "train.py", f"+experiment=paper/{row}", "task=buttons", "+preset=sim", "obs=lowdim",
                 *SHORT_PREFIX, *COMPILED, *cached, f"data.files=[{data}]", f"trainer.max_steps={b.policy_steps}",
+                f"seed={b.seed}", f"data.near_event_weight={b.near_event_weight}",
                 f"paths.checkpoint_dir={ckpts}", f"hydra.run.dir={row_dir(row)}", "evaluation.enabled=true",
                 f"evaluation.trials={trials}", f"evaluation.workers={workers}", *b.extra_stage2,
                 *resume(row_dir(row))]
@@ -346,7 +352,9 @@ def check_budget(out: Path, b: Budget) -> None:
     path = out / "budget.json"
     mine = dataclasses.asdict(b)
     if path.is_file():
-        held = json.loads(path.read_text())
+        # a folder written before a field existed ran that field's default
+        defaults = {f.name: f.default for f in dataclasses.fields(Budget) if f.default is not dataclasses.MISSING}
+        held = {k: v for k, v in defaults.items() if k in mine} | json.loads(path.read_text())
         if held != json.loads(json.dumps(mine)):
             raise StageFailed(f"{out} holds a quickstart run of budget '{held.get('name')}', not '{b.name}': its "
                               f"finished stages would be reused; pass --out <another folder> or delete {out}")
@@ -388,12 +396,16 @@ def main(argv=None) -> int:
                       ("policy_steps", "Stage-2 steps per row"), ("trials_per_target", "trials per N per row")):
         ap.add_argument(f"--{key.replace('_', '-')}", type=int, default=None,
                         help=f"{what} instead of the budget's (a bigger machine, a longer run)")
+    ap.add_argument("--near-event-weight", type=float, default=None, metavar="W",
+                    help="both rows draw the training windows near a click W times as often (1: uniform)")
+    ap.add_argument("--seed", type=int, default=None, help="both rows' training seed (a repeat of the budget)")
     args = ap.parse_args(argv)
     b = TINY if args.tiny else QUICK if args.quick else FULL
     out = Path(args.out or ("outputs/quickstart" if b is FULL else f"outputs/quickstart_{b.name}"))
     try:
         b = b.resized(demos=args.demos, vae_steps=args.vae_steps, policy_steps=args.policy_steps,
-                      trials_per_target=args.trials_per_target)
+                      trials_per_target=args.trials_per_target, near_event_weight=args.near_event_weight,
+                      seed=args.seed)
         check_budget(out, b)
     except StageFailed as e:
         print(f"quickstart: {e}", file=sys.stderr)

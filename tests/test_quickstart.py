@@ -81,7 +81,41 @@ def test_a_resized_budget_scales_its_expected_times_and_bad_sizes_are_refused(tm
 
     assert main(["--tiny", "--policy-steps", "0", "--out", str(tmp_path / "qs")]) == 2
     assert "--policy-steps=0: expected a positive integer" in capsys.readouterr().err
+    assert main(["--tiny", "--near-event-weight", "0.5", "--out", str(tmp_path / "qs")]) == 2
+    assert "--near-event-weight=0.5: expected a number >= 1" in capsys.readouterr().err
     assert not (tmp_path / "qs").exists()
+
+
+def test_near_event_sampling_and_the_seed_reach_both_rows_and_compose(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from fmvla.quickstart import FULL, REPO_ROOT, Budget, check_budget, stages
+
+    repeat = FULL.resized(near_event_weight=3.0, seed=1)
+    assert repeat.name == "full-custom" and repeat.expected_s == FULL.expected_s  # neither changes the work
+    jobs = {j.key: j for stage in stages(tmp_path / "qs", repeat) for j in stage.jobs()}
+    for row in ("pi05", "fm_vla"):
+        argv = jobs[row].argv()
+        assert "seed=1" in argv and "data.near_event_weight=3.0" in argv
+        overrides = argv[argv.index("train.py") + 1:]
+        with initialize_config_dir(str(REPO_ROOT / "conf"), version_base=None):
+            cfg = compose("train", overrides=overrides)
+        assert cfg.seed == 1 and cfg.data.near_event_weight == 3.0
+
+    # a folder whose budget.json predates these fields ran their defaults: it is FULL's, not another budget's
+    out = tmp_path / "old"
+    check_budget(out, FULL)
+    held = json.loads((out / "budget.json").read_text())
+    for key in ("near_event_weight", "seed"):
+        assert held.pop(key) == getattr(Budget, key)
+    (out / "budget.json").write_text(json.dumps(held))
+    check_budget(out, FULL)
+    try:
+        check_budget(out, repeat)
+    except Exception as e:
+        assert "holds a quickstart run of budget 'full'" in str(e)
+    else:
+        raise AssertionError("a near-event budget reused a uniform run's folder")
 
 
 def test_the_pace_of_finished_jobs_scales_the_expected_time_of_later_ones(tmp_path, capsys):
