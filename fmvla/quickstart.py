@@ -354,7 +354,7 @@ def check_budget(out: Path, b: Budget) -> None:
     if path.is_file():
         # a folder written before a field existed ran that field's default
         defaults = {f.name: f.default for f in dataclasses.fields(Budget) if f.default is not dataclasses.MISSING}
-        held = {k: v for k, v in defaults.items() if k in mine} | json.loads(path.read_text())
+        held = json.loads(json.dumps(defaults)) | json.loads(path.read_text())
         if held != json.loads(json.dumps(mine)):
             raise StageFailed(f"{out} holds a quickstart run of budget '{held.get('name')}', not '{b.name}': its "
                               f"finished stages would be reused; pass --out <another folder> or delete {out}")

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from fmvla.quickstart import main
 
 
@@ -89,7 +91,7 @@ def test_a_resized_budget_scales_its_expected_times_and_bad_sizes_are_refused(tm
 def test_near_event_sampling_and_the_seed_reach_both_rows_and_compose(tmp_path):
     from hydra import compose, initialize_config_dir
 
-    from fmvla.quickstart import FULL, REPO_ROOT, Budget, check_budget, stages
+    from fmvla.quickstart import FULL, REPO_ROOT, Budget, StageFailed, check_budget, stages
 
     repeat = FULL.resized(near_event_weight=3.0, seed=1)
     assert repeat.name == "full-custom" and repeat.expected_s == FULL.expected_s  # neither changes the work
@@ -110,12 +112,8 @@ def test_near_event_sampling_and_the_seed_reach_both_rows_and_compose(tmp_path):
         assert held.pop(key) == getattr(Budget, key)
     (out / "budget.json").write_text(json.dumps(held))
     check_budget(out, FULL)
-    try:
-        check_budget(out, repeat)
-    except Exception as e:
-        assert "holds a quickstart run of budget 'full'" in str(e)
-    else:
-        raise AssertionError("a near-event budget reused a uniform run's folder")
+    with pytest.raises(StageFailed, match="holds a quickstart run of budget 'full'"):
+        check_budget(out, repeat)  # a near-event budget must not reuse a uniform run's folder
 
 
 def test_the_pace_of_finished_jobs_scales_the_expected_time_of_later_ones(tmp_path, capsys):
