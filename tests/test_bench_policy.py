@@ -1,4 +1,5 @@
-"""experiments/bench_policy.py --quick: every training row and latency variant is timed and printed."""
+"""experiments/bench_policy.py --quick: every training row and latency variant is timed and printed; and
+experiments/bench_prefix.py times every layout x horizon x batch combination."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ import torch
 BENCH = Path(__file__).resolve().parents[1] / "experiments" / "bench_policy.py"
 
 
-def load_bench():
-    spec = importlib.util.spec_from_file_location("bench_policy", BENCH)
+def load_bench(path: Path = BENCH):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # its dataclasses resolve annotations through sys.modules
     spec.loader.exec_module(module)
@@ -154,3 +155,18 @@ def test_rows_selection_and_the_compiled_table_pair_each_row_with_its_eager_step
         _table_rows(text, "| memory | paper row | obs | steps | ms/step (median) | samples/s | speed-up")
     assert eager == [["none", "pi05", "lowdim", "3", "100.0", "1.00x", "160.0"]]
     assert compiled == [["none", "pi05", "lowdim", "3", "50.0", "320.0", "2.00x"]]
+
+
+def test_prefix_bench_times_every_horizon_and_batch_with_the_suffix_they_imply(restore_threads, capsys):
+    bench = load_bench(BENCH.with_name("bench_prefix.py"))
+    med = bench.main(["--rounds", "2", "--tasks", "wipe", "--layouts", "words+continuous",
+                      "--horizons", "30", "8", "--batches", "2", "4"])
+    assert set(med) == {("wipe", "words+continuous", h, b) for h in (30, 8) for b in (2, 4)}
+    assert all(seconds > 0 for seconds in med.values())
+    rows = _table_rows(capsys.readouterr().out, "| task | layout | horizon")
+    assert [(r[2], r[3]) for r in rows] == [("30", "2"), ("30", "4"), ("8", "2"), ("8", "4")]
+    assert rows[0][-1] == "1.00x"  # speed-ups are against the task's first combination
+    # the suffix holds the horizon's action tokens: a model built for H = 8 takes 8-step chunks
+    model = bench.policy("words+continuous", bench.OBJECT_STATE["wipe"], 8)
+    loss, _ = model.loss(bench.batch("wipe", 2, 8))
+    assert torch.isfinite(loss)

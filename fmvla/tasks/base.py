@@ -345,15 +345,21 @@ class BimanualWrenchEnv(TwoArmEnv):
         )
         return float(success) if over else 0.0, self.done, info
 
-    def geoms_touch(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
-        """Whether any geom of `geoms_a` is in contact with any of `geoms_b` now (arrays of geom ids)."""
+    def geom_mask(self, geom_ids) -> np.ndarray:
+        """A set of geoms as a boolean mask over the model's geom ids, the form `geoms_touch` takes: it runs at
+        every substep, and indexing a mask costs a fraction of `np.isin` on the contact list."""
+        mask = np.zeros(self.sim.model.ngeom, dtype=bool)
+        mask[np.asarray(geom_ids, dtype=np.int64)] = True
+        return mask
+
+    def geoms_touch(self, mask_a: np.ndarray, mask_b: np.ndarray) -> bool:
+        """Whether any geom of set A is in contact with any of set B now (masks from `geom_mask`)."""
         n = self.sim.data.ncon
         if n == 0:
             return False
         contact = self.sim.data.contact
         g1, g2 = contact.geom1[:n], contact.geom2[:n]
-        a1, a2 = np.isin(g1, geoms_a), np.isin(g2, geoms_a)
-        return bool(np.any((a1 & np.isin(g2, geoms_b)) | (a2 & np.isin(g1, geoms_b))))
+        return bool(np.any((mask_a[g1] & mask_b[g2]) | (mask_a[g2] & mask_b[g1])))
 
     def _hand_positions(self) -> np.ndarray:
         return np.stack([self.sim.data.site_xpos[site] for site in self._eef_site.values()])

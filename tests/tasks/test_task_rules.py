@@ -266,3 +266,29 @@ def test_a_closed_empty_gripper_pushing_the_sponge_does_not_pick_it_up(wipe):
     assert env.gripper_openings()[0] < 0.3  # the fingers were shut, not around the sponge
     assert not env.welded and env.failure_detail() == "sponge never grasped"
     assert env.sponge_pos()[2] < table_z + 0.01  # the sponge stayed on the table
+
+
+def test_geoms_touch_agrees_with_the_contact_list_pair_by_pair(wipe):
+    """The events' contact test on masks against a plain reading of MuJoCo's contact list, at a real state."""
+    env, _, _ = wipe
+    env.reset(seed=19, target=1)
+    for _ in range(3):
+        env.step(np.zeros(ACTION_DIM))
+    data, ngeom = env.sim.data, env.sim.model.ngeom
+    pairs = {(int(data.contact.geom1[i]), int(data.contact.geom2[i])) for i in range(data.ncon)}
+    assert pairs  # the sponge and the bowl rest on the table
+
+    def reference(a, b):
+        return any((g1 in a and g2 in b) or (g2 in a and g1 in b) for g1, g2 in pairs)
+
+    rng = np.random.default_rng(0)
+    sets = [{g1} for g1, _ in pairs] + [{g2} for _, g2 in pairs]
+    sets += [set(rng.choice(ngeom, size=k, replace=False).tolist()) for k in (1, 3, 10, 30) for _ in range(5)]
+    outcomes = set()
+    for a in sets:
+        for b in sets:
+            touch = env.geoms_touch(env.geom_mask(sorted(a)), env.geom_mask(sorted(b)))
+            assert touch == reference(a, b), (sorted(a), sorted(b))
+            outcomes.add(touch)
+    assert outcomes == {True, False}
+    assert not env.sponge_touches_bowl()  # the sponge lies beside the bowl
