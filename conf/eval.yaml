@@ -10,6 +10,7 @@ workers: 2  # spawned rollout processes, each loads the policy and builds its en
 videos: 3  # the first N trials get a head-camera MP4 and a right-wrist force PNG
 max_episode_s: null  # null: the task's horizon_s; smaller values for quick checks
 device: cpu  # where the workers run the policy (cuda: every worker holds its own copy)
+compile: auto  # the workers run the denoising step through torch.compile: true | false | auto (from 4 trials per worker)
 policy_server: null  # ws://host:port of `fmvla serve ckpt=<the same ckpt>`: actions over the network, one connection per worker
 out_dir: null  # null: <the checkpoint's run folder>/eval (a loose checkpoint: this Hydra run's folder)
 name: null  # wandb group; null: the training run's name (e.g. fm_vla_buttons)

@@ -35,3 +35,4 @@ evaluation:  # after training, roll the best checkpoint out with the paper's pro
   workers: 2
   videos: 3
   max_episode_s: null
+  compile: auto  # torch.compile the workers' denoising step: true | false | auto (from 4 trials per worker)

@@ -19,3 +19,4 @@ evaluation:
   videos: 2  # per evaluation: the first N trials get a video + wrench plot in <run>/eval_step<N>/ (and in wandb)
   max_episode_s: null  # null: the task's horizon_s
   device: cpu
+  compile: auto  # torch.compile the workers' denoising step: true | false | auto (from 4 trials per worker)

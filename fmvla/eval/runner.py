@@ -38,6 +38,9 @@ from fmvla.utils import atomic_path, exit_on_interrupt, exit_with_parent, write_
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
 VIDEO_CAMERA = "head"
 VIDEO_SIZE = 128  # px; lowdim policies render no camera themselves, so videos need not be as small as rgb inputs
+# compile=auto compiles from this many trials per worker: compiling costs about what one or two trials save
+# (experiments/README.md, "Compiled denoising steps")
+AUTO_COMPILE_TRIALS = 4
 METRICS_FILE, TRIALS_FILE = "metrics.json", "trials.jsonl"
 
 
@@ -214,6 +217,8 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
         from fmvla.policy.runtime import load_policy
 
         policy = load_policy(checkpoint, device)
+        if settings.get("compile"):
+            policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
 
 
@@ -432,7 +437,7 @@ def _rate_entry(metric: SuccessRate) -> dict:
 
 
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
-              execute_steps: int) -> dict:
+              execute_steps: int, compiled_policy: bool = False) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -448,7 +453,8 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "by_target": {str(t): _rate_entry(m) for t, m in sorted(by_target.items())},
             "failure_reasons": dict(sorted(reasons.items())), "checkpoint": checkpoint,
             "num_memory_tokens": int(num_memory_tokens), "execute_steps": int(execute_steps),
-            "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0}
+            "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
+            "compiled_policy": bool(compiled_policy)}  # the trials' wall times depend on it
 
 
 # ----------------------------------------------------------------------------- files
@@ -481,11 +487,27 @@ def _check_targets(task: str, env_kwargs: dict, trials: dict[int, int]) -> None:
                          f"valid: {sorted(valid)}")
 
 
+def compile_policy(compile: bool | str, trials: int, workers: int, policy_server: str | None) -> bool:
+    """Whether the workers compile the policy's denoising step: `compile` true / false, or auto, which compiles
+    when each worker has at least AUTO_COMPILE_TRIALS trials to pay the compilation back (a quick check with
+    one or two trials starts sooner eager). A policy behind a server is the server's business."""
+    if compile not in (True, False, "auto"):
+        raise ValueError(f"compile={compile!r}: expected true, false or auto")
+    if policy_server:
+        return False
+    from fmvla.policy.model import can_compile
+
+    wanted = compile is True or (compile == "auto" and trials / max(min(workers, trials), 1) >= AUTO_COMPILE_TRIALS)
+    return wanted and can_compile(f"compile={compile}")
+
+
 def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int | None = None,
              execute_steps: int = 10, workers: int = 2, videos: int = 3, max_episode_s: float | None = None,
-             device: str = "cpu", progress: bool = True, policy_server: str | None = None) -> dict:
+             device: str = "cpu", progress: bool = True, policy_server: str | None = None,
+             compile: bool | str = "auto") -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
-    `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network."""
+    `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
+    `compile` (true | false | auto): run the denoising step through torch.compile in the workers."""
     checkpoint = Path(checkpoint).resolve()
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
@@ -493,6 +515,7 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     _validate(int(execute_steps), facts["horizon"], int(workers), int(videos))
     _check_targets(facts["task"], facts["env_kwargs"], trials)
     jobs = plan_trials(trials, seed_start, int(videos))
+    compiled = compile_policy(compile, len(jobs), int(workers), policy_server)
     check_seeds_disjoint([j["seed"] for j in jobs], facts["data_files"])
     env_kwargs = eval_env_kwargs(facts.pop("policy"), facts["env_kwargs"], int(videos), max_episode_s)
 
@@ -502,12 +525,12 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     trials_path.unlink(missing_ok=True)  # a fresh evaluation: older lines would mix two runs
     (out_dir / METRICS_FILE).unlink(missing_ok=True)
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
-                "policy_server": policy_server}
+                "policy_server": policy_server, "compile": compiled}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
-                        execute_steps=int(execute_steps))
+                        execute_steps=int(execute_steps), compiled_policy=compiled)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

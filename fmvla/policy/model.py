@@ -81,8 +81,18 @@ class MemoryBranch(nn.Module):
         return self.proj(features)
 
 
+def can_compile(what: str) -> bool:
+    """torch.compile needs a C++ compiler on CPU (inductor); without one, warn and stay eager."""
+    if torch.cuda.is_available() or shutil.which("g++") or shutil.which("c++"):
+        return True
+    warnings.warn(f"{what}: no C++ compiler (g++ / c++) on PATH, which torch.compile needs on CPU; running eager",
+                  stacklevel=3)
+    return False
+
+
 class VLAPolicy(nn.Module):
     _train_joint = None  # compile_for_training: the joint transformer's compiled forward (False: eager)
+    _infer_velocity = None  # compile_for_inference: the denoising step's compiled velocity (False: eager)
 
     def __init__(self, cfg: PolicyConfig, backbone: BackboneConfig, vae: nn.Module | None = None,
                  tokenizer=None):
@@ -240,13 +250,16 @@ class VLAPolicy(nn.Module):
         unchanged. Returns whether it is compiled: on CPU, inductor needs a C++ compiler, and without one
         training stays eager (with a warning) rather than failing at its first step."""
         if self._train_joint is None:
-            if torch.cuda.is_available() or shutil.which("g++") or shutil.which("c++"):
-                self._train_joint = torch.compile(self.joint.forward)
-            else:
-                warnings.warn("model.compile_training=true: no C++ compiler (g++ / c++) on PATH, which torch.compile "
-                              "needs on CPU; training runs eager", stacklevel=2)
-                self._train_joint = False
+            self._train_joint = torch.compile(self.joint.forward) if can_compile("model.compile_training") else False
         return bool(self._train_joint)
+
+    def compile_for_inference(self) -> bool:
+        """Run the velocity of every denoising step (`sample_actions`: 10 per chunk) through torch.compile. The
+        first chunks pay the compilation, so it is worth it for a rollout of many chunks, not for one call.
+        Like `compile_for_training`: checkpoints are unchanged, and without a C++ compiler it stays eager."""
+        if self._infer_velocity is None:
+            self._infer_velocity = torch.compile(self.velocity) if can_compile("compiled inference") else False
+        return bool(self._infer_velocity)
 
     @property
     def cached_memory(self) -> bool:
@@ -338,8 +351,10 @@ class VLAPolicy(nn.Module):
         """Euler steps from `noise` (B, H, target_dim) at t = 1 to the normalised chunk (B, H, action_dim).
         memory.attention=cached: `back` None and the cache from `cache_memory`."""
 
+        step = self._infer_velocity or self.velocity
+
         def velocity(x, t):
-            return self.velocity(x, t, front, back, prefix_mask, kv_cache=cache)
+            return step(x, t, front, back, prefix_mask, kv_cache=cache)
 
         x0 = euler_sample(velocity, noise, num_steps or self.cfg.flow_steps)
         return x0[..., : self.cfg.action_dim]

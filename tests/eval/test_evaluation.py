@@ -19,7 +19,7 @@ from fmvla.config import compose_config, compose_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
-          "num_memory_tokens", "execute_steps", "mean_episode_s"}
+          "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy"}
 TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "steps", "wall_s", "video"}
 # the Stage-2 pattern of tests/lit/test_vla_stage2.py, shrunk to seconds (no evaluation after training)
 SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
@@ -89,7 +89,7 @@ def _eval_entry():
 def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tmp_path):
     out = tmp_path / "eval"
     cfg = compose_config("eval", [f"ckpt={pi05_ckpt}", "trials={1: 1, 2: 1}", "max_episode_s=3", "workers=2",
-                                  "execute_steps=10", "videos=1", "progress=false", f"out_dir={out}"])
+                                  "execute_steps=10", "videos=1", "progress=false", f"out_dir={out}", "compile=true"])
     rate = _eval_entry().run(cfg)
 
     metrics = json.loads((out / "metrics.json").read_text())
@@ -97,6 +97,7 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     assert (metrics["task"], metrics["row"], metrics["memory"], metrics["num_memory_tokens"]) == \
         ("buttons", "pi05", "none", 0)
     assert metrics["trials"] == 2 and metrics["execute_steps"] == 10
+    assert metrics["compiled_policy"] is True  # compile=true: the workers ran the compiled denoising step
     assert {t: v["trials"] for t, v in metrics["by_target"].items()} == {"1": 1, "2": 1}
     assert sum(metrics["failure_reasons"].values()) == 2 - metrics["successes"]
     assert metrics["mean_episode_s"] <= 3.0 + 1e-6  # max_episode_s overrides the task's 45 s horizon
@@ -238,3 +239,15 @@ def test_a_stage2_run_logs_its_evaluation_and_parameter_counts_to_wandb_offline(
     assert any(n.endswith(".wandb") for n in files)  # the run record `wandb sync` uploads
     hparams = yaml.safe_load(next((tmp_path / "csv").rglob("hparams.yaml")).read_text())
     assert hparams["params_trainable"] == hparams["params_total"] > 100_000
+
+
+def test_compile_auto_compiles_only_when_each_worker_has_trials_to_pay_it_back():
+    from fmvla.eval.runner import AUTO_COMPILE_TRIALS, compile_policy
+
+    assert compile_policy("auto", 36, 2, None) and compile_policy("auto", AUTO_COMPILE_TRIALS, 1, None)
+    assert not compile_policy("auto", 2 * AUTO_COMPILE_TRIALS - 1, 2, None)
+    assert not compile_policy("auto", 0, 2, None)
+    assert compile_policy(True, 1, 2, None) and not compile_policy(False, 36, 1, None)
+    assert not compile_policy(True, 36, 1, "ws://localhost:8000")  # the server runs the policy
+    with pytest.raises(ValueError, match="compile='yes'"):
+        compile_policy("yes", 36, 1, None)

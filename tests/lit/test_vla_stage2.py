@@ -225,6 +225,38 @@ def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_co
     assert len(calls) == 1  # nothing else does
 
 
+
+def test_compiled_inference_samples_the_eager_chunk(tiny_vae_checkpoints):
+    """`compile_for_inference`: the same chunk from the same noise, FM-VLA's memory tokens in the suffix."""
+    import dataclasses
+
+    from fmvla.modules.pi05.config import backbone_preset
+    from fmvla.policy.config import PolicyConfig
+    from fmvla.policy.model import VLAPolicy
+
+    memory = _memories(tiny_vae_checkpoints)["fm_vae"]
+    sim = backbone_preset("sim")
+    shallow = dataclasses.replace(sim, lm=dataclasses.replace(sim.lm, depth=1),
+                                  expert=dataclasses.replace(sim.expert, depth=1))
+    torch.manual_seed(0)
+    model = VLAPolicy(PolicyConfig.from_dict({"obs": "lowdim", "lowdim_dim": 7, "memory": memory}), shallow,
+                      _vae_for(memory)).eval()
+    _open_gates(model)
+    with torch.no_grad():
+        model.memory.proj.weight.normal_(0, 0.1)  # the memory tokens change the chunk
+    eager = copy.deepcopy(model)
+    assert model.compile_for_inference() and model.compile_for_inference()  # idempotent
+    assert set(model.state_dict()) == set(eager.state_dict())
+    batch = _batch()
+    noise = torch.randn(2, model.cfg.horizon, model.target_dim, generator=torch.Generator().manual_seed(7))
+    chunk = model.sample_actions(batch, noise=noise.clone())
+    torch.testing.assert_close(chunk, eager.sample_actions(batch, noise=noise.clone()), rtol=1e-4, atol=1e-5)
+    with torch.no_grad():
+        model.memory.proj.weight.zero_()
+    # the compiled step reads the weights as they are now, not as they were when it compiled
+    assert not torch.allclose(model.sample_actions(batch, noise=noise.clone()), chunk)
+    assert model._train_joint is None  # inference compiles the denoising step only
+
 def test_compiled_training_runs_end_to_end(tiny_dataset, tiny_vae_checkpoints, tmp_path):
     cfg = stage2_config("fm_vla", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=3",
                         "model.compile_training=true", "data.steps_per_epoch=3", "backbone.lm.depth=1",
