@@ -177,15 +177,17 @@ def test_latent_noise_perturbs_the_memory_tokens_in_training_steps_only(tiny_vae
         MemoryConfig(latent_noise=-0.1)
 
 
-def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_compiled(tiny_vae_checkpoints):
+def _shallow_fm_vla(vaes):
+    """FM-VLA at the sim preset with one layer per stream (compiling the preset's four takes ~4x as long),
+    its memory projection non-zero so the memory path changes the output and carries gradient."""
     import dataclasses
 
     from fmvla.modules.pi05.config import backbone_preset
     from fmvla.policy.config import PolicyConfig
     from fmvla.policy.model import VLAPolicy
 
-    memory = _memories(tiny_vae_checkpoints)["fm_vae"]
-    sim = backbone_preset("sim")  # one layer per stream: compiling the sim preset's four takes ~4x as long
+    memory = _memories(vaes)["fm_vae"]
+    sim = backbone_preset("sim")
     shallow = dataclasses.replace(sim, lm=dataclasses.replace(sim.lm, depth=1),
                                   expert=dataclasses.replace(sim.expert, depth=1))
     torch.manual_seed(0)
@@ -193,7 +195,11 @@ def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_co
                       _vae_for(memory)).eval()
     _open_gates(model)
     with torch.no_grad():
-        model.memory.proj.weight.normal_(0, 0.1)  # the memory path carries gradient too
+        model.memory.proj.weight.normal_(0, 0.1)
+    return model
+
+def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_compiled(tiny_vae_checkpoints):
+    model = _shallow_fm_vla(tiny_vae_checkpoints)
     eager = copy.deepcopy(model)
     model.train(), eager.train()
     assert model.compile_for_training() and model.compile_for_training()  # idempotent
@@ -228,22 +234,7 @@ def test_compiled_training_steps_equal_eager_ones_and_only_training_steps_are_co
 
 def test_compiled_inference_samples_the_eager_chunk(tiny_vae_checkpoints):
     """`compile_for_inference`: the same chunk from the same noise, FM-VLA's memory tokens in the suffix."""
-    import dataclasses
-
-    from fmvla.modules.pi05.config import backbone_preset
-    from fmvla.policy.config import PolicyConfig
-    from fmvla.policy.model import VLAPolicy
-
-    memory = _memories(tiny_vae_checkpoints)["fm_vae"]
-    sim = backbone_preset("sim")
-    shallow = dataclasses.replace(sim, lm=dataclasses.replace(sim.lm, depth=1),
-                                  expert=dataclasses.replace(sim.expert, depth=1))
-    torch.manual_seed(0)
-    model = VLAPolicy(PolicyConfig.from_dict({"obs": "lowdim", "lowdim_dim": 7, "memory": memory}), shallow,
-                      _vae_for(memory)).eval()
-    _open_gates(model)
-    with torch.no_grad():
-        model.memory.proj.weight.normal_(0, 0.1)  # the memory tokens change the chunk
+    model = _shallow_fm_vla(tiny_vae_checkpoints)
     eager = copy.deepcopy(model)
     assert model.compile_for_inference() and model.compile_for_inference()  # idempotent
     assert set(model.state_dict()) == set(eager.state_dict())
