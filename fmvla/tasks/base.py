@@ -352,6 +352,10 @@ class BimanualWrenchEnv(TwoArmEnv):
         mask[np.asarray(geom_ids, dtype=np.int64)] = True
         return mask
 
+    def named_geom_mask(self, names) -> np.ndarray:
+        """`geom_mask` of the geoms with these names."""
+        return self.geom_mask([self.sim.model.geom_name2id(n) for n in names])
+
     def geoms_touch(self, mask_a: np.ndarray, mask_b: np.ndarray) -> bool:
         """Whether any geom of set A is in contact with any of set B now (masks from `geom_mask`)."""
         n = self.sim.data.ncon

@@ -65,7 +65,7 @@ class ButtonsEnv(BimanualWrenchEnv):
         model = self.sim.model
         self._button_body = model.body_name2id(self.button.root_body)
         self._press_qpos = model.get_joint_qpos_addr(self.button.naming_prefix + "press")
-        self._cap_geoms = self.geom_mask([model.geom_name2id(self.button.naming_prefix + "cap")])
+        self._cap_geoms = self.named_geom_mask([self.button.naming_prefix + "cap"])
         # every geom of the right robot (arm links and gripper): what may press the cap
         right_root = model.body_name2id(self.robots[0].robot_model.root_body)
         self._right_geoms = model.body_rootid[model.geom_bodyid] == right_root

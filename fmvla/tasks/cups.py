@@ -85,15 +85,12 @@ class CupsEnv(BimanualWrenchEnv):
         model = self.sim.model
         self._cup_bodies = [model.body_name2id(cup.root_body) for cup in self.cups]
         self._block_body = model.body_name2id(self.block.root_body)
-        self._cup_geoms = [self._geoms(cup.contact_geoms) for cup in self.cups]
-        self._block_geoms = self._geoms(self.block.contact_geoms)
+        self._cup_geoms = [self.named_geom_mask(cup.contact_geoms) for cup in self.cups]
+        self._block_geoms = self.named_geom_mask(self.block.contact_geoms)
         # The two finger pads of each gripper: a grasp is a contact of both with the object
-        # (robosuite's _check_grasp rule, done on geom ids because it runs at every substep).
-        self._pads = [tuple(self._geoms(robot.gripper["right"].important_geoms[side])
+        # (robosuite's _check_grasp rule, done on geom masks because it runs at every substep).
+        self._pads = [tuple(self.named_geom_mask(robot.gripper["right"].important_geoms[side])
                             for side in ("left_fingerpad", "right_fingerpad")) for robot in self.robots]
-
-    def _geoms(self, names) -> np.ndarray:
-        return self.geom_mask([self.sim.model.geom_name2id(n) for n in names])
 
     def _sample_layout(self, rng):
         u = rng.uniform

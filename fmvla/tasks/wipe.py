@@ -156,8 +156,8 @@ class WipeEnv(BimanualWrenchEnv):
         model = self.sim.model
         self._bowl_body = model.body_name2id(self.bowl.root_body)
         self._sponge_body = model.body_name2id(self.sponge.root_body)
-        self._bowl_geoms = self.geom_mask([model.geom_name2id(g) for g in self.bowl.contact_geoms])
-        self._sponge_geoms = self.geom_mask([model.geom_name2id(g) for g in self.sponge.contact_geoms])
+        self._bowl_geoms = self.named_geom_mask(self.bowl.contact_geoms)
+        self._sponge_geoms = self.named_geom_mask(self.sponge.contact_geoms)
         self._gripper = self.robots[0].gripper["right"]
         self._grasp_weld = mujoco.mj_name2id(model._model, mujoco.mjtObj.mjOBJ_EQUALITY, "sponge_grasp")
         self._hand_body = model.body_name2id(self._gripper.root_body)
