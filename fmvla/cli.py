@@ -41,7 +41,7 @@ def _rerender(args) -> None:
                            render_geoms=args.geoms))
 
 
-SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu"}
+SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu", "temporal_ensemble": "null"}
 
 
 def _serve(args) -> None:
@@ -57,9 +57,14 @@ def _serve(args) -> None:
         raise ValueError("serve: ckpt=<Stage-2 checkpoint> is required")
     if not opts["port"].isdigit():
         raise ValueError(f"serve: port={opts['port']!r}: expected an integer")
+    try:
+        ensemble = None if opts["temporal_ensemble"] == "null" else float(opts["temporal_ensemble"])
+    except ValueError:
+        raise ValueError(f"serve: temporal_ensemble={opts['temporal_ensemble']!r}: expected null or a number") from None
     print(f"serving {opts['ckpt']} on ws://{opts['host']}:{opts['port']} (health: /healthz); Ctrl-C stops", flush=True)
     try:
-        serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"])
+        serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"],
+              temporal_ensemble=ensemble)
     except KeyboardInterrupt:
         print("stopped")
 
@@ -125,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_rerender)
 
     p = sub.add_parser("serve", help="serve a Stage-2 checkpoint over websockets (openpi's wire format)")
-    p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu]")
+    p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu] "
+                   "[temporal_ensemble=null|m]")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("export-lerobot", help="write a dataset as a LeRobot v3 dataset (runs in .venv-lerobot)")

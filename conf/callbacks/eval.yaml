@@ -20,3 +20,4 @@ evaluation:
   max_episode_s: null  # null: the task's horizon_s
   device: cpu
   compile: auto  # torch.compile the workers' denoising step: true | false | auto (from 4 trials per worker)
+  temporal_ensemble: null  # null, or m: each step executes the mean over the chunks predicted for it (eval.yaml)

@@ -76,6 +76,16 @@ def to_goal_chunk(actions, goals, origin) -> np.ndarray:
     return out
 
 
+def shift_positions(chunk, offset) -> np.ndarray:
+    """A goal chunk (H, 14) with `offset` (2, 3) added to each arm's position part: to the world frame
+    from its origin (offset = origin) and back (offset = -origin)."""
+    out = np.array(chunk, dtype=np.float64)
+    offset = np.asarray(offset, dtype=np.float64)
+    for arm, s in enumerate(POS_DIMS):
+        out[..., s] += offset[arm]
+    return out
+
+
 def to_env_action(row, origin, current_pos) -> np.ndarray:
     """One goal-chunk row (14,) -> the env action for this step, given the chunk's origin (`chunk_origin`)
     and the hand positions now (each (2, 3)); position parts clipped to the action space like any action."""

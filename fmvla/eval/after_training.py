@@ -19,7 +19,8 @@ def evaluation_settings(cfg: DictConfig) -> dict:
     return {"trials": OmegaConf.to_container(trials) if OmegaConf.is_config(trials) else trials,
             "execute_steps": int(ev.get("execute_steps", 10)), "workers": int(ev.get("workers", 2)),
             "videos": int(ev.get("videos", 3)), "max_episode_s": ev.get("max_episode_s"),
-            "device": str(ev.get("device", "cpu")), "compile": ev.get("compile", "auto")}
+            "device": str(ev.get("device", "cpu")), "compile": ev.get("compile", "auto"),
+            "temporal_ensemble": ev.get("temporal_ensemble")}
 
 
 def evaluate_run(cfg: DictConfig, result: dict) -> dict | None:

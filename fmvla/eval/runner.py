@@ -32,6 +32,7 @@ from torchmetrics import Metric
 from torchmetrics.aggregation import MeanMetric, SumMetric
 from tqdm.auto import tqdm
 
+from fmvla.policy.ensemble import check_decay
 from fmvla.shapes import ACTION_DIM
 from fmvla.utils import atomic_path, exit_on_interrupt, exit_with_parent, write_json_atomic
 
@@ -216,7 +217,7 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
     else:
         from fmvla.policy.runtime import load_policy
 
-        policy = load_policy(checkpoint, device)
+        policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"))
         if settings.get("compile"):
             policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
@@ -437,7 +438,7 @@ def _rate_entry(metric: SuccessRate) -> dict:
 
 
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
-              execute_steps: int, compiled_policy: bool = False) -> dict:
+              execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -454,7 +455,8 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "failure_reasons": dict(sorted(reasons.items())), "checkpoint": checkpoint,
             "num_memory_tokens": int(num_memory_tokens), "execute_steps": int(execute_steps),
             "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
-            "compiled_policy": bool(compiled_policy)}  # the trials' wall times depend on it
+            "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
+            "temporal_ensemble": temporal_ensemble}
 
 
 # ----------------------------------------------------------------------------- files
@@ -504,15 +506,20 @@ def compile_policy(compile: bool | str, trials: int, workers: int, policy_server
 def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int | None = None,
              execute_steps: int = 10, workers: int = 2, videos: int = 3, max_episode_s: float | None = None,
              device: str = "cpu", progress: bool = True, policy_server: str | None = None,
-             compile: bool | str = "auto") -> dict:
+             compile: bool | str = "auto", temporal_ensemble: float | None = None) -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
     `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
-    `compile` (true | false | auto): run the denoising step through torch.compile in the workers."""
+    `compile` (true | false | auto): run the denoising step through torch.compile in the workers.
+    `temporal_ensemble` (null | m): execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)."""
     checkpoint = Path(checkpoint).resolve()
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
     seed_start = int(seed_start if seed_start is not None else facts["protocol"].get("seed_start", DEMO_SEED_LIMIT))
     _validate(int(execute_steps), facts["horizon"], int(workers), int(videos))
+    temporal_ensemble = check_decay(temporal_ensemble)
+    if temporal_ensemble is not None and policy_server:
+        raise ValueError("temporal_ensemble with policy_server: the server ensembles its replies; start it with "
+                         f"`fmvla serve ckpt=... temporal_ensemble={temporal_ensemble}` and leave it null here")
     _check_targets(facts["task"], facts["env_kwargs"], trials)
     jobs = plan_trials(trials, seed_start, int(videos))
     compiled = compile_policy(compile, len(jobs), int(workers), policy_server)
@@ -525,12 +532,13 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     trials_path.unlink(missing_ok=True)  # a fresh evaluation: older lines would mix two runs
     (out_dir / METRICS_FILE).unlink(missing_ok=True)
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
-                "policy_server": policy_server, "compile": compiled}
+                "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
-                        execute_steps=int(execute_steps), compiled_policy=compiled)
+                        execute_steps=int(execute_steps), compiled_policy=compiled,
+                        temporal_ensemble=temporal_ensemble)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fmvla.data.action_repr import chunk_origin, hand_positions, is_goal_repr, to_env_action
+from fmvla.data.action_repr import chunk_origin, hand_positions, is_goal_repr, shift_positions, to_env_action
 from fmvla.data.online_wrench import OnlineWrenchProcessor
 from fmvla.data.vla_dataset import (
     denormalize_actions,
@@ -29,12 +29,19 @@ from fmvla.data.vla_dataset import (
 )
 from fmvla.modules.history_encoder import CheckpointError, check_history, read_checkpoint
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
+from fmvla.policy.ensemble import TemporalEnsemble, check_decay
 from fmvla.policy.model import VLAPolicy
 
 
 class Policy:
-    def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu"):
+    """`temporal_ensemble`: null, or the decay m with which each step executes the weighted mean of every chunk
+    predicted for it so far (fmvla.policy.ensemble); it needs every step observed, as the history does."""
+
+    def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
+                 temporal_ensemble: float | None = None):
         self.model = model.to(device).eval()
+        decay = check_decay(temporal_ensemble)
+        self._ensemble = TemporalEnsemble(decay) if decay is not None else None
         self.meta, self.device = meta, torch.device(device)
         self.cfg = model.cfg
         self.norms = normalizers_from_state_dict(meta["data_meta"]["normalizers"])
@@ -70,6 +77,8 @@ class Policy:
         self._steps = 0
         self._hands: np.ndarray | None = None  # the newest observed hand positions (2, 3)
         self._chunk_start: np.ndarray | None = None  # the hand positions the current chunk is relative to
+        if self._ensemble is not None:
+            self._ensemble.reset()
 
     def observe(self, obs: dict) -> None:
         """Take one control step's observation into the history buffers (call it every step)."""
@@ -144,23 +153,33 @@ class Policy:
         return self._chunk_start
 
     @property
+    def temporal_ensemble(self) -> float | None:
+        return self._ensemble.decay if self._ensemble is not None else None
+
+    @property
     def action_repr(self) -> str:
         return self.window.get("action_repr", "delta")  # checkpoints from before the option: delta
 
     @torch.no_grad()
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
         """The next chunk from the buffered history, (H, action_dim), denormalised: env actions (clipped to
-        the action space) for action_repr=delta; for the goal representations, rows that `env_action` converts."""
+        the action space) for action_repr=delta; for the goal representations, rows that `env_action` converts.
+        With temporal ensembling, each row is already the mean over the chunks predicted for its step."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
         actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
-        if is_goal_repr(self.action_repr):
-            if self._hands is None:
-                raise ValueError(f"action_repr={self.action_repr} needs obs['eef_pose'] (the hands' poses)")
-            self._chunk_start = chunk_origin(self.action_repr, self._hands)
+        if not is_goal_repr(self.action_repr):
+            actions = np.clip(actions, -1.0, 1.0)  # the env's action space
+            return self._ensemble.add(self._steps - 1, actions) if self._ensemble is not None else actions
+        if self._hands is None:
+            raise ValueError(f"action_repr={self.action_repr} needs obs['eef_pose'] (the hands' poses)")
+        self._chunk_start = chunk_origin(self.action_repr, self._hands)
+        if self._ensemble is None:
             return actions
-        return np.clip(actions, -1.0, 1.0)  # the env's action space
+        # chunk_relative goals move with each chunk's start: ensemble them in the world frame
+        world = self._ensemble.add(self._steps - 1, shift_positions(actions, self._chunk_start))
+        return shift_positions(world, -self._chunk_start)
 
     def act(self, obs: dict) -> np.ndarray:
         """Observe `obs` and return the next chunk; execute row k of it with `env_action(chunk[k], obs_k)`,
@@ -178,7 +197,7 @@ class Policy:
         return to_env_action(row, self._chunk_start, hand_positions(obs["eef_pose"]))
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
+def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -191,4 +210,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu") -> Policy:
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return Policy(model, meta, device)
+    return Policy(model, meta, device, temporal_ensemble)

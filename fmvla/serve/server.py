@@ -138,16 +138,18 @@ def _health(connection, request):
     return None
 
 
-def serve(ckpt, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu", on_start=None) -> None:
+def serve(ckpt, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu", on_start=None,
+          temporal_ensemble: float | None = None) -> None:
     """Serve `ckpt` until interrupted (or `server.shutdown()`); `on_start(server)` is called once it listens
-    (port 0 picks a free port: `server.socket.getsockname()[1]`)."""
+    (port 0 picks a free port: `server.socket.getsockname()[1]`). `temporal_ensemble` (fmvla.policy.ensemble):
+    each reply's rows are the means over the connection's chunks predicted for their steps."""
     from websockets.sync.server import serve as ws_serve
 
-    base = load_policy(ckpt, device)
+    base = load_policy(ckpt, device, temporal_ensemble)  # checks the option before the server listens
     lock = threading.Lock()  # one forward pass at a time: connections share the weights
 
     def handler(connection):
-        policy = Policy(base.model, base.meta, device)
+        policy = Policy(base.model, base.meta, device, temporal_ensemble)
         connection.send(wire.pack(metadata(policy)))
         for message in connection:
             try:

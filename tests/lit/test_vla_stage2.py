@@ -590,13 +590,53 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
         assert np.abs(action).max() <= 1.0
         obs, _, done, _ = env.step(action)
         policy.observe(obs)
+    _check_ensembled_goal_chunks(ckpt, env, policy)
     env.close()
     if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
         return
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=2,
-                       progress=False)
+                       progress=False, temporal_ensemble=0.01)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
                                               for r in metrics["failure_reasons"])
+    assert metrics["temporal_ensemble"] == 0.01
+    with pytest.raises(ValueError, match="the server ensembles"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1",
+                 temporal_ensemble=0.01)
+
+
+def _check_ensembled_goal_chunks(ckpt, env, plain):
+    """With temporal ensembling the second chunk's goals are, in the world frame, the weighted means of both
+    chunks' goals for the steps they share; chunk_relative origins differ between the two chunks."""
+    from fmvla.data.action_repr import shift_positions
+    from fmvla.policy.runtime import load_policy
+
+    m, replan = 0.1, 3
+    ensembled = load_policy(ckpt, temporal_ensemble=m)
+    assert ensembled.temporal_ensemble == m and plain.temporal_ensemble is None
+    H = plain.cfg.horizon
+    noises = [torch.randn(1, H, plain.model.target_dim, generator=torch.Generator().manual_seed(s)) for s in (5, 6)]
+    obs = env.reset(seed=321)
+    plain.reset()
+    ensembled.reset()
+    raw, origins = [], []
+    for i, noise in enumerate(noises):
+        for p in (plain, ensembled):
+            p.observe(obs)
+        raw.append(plain.predict(obs["instruction"], noise=noise))
+        origins.append(plain.chunk_start)
+        out = ensembled.predict(obs["instruction"], noise=noise)
+        np.testing.assert_array_equal(ensembled.chunk_start, plain.chunk_start)
+        if i == 0:
+            np.testing.assert_allclose(out, raw[0], rtol=0, atol=1e-12)  # nothing to average with yet
+            for k in range(replan):
+                obs, _, _, _ = env.step(plain.env_action(raw[0][k], obs))
+                if k < replan - 1:  # the last obs of a chunk goes in through the next predict
+                    for p in (plain, ensembled):
+                        p.observe(obs)
+    first, second = (shift_positions(c, o) for c, o in zip(raw, origins))
+    w = np.exp(-m * replan)
+    expected = np.concatenate([(first[replan:] + w * second[: H - replan]) / (1 + w), second[H - replan:]])
+    np.testing.assert_allclose(shift_positions(out, origins[1]), expected, rtol=1e-9, atol=1e-12)
 
 
 def test_checkpoint_load_policy_act_in_the_real_env(trained_fm_vla, buttons_env_kwargs):
