@@ -4,6 +4,7 @@ policy on the same observations, per-connection episodes, bad requests answered 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import urllib.request
 
@@ -33,18 +34,26 @@ def trained_fm_vla(tiny_dataset, tiny_vae_checkpoints, tmp_path_factory):
     return run_training(cfg)["last_checkpoint"]
 
 
-@pytest.fixture(scope="module")
-def server(trained_fm_vla):
+@contextlib.contextmanager
+def _serving(ckpt, **options):
     holder = []
     started = threading.Event()
-    thread = threading.Thread(target=serve, args=(trained_fm_vla,),
-                              kwargs={"port": 0, "on_start": lambda s: (holder.append(s), started.set())}, daemon=True)
+    thread = threading.Thread(target=serve, args=(ckpt,), daemon=True,
+                              kwargs={"port": 0, "on_start": lambda s: (holder.append(s), started.set()), **options})
     thread.start()
     assert started.wait(60), "the server did not start"
     port = holder[0].socket.getsockname()[1]
-    yield {"url": f"ws://127.0.0.1:{port}", "port": port, "ckpt": trained_fm_vla}
-    holder[0].shutdown()
-    thread.join(10)
+    try:
+        yield {"url": f"ws://127.0.0.1:{port}", "port": port, "ckpt": ckpt}
+    finally:
+        holder[0].shutdown()
+        thread.join(10)
+
+
+@pytest.fixture(scope="module")
+def server(trained_fm_vla):
+    with _serving(trained_fm_vla) as s:
+        yield s
 
 
 def _episode_obs(buttons_env_kwargs, steps: int):
@@ -60,7 +69,19 @@ def test_replies_equal_the_in_process_policy_on_the_same_observations(server, bu
     obs = _episode_obs(buttons_env_kwargs, 12)
     remote = RemotePolicy(server["url"], seed=5)
     assert remote.meta["server"] == "fmvla" and remote.meta["task"] == "buttons" and remote.meta["horizon"] == 30
-    local = load_policy(server["ckpt"])
+    _check_replies_equal_local(remote, load_policy(server["ckpt"]), obs)
+
+
+def test_a_server_with_temporal_ensembling_replies_the_ensembled_chunks(trained_fm_vla, buttons_env_kwargs):
+    obs = _episode_obs(buttons_env_kwargs, 12)
+    with _serving(trained_fm_vla, temporal_ensemble=0.05) as s:
+        _check_replies_equal_local(RemotePolicy(s["url"], seed=5), load_policy(trained_fm_vla, temporal_ensemble=0.05),
+                                   obs)
+    with pytest.raises(ValueError, match="temporal_ensemble"):  # refused before the server listens
+        serve(trained_fm_vla, port=0, temporal_ensemble=float("nan"))
+
+
+def _check_replies_equal_local(remote, local, obs):
     local.reset()
     for t, o in enumerate(obs):
         if t % 6:  # the steps between replans are observed, and reach the server with the next request
@@ -129,3 +150,16 @@ def test_the_round_trip_benchmark_times_both_paths(trained_fm_vla, capsys):
     result = bench_policy_server.main(["--ckpt", str(trained_fm_vla), "--calls", "3"])
     assert all(len(v) == 3 and min(v) > 0 for v in result["times_ms"].values())
     assert "| through the server |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["serve", "port=8000"], "ckpt=<Stage-2 checkpoint> is required"),
+    (["serve", "ckpt=x.ckpt", "port=eighty"], "port='eighty': expected an integer"),
+    (["serve", "ckpt=x.ckpt", "temporal_ensemble=some"], "temporal_ensemble='some': expected null or a number"),
+    (["serve", "ckpt=x.ckpt", "colour=red"], "expected key=value with key one of"),
+])
+def test_the_serve_command_names_a_bad_setting(args, message, capsys):
+    from fmvla.cli import main
+
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
