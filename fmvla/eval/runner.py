@@ -448,11 +448,15 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
         seconds.update(float(r["duration_s"]))
         total.update(1.0)
     reasons = Counter(r["reason"] or "failed" for r in records if not r["success"])
+    # how far the trials got: on the grasping tasks most failures share one reason (timeout)
+    details = Counter(r["detail"] for r in records if not r["success"] and r.get("detail"))
+    reached = Counter(name for r in records for name, n in (r.get("events") or {}).items() if n > 0)
     mean_s = float(seconds.compute()) if records else 0.0
     return {"task": task, "row": row, "memory": memory, "trials": int(total.compute()) if records else 0,
             "successes": int(overall.successes), "success_rate": float(overall.compute()),
             "by_target": {str(t): _rate_entry(m) for t, m in sorted(by_target.items())},
-            "failure_reasons": dict(sorted(reasons.items())), "checkpoint": checkpoint,
+            "failure_reasons": dict(sorted(reasons.items())), "failure_details": dict(sorted(details.items())),
+            "events_reached": dict(sorted(reached.items())), "checkpoint": checkpoint,
             "num_memory_tokens": int(num_memory_tokens), "execute_steps": int(execute_steps),
             "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
@@ -570,4 +574,8 @@ def summary_table(metrics: dict) -> str:
     lines.append(f"{'all':>8} {metrics['successes']:>4}/{metrics['trials']:<4} {100 * metrics['success_rate']:>6.1f}%")
     reasons = ", ".join(f"{k}: {v}" for k, v in metrics["failure_reasons"].items()) or "none"
     lines.append(f"failures: {reasons}; mean episode {metrics['mean_episode_s']:.1f} s")
+    if metrics.get("failure_details"):
+        lines.append("failure details: " + ", ".join(f"{k}: {v}" for k, v in metrics["failure_details"].items()))
+    if metrics.get("events_reached"):  # absent from metrics.json files written before it
+        lines.append("trials with at least one: " + ", ".join(f"{k} {v}" for k, v in metrics["events_reached"].items()))
     return "\n".join(lines)

@@ -19,7 +19,8 @@ from fmvla.config import compose_config, compose_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
-          "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble"}
+          "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble",
+          "failure_details", "events_reached"}
 TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "steps", "wall_s", "video"}
 # the Stage-2 pattern of tests/lit/test_vla_stage2.py, shrunk to seconds (no evaluation after training)
 SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
@@ -48,7 +49,7 @@ def _lines(path: Path) -> list[dict]:
 # ----------------------------------------------------------------------------- no rollouts
 def test_trial_plan_seed_guards_and_aggregate_schema(tiny_dataset):
     from fmvla.config import task_config
-    from fmvla.eval.runner import aggregate, check_seeds_disjoint, normalize_trials, plan_trials
+    from fmvla.eval.runner import aggregate, check_seeds_disjoint, normalize_trials, plan_trials, summary_table
 
     plan = plan_trials(normalize_trials({"1": 2, 2: 1, 3: 2}), 1_000_000, videos=3)
     assert [j["target"] for j in plan] == [1, 2, 3, 1, 3]  # interleaved: the videos cover every target
@@ -66,15 +67,19 @@ def test_trial_plan_seed_guards_and_aggregate_schema(tiny_dataset):
     with pytest.raises(ValueError, match=">= 1000000"):
         check_seeds_disjoint([0, 1], ["/nonexistent/buttons.hdf5"])
 
-    records = [{"index": i, "target": t, "success": ok, "reason": None if ok else r, "duration_s": d}
-               for i, (t, ok, r, d) in enumerate([(1, True, None, 10.0), (1, False, "overcount", 20.0),
-                                                  (2, False, "undercount", 30.0)])]
+    records = [{"index": i, "target": t, "success": ok, "reason": None if ok else r, "duration_s": d, "detail": det,
+                "events": {"grasp": g, "round": n}}
+               for i, (t, ok, r, d, det, g, n) in enumerate([(1, True, None, 10.0, None, 1, 1),
+                                                             (1, False, "overcount", 20.0, None, 1, 2),
+                                                             (2, False, "timeout", 30.0, "never grasped", 0, 0)])]
     m = aggregate(records, task="buttons", row="fm_vla", memory="fm_vae", checkpoint="x.ckpt", num_memory_tokens=8,
                   execute_steps=10)
     assert set(m) == SCHEMA
     assert m["by_target"] == {"1": {"trials": 2, "successes": 1, "success_rate": 0.5},
                               "2": {"trials": 1, "successes": 0, "success_rate": 0.0}}
-    assert m["failure_reasons"] == {"overcount": 1, "undercount": 1}
+    assert m["failure_reasons"] == {"overcount": 1, "timeout": 1}
+    assert m["failure_details"] == {"never grasped": 1} and m["events_reached"] == {"grasp": 2, "round": 2}
+    assert "never grasped: 1" in summary_table(m) and "grasp 2, round 2" in summary_table(m)
     assert m["success_rate"] == pytest.approx(1 / 3) and m["mean_episode_s"] == pytest.approx(20.0)
 
 
