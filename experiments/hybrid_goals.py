@@ -18,23 +18,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fmvla.data.action_repr import POS_DIMS  # noqa: E402
+from fmvla.data.action_repr import chunk_motion  # noqa: E402
 from fmvla.eval.runner import append_jsonl, eval_env_kwargs, normalize_trials, plan_trials, task_protocol  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
 from fmvla.tasks.registry import make_env  # noqa: E402
-
-
-def chunk_motion(chunk) -> float:
-    """How far a goal chunk's goals move over the chunk, m: the largest distance of either hand's goal from
-    its first one (not from the hand: OSC holds a hand a few mm off its goal, so a still chunk's goals
-    are constant but not zero)."""
-    chunk = np.asarray(chunk)
-    return float(max(np.linalg.norm(chunk[:, s] - chunk[:1, s], axis=1).max() for s in POS_DIMS))
 
 
 def episode(absolute, relative, env, job: dict, execute_steps: int, hold_m: float) -> dict:

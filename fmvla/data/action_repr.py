@@ -16,20 +16,27 @@ chunk of H steps starting at obs t:
 - ``chunk_absolute``: the same position goals in the env's world frame (the origin is zero instead of the
   chunk-start hand position; diffusion_policy's absolute position targets). "Go to the sponge" is then
   the sponge's position itself, independent of where the hand is; executed the same way.
+- ``chunk_dual``: both at once, one chunk row of 20 = the chunk_absolute row (14) followed by the
+  chunk_relative positions of both arms (6). At execution (`select_dual`) the relative goals are used
+  when they move less than a few millimetres over the chunk (the robot is holding still), else the
+  absolute ones: an absolute goal's error does not add up over a reach but must reproduce the hand's
+  own position to millimetres to hold it, a relative goal holds with zeros but drifts over a reach
+  (experiments/README.md, wipe and cups DART section).
 
-Both goal representations share everything but the origin (`chunk_origin`).
+The goal representations share everything but the origin (`chunk_origin`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from fmvla.shapes import ACTION_POS_DIMS, POS_SCALE
+from fmvla.shapes import ACTION_DIM, ACTION_POS_DIMS, POS_SCALE
 
-ACTION_REPRS = ("delta", "chunk_relative", "chunk_absolute")
-GOAL_REPRS = ("chunk_relative", "chunk_absolute")  # chunks of position goals, executed with to_env_action
+ACTION_REPRS = ("delta", "chunk_relative", "chunk_absolute", "chunk_dual")
+GOAL_REPRS = ("chunk_relative", "chunk_absolute", "chunk_dual")  # position goals, executed with to_env_action
 POS_DIMS = ACTION_POS_DIMS
 HAND_POS = (slice(0, 3), slice(7, 10))  # the hands' positions in eef_pose [right pos, quat, left pos, quat]
+DUAL_RELATIVE = slice(ACTION_DIM, ACTION_DIM + 6)  # a chunk_dual row's relative positions, right arm then left
 
 
 def check_action_repr(name: str) -> str:
@@ -51,7 +58,14 @@ def chunk_origin(name: str, start_pos) -> np.ndarray:
         return start_pos
     if name == "chunk_absolute":
         return np.zeros_like(start_pos)
+    if name == "chunk_dual":
+        raise ValueError("chunk_origin: a chunk_dual chunk has both origins; select_dual picks the one executed")
     raise ValueError(f"chunk_origin: {name!r} is not a goal representation {GOAL_REPRS}")
+
+
+def chunk_width(name: str) -> int:
+    """Values per chunk row the policy predicts in this representation."""
+    return ACTION_DIM + 6 if check_action_repr(name) == "chunk_dual" else ACTION_DIM
 
 
 def hand_positions(eef_pose) -> np.ndarray:
@@ -74,6 +88,39 @@ def to_goal_chunk(actions, goals, origin) -> np.ndarray:
     for arm, s in enumerate(POS_DIMS):
         out[..., s] = rel[..., arm, :]
     return out
+
+
+def goal_chunk_target(name: str, actions, goals, start_pos) -> np.ndarray:
+    """The training target of a goal representation from per-step env actions (H, 14), their commanded
+    goals (H, 2, 3) and the hand positions at the chunk's start (2, 3): (H, chunk_width(name))."""
+    if name != "chunk_dual":
+        return to_goal_chunk(actions, goals, chunk_origin(name, start_pos))
+    absolute = to_goal_chunk(actions, goals, np.zeros((2, 3)))
+    relative = np.asarray(goals, dtype=np.float64) - np.asarray(start_pos, dtype=np.float64)
+    return np.concatenate([absolute, relative.reshape(len(absolute), 6)], axis=-1)
+
+
+def chunk_motion(chunk) -> float:
+    """How far a goal chunk's position goals move over the chunk, m: the largest distance of either hand's
+    goal from its first one (not from the hand: OSC holds a hand a few mm off its goal, so a still
+    chunk's goals are constant but not zero)."""
+    chunk = np.asarray(chunk)
+    return float(max(np.linalg.norm(chunk[:, s] - chunk[:1, s], axis=1).max() for s in POS_DIMS))
+
+
+def select_dual(chunk, start_pos, hold_m: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A chunk_dual chunk (H, 20) -> (the goal chunk to execute (H, 14), its origin (2, 3), held): the
+    relative goals when they move less than `hold_m` over the chunk, else the absolute ones."""
+    chunk = np.asarray(chunk, dtype=np.float64)
+    if chunk.ndim != 2 or chunk.shape[1] != ACTION_DIM + 6:
+        raise ValueError(f"select_dual: a chunk_dual chunk is (H, {ACTION_DIM + 6}), got {chunk.shape}")
+    out = chunk[:, :ACTION_DIM].copy()
+    relative = chunk[:, DUAL_RELATIVE].reshape(len(chunk), 2, 3)
+    for arm, s in enumerate(POS_DIMS):
+        out[:, s] = relative[:, arm]
+    if chunk_motion(out) < hold_m:
+        return out, np.asarray(start_pos, dtype=np.float64).copy(), True
+    return chunk[:, :ACTION_DIM].copy(), np.zeros((2, 3)), False
 
 
 def shift_positions(chunk, offset) -> np.ndarray:

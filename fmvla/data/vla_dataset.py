@@ -18,8 +18,8 @@ Actions. The stored actions are OSC_POSE deltas relative to the current end-effe
 command), i.e. already pi0.5's "delta actions relative to the current state": with the default
 `action_repr="delta"` nothing is subtracted here. `action_repr="chunk_relative"` expresses each step's
 position command as the goal it set relative to the hand's position at the chunk's start, and
-`"chunk_absolute"` as that goal in the world frame (fmvla.data.action_repr); both goal chunks are
-normalised per chunk step (the statistics are (H, 14)).
+`"chunk_absolute"` as that goal in the world frame, `"chunk_dual"` as both (rows of 20;
+fmvla.data.action_repr); goal chunks are normalised per chunk step (the statistics are (H, 14) or (H, 20)).
 Past the episode end a chunk is padded with the hold action (zero motion, the last gripper command: what
 the robot does once the task is over) and `action_pad_mask` is True on the real steps only.
 
@@ -51,11 +51,11 @@ from torch.utils.data import Dataset, WeightedRandomSampler
 from fmvla.data import store
 from fmvla.data.action_repr import (
     check_action_repr,
-    chunk_origin,
+    chunk_width,
     commanded_goals,
+    goal_chunk_target,
     hand_positions,
     is_goal_repr,
-    to_goal_chunk,
 )
 from fmvla.data.history_dataset import pad_collate, read_stream, task_weights
 from fmvla.data.wrench_pipeline import QuantileNormalizer, noise_prepad, process_stream
@@ -105,7 +105,8 @@ class WindowConfig:
     ema_alpha: float = 0.3
     prepad_max_frames: int = 1000  # noise pre-pad length ~ U{0..max} frames at history_rate (~10 s)
     prepad_sigma: float = 0.05
-    action_repr: str = "delta"  # or "chunk_relative" / "chunk_absolute" (fmvla.data.action_repr)
+    action_repr: str = "delta"  # or "chunk_relative" / "chunk_absolute" / "chunk_dual" (fmvla.data.action_repr)
+    dual_hold_mm: float = 5.0  # chunk_dual: relative goals are executed when they move less than this
 
     def __post_init__(self):
         # Hydra hands over ListConfigs: normalise to plain immutable containers first.
@@ -120,6 +121,9 @@ class WindowConfig:
             raise ValueError("WindowConfig.cams: obs=rgb needs at least one camera")
         self.lowdim_hand_relative = bool(self.lowdim_hand_relative)
         self.action_repr = check_action_repr(str(self.action_repr))
+        self.dual_hold_mm = float(self.dual_hold_mm)
+        if not (np.isfinite(self.dual_hold_mm) and self.dual_hold_mm >= 0):
+            raise ValueError(f"WindowConfig.dual_hold_mm must be a finite distance >= 0 mm, got {self.dual_hold_mm}")
         if self.lowdim_hand_relative and self.obs != "lowdim":
             raise ValueError(f"WindowConfig.lowdim_hand_relative is an obs=lowdim feature, but obs={self.obs!r}")
         if not self.arms or set(self.arms) - set(ARMS):
@@ -328,11 +332,11 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
 
 
 def goal_chunk(d: _Demo, t: int, horizon: int, action_repr: str) -> np.ndarray:
-    """The raw goal chunk (H, 14) from obs t (chunk_relative or chunk_absolute): padded past the end with the
+    """The raw goal chunk (H, chunk_width) from obs t (a goal representation): padded past the end with the
     hold action, whose goal is the last commanded one (the hand stays where the demo left it)."""
     idx, real = chunk_indices(t, horizon, d.T)
     actions = np.where(real[:, None], d.actions[idx], hold_action(d.actions[-1]))
-    return to_goal_chunk(actions, d.goals[idx], chunk_origin(action_repr, d.hand_pos[t]))
+    return goal_chunk_target(action_repr, actions, d.goals[idx], d.hand_pos[t])
 
 
 def _load_file(path, split: str, cfg: WindowConfig, *, check_cams: bool, **needs) -> tuple[list[_Demo], dict]:
@@ -385,7 +389,7 @@ GOAL_FIT_STRIDE = 3  # obs steps between the chunks the goal-chunk statistics ar
 def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str, QuantileNormalizer]:
     out = {}
     for k in keys:
-        if k == "action" and is_goal_repr(cfg.action_repr):  # per chunk step: (H, 14) statistics
+        if k == "action" and is_goal_repr(cfg.action_repr):  # per chunk step: (H, chunk_width) statistics
             chunks = [goal_chunk(d, t, cfg.action_horizon, cfg.action_repr).astype(np.float32) for d in demos
                       for t in range(0, d.T, GOAL_FIT_STRIDE)]
             out[k] = QuantileNormalizer.fit(np.stack(chunks))
@@ -425,9 +429,10 @@ def _normalise(d: _Demo, norms: dict[str, QuantileNormalizer], cfg: WindowConfig
     (goal chunks are built per item, so they are normalised per item)."""
     out = {}
     goals = is_goal_repr(cfg.action_repr)
-    if goals and np.asarray(norms["action"].q01).shape != (cfg.action_horizon, ACTION_DIM):
-        raise ValueError(f"action_repr={cfg.action_repr} needs per-step action statistics of shape "
-                         f"{(cfg.action_horizon, ACTION_DIM)}, got {np.asarray(norms['action'].q01).shape} (a delta run's?)")
+    want = (cfg.action_horizon, chunk_width(cfg.action_repr))
+    if goals and np.asarray(norms["action"].q01).shape != want:
+        raise ValueError(f"action_repr={cfg.action_repr} needs per-step action statistics of shape {want}, got "
+                         f"{np.asarray(norms['action'].q01).shape} (another representation's or horizon's?)")
     for key, attr in NORM_SOURCES.items():
         x = getattr(d, attr)
         if x is None or (goals and key == "action"):

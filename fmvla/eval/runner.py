@@ -241,6 +241,9 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "video": None, "wrench_plot": None}
+    hold_fraction = getattr(state["policy"], "hold_fraction", None)  # chunk_dual's relative share
+    if hold_fraction is not None:
+        record["hold_fraction"] = float(hold_fraction)
     if job["video"]:
         record.update(_write_media(env, state, job, frames, record))
     record["wall_s"] = time.monotonic() - start

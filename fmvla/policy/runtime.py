@@ -16,7 +16,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fmvla.data.action_repr import chunk_origin, hand_positions, is_goal_repr, shift_positions, to_env_action
+from fmvla.data.action_repr import (
+    chunk_origin,
+    hand_positions,
+    is_goal_repr,
+    select_dual,
+    shift_positions,
+    to_env_action,
+)
 from fmvla.data.online_wrench import OnlineWrenchProcessor
 from fmvla.data.vla_dataset import (
     denormalize_actions,
@@ -49,6 +56,8 @@ class Policy:
         self.run_config = meta.get("run_config") or {}
         self.control_freq = float(meta["data_meta"].get("control_freq", self.cfg.control_freq))
         self.wrench_freq = float(meta["data_meta"].get("wrench_freq", 100.0))
+        # chunk_dual: relative goals below this motion over a chunk (m); settable to try another threshold
+        self.dual_hold_m = float(self.window.get("dual_hold_mm", 5.0)) / 1000.0
         self.reset()
 
     # ----------------------------------------------------------------- facts
@@ -77,6 +86,7 @@ class Policy:
         self._steps = 0
         self._hands: np.ndarray | None = None  # the newest observed hand positions (2, 3)
         self._chunk_start: np.ndarray | None = None  # the hand positions the current chunk is relative to
+        self._plans = self._held = 0  # chunks predicted / of them executed as relative goals (chunk_dual)
         if self._ensemble is not None:
             self._ensemble.reset()
 
@@ -157,13 +167,21 @@ class Policy:
         return self._ensemble.decay if self._ensemble is not None else None
 
     @property
+    def hold_fraction(self) -> float | None:
+        """chunk_dual: the fraction of this episode's chunks executed as relative goals (None otherwise)."""
+        if self.action_repr != "chunk_dual":
+            return None
+        return self._held / max(self._plans, 1)
+
+    @property
     def action_repr(self) -> str:
         return self.window.get("action_repr", "delta")  # checkpoints from before the option: delta
 
     @torch.no_grad()
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
-        """The next chunk from the buffered history, (H, action_dim), denormalised: env actions (clipped to
-        the action space) for action_repr=delta; for the goal representations, rows that `env_action` converts.
+        """The next chunk from the buffered history, (H, 14), denormalised: env actions (clipped to the action
+        space) for action_repr=delta; for the goal representations, rows that `env_action` converts (for
+        chunk_dual, the half `select_dual` picked).
         With temporal ensembling, each row is already the mean over the chunks predicted for its step."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
@@ -174,7 +192,11 @@ class Policy:
             return self._ensemble.add(self._steps - 1, actions) if self._ensemble is not None else actions
         if self._hands is None:
             raise ValueError(f"action_repr={self.action_repr} needs obs['eef_pose'] (the hands' poses)")
-        self._chunk_start = chunk_origin(self.action_repr, self._hands)
+        if self.action_repr == "chunk_dual":
+            actions, self._chunk_start, held = select_dual(actions, self._hands, self.dual_hold_m)
+            self._plans, self._held = self._plans + 1, self._held + held
+        else:
+            self._chunk_start = chunk_origin(self.action_repr, self._hands)
         if self._ensemble is None:
             return actions
         # chunk_relative goals move with each chunk's start: ensemble them in the world frame

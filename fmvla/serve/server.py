@@ -16,9 +16,10 @@ the memory sees the steps between replans:
                                   # since the step before
      "seed": int}                 # optional: the flow-matching noise, for a reproducible chunk
 
-    reply: {"actions": (H, 14), "action_repr": "delta" | "chunk_relative" | "chunk_absolute", "chunk_start":
-            (2, 3) the chunk's origin (goal chunks only: the chunk-start hand positions, or zeros for
-            chunk_absolute; row k is turned into the env action with fmvla.data.action_repr.to_env_action),
+    reply: {"actions": (H, 14), "action_repr": "delta" | "chunk_relative" | "chunk_absolute" | "chunk_dual",
+            "chunk_start": (2, 3) the chunk's origin (goal chunks only: the chunk-start hand positions, or zeros
+            for chunk_absolute; chunk_dual sends the half it executes, with that half's origin; row k is turned
+            into the env action with fmvla.data.action_repr.to_env_action),
             "server_timing": {"infer_ms": ..., "total_ms": ...}}
 
 A bad request (not a map, a missing key, a wrong shape, NaN) is answered with a text message that names

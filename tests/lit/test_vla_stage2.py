@@ -4,6 +4,7 @@ flow matching, and the checkpoint -> load_policy -> act round trip on the real e
 from __future__ import annotations
 
 import copy
+import json
 import shutil
 
 import h5py
@@ -602,6 +603,50 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
     with pytest.raises(ValueError, match="the server ensembles"):
         evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1",
                  temporal_ensemble=0.01)
+
+
+def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold_rule_picks(
+        tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path):
+    from fmvla.data.action_repr import hand_positions, select_dual, to_env_action
+    from fmvla.data.vla_dataset import denormalize_actions
+    from fmvla.eval.runner import evaluate
+    from fmvla.policy.runtime import load_policy
+    from fmvla.tasks.registry import make_env
+
+    cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "data.action_repr=chunk_dual",
+                        "data.dual_hold_mm=4.0", "model.policy.horizon=8", "trainer.max_steps=2",
+                        "data.steps_per_epoch=2")
+    ckpt = run_training(cfg)["last_checkpoint"]
+    policy = load_policy(ckpt)
+    assert policy.action_repr == "chunk_dual" and policy.cfg.action_dim == 20  # both halves are predicted
+    assert policy.window["dual_hold_mm"] == 4.0 and policy.dual_hold_m == pytest.approx(0.004)
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    obs = env.reset(seed=123)
+    policy.reset()
+    policy.observe(obs)
+    noise = torch.randn(1, 8, policy.model.target_dim, generator=torch.Generator().manual_seed(3))
+    instruction = str(obs["instruction"])
+    with torch.no_grad():
+        raw = denormalize_actions(policy.model.sample_actions(policy._batch(instruction), noise=noise)[0]
+                                  .numpy().astype(np.float64), policy.norms)
+    assert raw.shape == (8, 20)
+    hands = hand_positions(obs["eef_pose"])
+    for hold_m, held in ((0.0, False), (10.0, True)):  # the threshold picks the half
+        policy.dual_hold_m = hold_m
+        chunk = policy.predict(instruction, noise=noise)
+        want, origin, _ = select_dual(raw, hands, hold_m)
+        np.testing.assert_allclose(chunk, want, atol=1e-9)
+        np.testing.assert_array_equal(policy.chunk_start, origin)
+        np.testing.assert_array_equal(policy.env_action(chunk[0], obs), to_env_action(chunk[0], origin, hands))
+        assert bool((policy.chunk_start == 0).all()) is (not held)  # relative goals: from the hands
+    assert policy.hold_fraction == 0.5
+    env.close()
+    metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=1,
+                       execute_steps=3, progress=False)
+    assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
+                                              for r in metrics["failure_reasons"])
+    record = json.loads((tmp_path / "eval" / "trials.jsonl").read_text().splitlines()[0])
+    assert 0.0 <= record["hold_fraction"] <= 1.0
 
 
 def _check_ensembled_goal_chunks(ckpt, env, plain):
