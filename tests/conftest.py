@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import threading
 
 import pytest
 
@@ -87,3 +89,28 @@ def tiny_rgb_dataset(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("rgb") / "buttons.hdf5"
     rerender_dataset(path, out, height=64, width=64, progress=False)
     return out
+
+
+@contextlib.contextmanager
+def _serving(ckpt, **options):
+    """A real policy server for `ckpt` on a free localhost port, in a thread, for the block's duration."""
+    from fmvla.serve.server import serve
+
+    holder = []
+    started = threading.Event()
+    thread = threading.Thread(target=serve, args=(ckpt,), daemon=True,
+                              kwargs={"port": 0, "on_start": lambda s: (holder.append(s), started.set()), **options})
+    thread.start()
+    assert started.wait(60), "the server did not start"
+    port = holder[0].socket.getsockname()[1]
+    try:
+        yield {"url": f"ws://127.0.0.1:{port}", "port": port, "ckpt": ckpt}
+    finally:
+        holder[0].shutdown()
+        thread.join(10)
+
+
+@pytest.fixture(scope="session")
+def serving():
+    """`with serving(ckpt, **serve_options) as s:` s["url"] is a live server of that checkpoint."""
+    return _serving

@@ -4,8 +4,6 @@ policy on the same observations, per-connection episodes, bad requests answered 
 
 from __future__ import annotations
 
-import contextlib
-import threading
 import urllib.request
 
 import numpy as np
@@ -34,25 +32,9 @@ def trained_fm_vla(tiny_dataset, tiny_vae_checkpoints, tmp_path_factory):
     return run_training(cfg)["last_checkpoint"]
 
 
-@contextlib.contextmanager
-def _serving(ckpt, **options):
-    holder = []
-    started = threading.Event()
-    thread = threading.Thread(target=serve, args=(ckpt,), daemon=True,
-                              kwargs={"port": 0, "on_start": lambda s: (holder.append(s), started.set()), **options})
-    thread.start()
-    assert started.wait(60), "the server did not start"
-    port = holder[0].socket.getsockname()[1]
-    try:
-        yield {"url": f"ws://127.0.0.1:{port}", "port": port, "ckpt": ckpt}
-    finally:
-        holder[0].shutdown()
-        thread.join(10)
-
-
 @pytest.fixture(scope="module")
-def server(trained_fm_vla):
-    with _serving(trained_fm_vla) as s:
+def server(trained_fm_vla, serving):
+    with serving(trained_fm_vla) as s:
         yield s
 
 
@@ -72,9 +54,9 @@ def test_replies_equal_the_in_process_policy_on_the_same_observations(server, bu
     _check_replies_equal_local(remote, load_policy(server["ckpt"]), obs)
 
 
-def test_a_server_with_temporal_ensembling_replies_the_ensembled_chunks(trained_fm_vla, buttons_env_kwargs):
+def test_a_server_with_temporal_ensembling_replies_the_ensembled_chunks(trained_fm_vla, buttons_env_kwargs, serving):
     obs = _episode_obs(buttons_env_kwargs, 12)
-    with _serving(trained_fm_vla, temporal_ensemble=0.05) as s:
+    with serving(trained_fm_vla, temporal_ensemble=0.05) as s:
         _check_replies_equal_local(RemotePolicy(s["url"], seed=5), load_policy(trained_fm_vla, temporal_ensemble=0.05),
                                    obs)
     with pytest.raises(ValueError, match="temporal_ensemble"):  # refused before the server listens

@@ -606,11 +606,12 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
 
 
 def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold_rule_picks(
-        tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path):
+        tiny_dataset, tiny_vae_checkpoints, buttons_env_kwargs, tmp_path, serving):
     from fmvla.data.action_repr import hand_positions, select_dual, to_env_action
     from fmvla.data.vla_dataset import denormalize_actions
     from fmvla.eval.runner import evaluate
     from fmvla.policy.runtime import load_policy
+    from fmvla.serve.client import RemotePolicy
     from fmvla.tasks.registry import make_env
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "data.action_repr=chunk_dual",
@@ -640,6 +641,15 @@ def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold
         np.testing.assert_array_equal(policy.env_action(chunk[0], obs), to_env_action(chunk[0], origin, hands))
         assert bool((policy.chunk_start == 0).all()) is (not held)  # relative goals: from the hands
     assert policy.hold_fraction == 0.5
+    with serving(ckpt) as server:  # the server sends the half it executes, with that half's origin
+        remote, local = RemotePolicy(server["url"], seed=11), load_policy(ckpt)
+        local.reset()
+        got = remote.act(obs)
+        local.observe(obs)
+        gen = torch.Generator().manual_seed(11)
+        want = local.predict(instruction, noise=torch.randn(1, 8, local.model.target_dim, generator=gen))
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(remote.env_action(got[0], obs), local.env_action(want[0], obs), rtol=0, atol=1e-6)
     env.close()
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=1,
                        execute_steps=3, progress=False)
