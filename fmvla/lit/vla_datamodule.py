@@ -97,8 +97,8 @@ class VLADataModule(L.LightningDataModule):
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
                  prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None,
-                 action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0, near_event_weight: float = 1.0,
-                 near_event_window_s=(1.5, 3.0)):
+                 action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
+                 near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0)):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
