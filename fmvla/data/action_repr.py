@@ -133,11 +133,26 @@ def shift_positions(chunk, offset) -> np.ndarray:
     return out
 
 
+def row_positions(row) -> np.ndarray:
+    """A chunk row's position parts, (2, 3): right arm, left arm."""
+    row = np.asarray(row, dtype=np.float64)
+    return np.stack([row[s] for s in POS_DIMS])
+
+
+def latched_origin(chunk, last_goal, hold_m: float) -> np.ndarray | None:
+    """The origin that starts a still goal chunk (H, 14) at the last commanded goal (2, 3), so a robot that
+    holds still keeps one goal instead of re-reading it from each chunk; None when the chunk moves `hold_m`
+    or more (or there is no last goal): then the chunk keeps its own origin."""
+    if last_goal is None or chunk_motion(chunk) >= hold_m:
+        return None
+    return np.asarray(last_goal, dtype=np.float64) - row_positions(np.asarray(chunk)[0])
+
+
 def to_env_action(row, origin, current_pos) -> np.ndarray:
     """One goal-chunk row (14,) -> the env action for this step, given the chunk's origin (`chunk_origin`)
     and the hand positions now (each (2, 3)); position parts clipped to the action space like any action."""
     out = np.array(row, dtype=np.float64)
-    goal = np.asarray(origin, dtype=np.float64) + np.stack([out[s] for s in POS_DIMS])
+    goal = np.asarray(origin, dtype=np.float64) + row_positions(out)
     step = (goal - np.asarray(current_pos, dtype=np.float64)) / POS_SCALE
     for arm, s in enumerate(POS_DIMS):
         out[s] = step[arm]

@@ -217,7 +217,7 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
     else:
         from fmvla.policy.runtime import load_policy
 
-        policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"))
+        policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"), settings.get("hold_latch_mm"))
         if settings.get("compile"):
             policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
@@ -241,9 +241,10 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "video": None, "wrench_plot": None}
-    hold_fraction = getattr(state["policy"], "hold_fraction", None)  # chunk_dual's relative share
-    if hold_fraction is not None:
-        record["hold_fraction"] = float(hold_fraction)
+    for key in ("hold_fraction", "latched_fraction"):  # chunk_dual's relative share, hold_latch_mm's latched one
+        value = getattr(state["policy"], key, None)
+        if value is not None:
+            record[key] = float(value)
     if job["video"]:
         record.update(_write_media(env, state, job, frames, record))
     record["wall_s"] = time.monotonic() - start
@@ -441,7 +442,8 @@ def _rate_entry(metric: SuccessRate) -> dict:
 
 
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
-              execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None) -> dict:
+              execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None,
+              hold_latch_mm: float | None = None) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -463,7 +465,7 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "num_memory_tokens": int(num_memory_tokens), "execute_steps": int(execute_steps),
             "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
-            "temporal_ensemble": temporal_ensemble}
+            "temporal_ensemble": temporal_ensemble, "hold_latch_mm": hold_latch_mm}
 
 
 # ----------------------------------------------------------------------------- files
@@ -513,11 +515,14 @@ def compile_policy(compile: bool | str, trials: int, workers: int, policy_server
 def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int | None = None,
              execute_steps: int = 10, workers: int = 2, videos: int = 3, max_episode_s: float | None = None,
              device: str = "cpu", progress: bool = True, policy_server: str | None = None,
-             compile: bool | str = "auto", temporal_ensemble: float | None = None) -> dict:
+             compile: bool | str = "auto", temporal_ensemble: float | None = None,
+             hold_latch_mm: float | None = None) -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
     `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
     `compile` (true | false | auto): run the denoising step through torch.compile in the workers.
-    `temporal_ensemble` (null | m): execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)."""
+    `temporal_ensemble` (null | m): execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble).
+    `hold_latch_mm` (null | mm; goal-chunk policies): a chunk whose goals move less than this starts at the last
+    commanded goal (fmvla.policy.runtime.Policy)."""
     checkpoint = Path(checkpoint).resolve()
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
@@ -527,6 +532,14 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     if temporal_ensemble is not None and policy_server:
         raise ValueError("temporal_ensemble with policy_server: the server ensembles its replies; start it with "
                          f"`fmvla serve ckpt=... temporal_ensemble={temporal_ensemble}` and leave it null here")
+    if hold_latch_mm is not None and policy_server:
+        raise ValueError("hold_latch_mm with policy_server: the served policy picks its chunks' origins; "
+                         "evaluate hold_latch_mm in process (policy_server=null)")
+    if hold_latch_mm is not None:  # refused here, not in every worker
+        from fmvla.policy.runtime import check_hold_latch
+
+        check_hold_latch(hold_latch_mm, facts["policy"].action_repr, temporal_ensemble)
+        hold_latch_mm = float(hold_latch_mm)
     _check_targets(facts["task"], facts["env_kwargs"], trials)
     jobs = plan_trials(trials, seed_start, int(videos))
     compiled = compile_policy(compile, len(jobs), int(workers), policy_server)
@@ -539,13 +552,14 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     trials_path.unlink(missing_ok=True)  # a fresh evaluation: older lines would mix two runs
     (out_dir / METRICS_FILE).unlink(missing_ok=True)
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
-                "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble}
+                "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble,
+                "hold_latch_mm": hold_latch_mm}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
                         execute_steps=int(execute_steps), compiled_policy=compiled,
-                        temporal_ensemble=temporal_ensemble)
+                        temporal_ensemble=temporal_ensemble, hold_latch_mm=hold_latch_mm)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

@@ -11,6 +11,7 @@ tested equal), and the frozen VAE and the GRU run as streaming encoders, so a ca
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,8 @@ from fmvla.data.action_repr import (
     chunk_origin,
     hand_positions,
     is_goal_repr,
+    latched_origin,
+    row_positions,
     select_dual,
     shift_positions,
     to_env_action,
@@ -42,10 +45,13 @@ from fmvla.policy.model import VLAPolicy
 
 class Policy:
     """`temporal_ensemble`: null, or the decay m with which each step executes the weighted mean of every chunk
-    predicted for it so far (fmvla.policy.ensemble); it needs every step observed, as the history does."""
+    predicted for it so far (fmvla.policy.ensemble); it needs every step observed, as the history does.
+    `hold_latch_mm` (goal representations): null, or a distance; a chunk whose goals move less than it is
+    executed from the last commanded goal (`fmvla.data.action_repr.latched_origin`), so holding still
+    keeps one goal."""
 
     def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
-                 temporal_ensemble: float | None = None):
+                 temporal_ensemble: float | None = None, hold_latch_mm: float | None = None):
         self.model = model.to(device).eval()
         decay = check_decay(temporal_ensemble)
         self._ensemble = TemporalEnsemble(decay) if decay is not None else None
@@ -53,6 +59,7 @@ class Policy:
         self.cfg = model.cfg
         self.norms = normalizers_from_state_dict(meta["data_meta"]["normalizers"])
         self.window = meta["data_meta"]["window"]
+        self.hold_latch_m = check_hold_latch(hold_latch_mm, self.action_repr, decay)
         self.run_config = meta.get("run_config") or {}
         self.control_freq = float(meta["data_meta"].get("control_freq", self.cfg.control_freq))
         self.wrench_freq = float(meta["data_meta"].get("wrench_freq", 100.0))
@@ -87,6 +94,8 @@ class Policy:
         self._hands: np.ndarray | None = None  # the newest observed hand positions (2, 3)
         self._chunk_start: np.ndarray | None = None  # the hand positions the current chunk is relative to
         self._plans = self._held = 0  # chunks predicted / of them executed as relative goals (chunk_dual)
+        self._latched = self._latch_plans = 0  # chunks started at the last commanded goal / chunks (hold_latch_mm)
+        self._last_chunk: tuple | None = None  # (chunk, origin, steps observed when it was predicted)
         if self._ensemble is not None:
             self._ensemble.reset()
 
@@ -197,11 +206,33 @@ class Policy:
             self._plans, self._held = self._plans + 1, self._held + held
         else:
             self._chunk_start = chunk_origin(self.action_repr, self._hands)
+        if self.hold_latch_m is not None:
+            latched = latched_origin(actions, self._last_goal(), self.hold_latch_m)
+            if latched is not None:
+                self._chunk_start, self._latched = latched, self._latched + 1
+            self._latch_plans += 1
+            self._last_chunk = (actions, self._chunk_start, self._steps)
         if self._ensemble is None:
             return actions
         # chunk_relative goals move with each chunk's start: ensemble them in the world frame
         world = self._ensemble.add(self._steps - 1, shift_positions(actions, self._chunk_start))
         return shift_positions(world, -self._chunk_start)
+
+    def _last_goal(self) -> np.ndarray | None:
+        """The goal (2, 3) of the row executed last: the previous chunk's row for the step just observed
+        (its rows run one per observed step; a server learns of the steps between replans the same way)."""
+        if self._last_chunk is None:
+            return None
+        chunk, origin, at = self._last_chunk
+        row = min(max(self._steps - at - 1, 0), len(chunk) - 1)
+        return origin + row_positions(chunk[row])
+
+    @property
+    def latched_fraction(self) -> float | None:
+        """hold_latch_mm: the fraction of this episode's chunks started at the last commanded goal."""
+        if self.hold_latch_m is None:
+            return None
+        return self._latched / max(self._latch_plans, 1)
 
     def act(self, obs: dict) -> np.ndarray:
         """Observe `obs` and return the next chunk; execute row k of it with `env_action(chunk[k], obs_k)`,
@@ -219,7 +250,26 @@ class Policy:
         return to_env_action(row, self._chunk_start, hand_positions(obs["eef_pose"]))
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None) -> Policy:
+def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> float | None:
+    """The `hold_latch_mm` setting in metres (None: off), refused where it has no meaning."""
+    if hold_latch_mm is None:
+        return None
+    try:
+        value = float(hold_latch_mm)
+    except (TypeError, ValueError):
+        raise ValueError(f"hold_latch_mm={hold_latch_mm!r}: expected null or a distance in mm") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"hold_latch_mm={hold_latch_mm!r}: expected null or a distance > 0 mm")
+    if not is_goal_repr(action_repr):
+        raise ValueError(f"hold_latch_mm: this checkpoint's actions are {action_repr!r}, not position goals "
+                         "(data.action_repr=chunk_relative | chunk_absolute | chunk_dual)")
+    if temporal_ensemble is not None:
+        raise ValueError("hold_latch_mm with temporal_ensemble: both move the executed goals; use one")
+    return value / 1000.0
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None,
+                hold_latch_mm: float | None = None) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -232,4 +282,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_e
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return Policy(model, meta, device, temporal_ensemble)
+    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm)

@@ -592,6 +592,7 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
         obs, _, done, _ = env.step(action)
         policy.observe(obs)
     _check_ensembled_goal_chunks(ckpt, env, policy)
+    _check_hold_latch(ckpt, env)
     env.close()
     if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
         return
@@ -652,11 +653,48 @@ def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold
         np.testing.assert_allclose(remote.env_action(got[0], obs), local.env_action(want[0], obs), rtol=0, atol=1e-6)
     env.close()
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=1,
-                       execute_steps=3, progress=False)
+                       execute_steps=3, progress=False, hold_latch_mm=5.0)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
                                               for r in metrics["failure_reasons"])
+    assert metrics["hold_latch_mm"] == 5.0
     record = json.loads((tmp_path / "eval" / "trials.jsonl").read_text().splitlines()[0])
-    assert 0.0 <= record["hold_fraction"] <= 1.0
+    assert 0.0 <= record["hold_fraction"] <= 1.0 and 0.0 <= record["latched_fraction"] <= 1.0
+    with pytest.raises(ValueError, match="hold_latch_mm with policy_server"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, execute_steps=3, policy_server="ws://127.0.0.1:1",
+                 hold_latch_mm=5.0)
+
+
+def _check_hold_latch(ckpt, env):
+    """hold_latch_mm: a still chunk starts at the goal of the row executed last; a moving one keeps its origin."""
+    from fmvla.data.action_repr import chunk_origin, hand_positions, row_positions
+    from fmvla.policy.runtime import check_hold_latch, load_policy
+
+    for latch_mm, latches in ((1e6, True), (1e-9, False)):  # every chunk is still / none is
+        policy = load_policy(ckpt, hold_latch_mm=latch_mm)
+        obs = env.reset(seed=321)
+        policy.reset()
+        first = policy.act(obs)
+        np.testing.assert_array_equal(policy.chunk_start,
+                                      chunk_origin(policy.action_repr, hand_positions(obs["eef_pose"])))
+        for k in range(3):
+            obs, *_ = env.step(policy.env_action(first[k], obs))
+            if k < 2:
+                policy.observe(obs)
+        last_goal = policy.chunk_start + row_positions(first[2])  # the goal the third row commanded
+        second = policy.act(obs)
+        start_goal = policy.chunk_start + row_positions(second[0])
+        if latches:
+            np.testing.assert_allclose(start_goal, last_goal, atol=1e-12)
+        else:
+            np.testing.assert_array_equal(policy.chunk_start,
+                                          chunk_origin(policy.action_repr, hand_positions(obs["eef_pose"])))
+        assert policy.latched_fraction == (0.5 if latches else 0.0)  # the first chunk has no goal to start from
+    with pytest.raises(ValueError, match="not position goals"):
+        check_hold_latch(5.0, "delta", None)
+    with pytest.raises(ValueError, match="temporal_ensemble"):
+        load_policy(ckpt, temporal_ensemble=0.01, hold_latch_mm=5.0)
+    with pytest.raises(ValueError, match="distance > 0"):
+        load_policy(ckpt, hold_latch_mm=float("nan"))
 
 
 def _check_ensembled_goal_chunks(ckpt, env, plain):
