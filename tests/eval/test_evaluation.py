@@ -19,7 +19,7 @@ from fmvla.config import compose_config, compose_train_config
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
-          "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble",
+          "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble", "hold_latch_mm",
           "failure_details", "events_reached"}
 TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "steps", "wall_s", "video"}
 # the Stage-2 pattern of tests/lit/test_vla_stage2.py, shrunk to seconds (no evaluation after training)
