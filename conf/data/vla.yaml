@@ -3,6 +3,7 @@ _target_: fmvla.lit.vla_datamodule.VLADataModule
 memory: ${memory}
 obs: ${obs.kind}
 lowdim_hand_relative: ${oc.select:obs.hand_relative,false}  # obs=lowdim only (conf/obs/lowdim.yaml)
+lowdim_rotation: ${oc.select:obs.rotation,quat}  # obs=lowdim only (conf/obs/lowdim.yaml)
 cameras: ${obs.cameras}
 horizon: ${model.policy.horizon}
 data_dir: ${paths.data_dir}

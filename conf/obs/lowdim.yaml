@@ -4,3 +4,7 @@ image_dropout: 0.0
 # append each object's position relative to each hand (what the wrist cameras show): a reach then only has
 # to drive these to zero; see experiments/README.md ("Wipe and cups") for what it changed
 hand_relative: false
+# how orientations enter the observation: quat (the env's quaternions) | rot6d (two rotation-matrix columns).
+# The hands' quaternions flip sign many times an episode (q and -q are one rotation; robosuite keeps w >= 0
+# and a gripper pointing down has w near 0): rot6d has no such jumps. See experiments/README.md ("Wipe and cups")
+rotation: quat

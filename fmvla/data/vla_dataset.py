@@ -92,6 +92,7 @@ class WindowConfig:
     fields: Sequence[str] = ("force_history", "state_window")  # FM-VLA; see the module docstring
     obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state + obs/eef_pose: lowdim_observation)
     lowdim_hand_relative: bool = False  # obs=lowdim: append each object's offset from each hand
+    lowdim_rotation: str = "quat"  # obs=lowdim: orientations as the env gives them, or "rot6d" (lowdim_observation)
     cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
     arms: Sequence[str] = ("right",)  # wrist F/T streams, concatenated channel-wise in this order
     action_horizon: int = 30  # H
@@ -120,6 +121,12 @@ class WindowConfig:
         if self.obs == "rgb" and not self.cams:
             raise ValueError("WindowConfig.cams: obs=rgb needs at least one camera")
         self.lowdim_hand_relative = bool(self.lowdim_hand_relative)
+        self.lowdim_rotation = str(self.lowdim_rotation)
+        if self.lowdim_rotation not in LOWDIM_ROTATIONS:
+            raise ValueError(f"WindowConfig.lowdim_rotation must be one of {LOWDIM_ROTATIONS}, got {self.lowdim_rotation!r}")
+        if self.lowdim_rotation != "quat" and self.obs != "lowdim":
+            raise ValueError(f"WindowConfig.lowdim_rotation={self.lowdim_rotation!r} is an obs=lowdim feature, "
+                             f"but obs={self.obs!r}")
         self.action_repr = check_action_repr(str(self.action_repr))
         self.dual_hold_mm = float(self.dual_hold_mm)
         if not (np.isfinite(self.dual_hold_mm) and self.dual_hold_mm >= 0):
@@ -250,7 +257,9 @@ def _check_cameras(path: str, summary: dict, demo: str, cams: Sequence[str]) -> 
 
 LOWDIM_KEYS = ("object_state", "eef_pose")
 OBJECT_BLOCK = 7  # every task's visible object state is [pos(3), quat wxyz(4)] per object
-HAND_POS_SLICES = (slice(0, 3), slice(7, 10))  # eef_pose = [right pos, quat, left pos, quat]
+HAND_POS_SLICES = (slice(0, 3), slice(7, 10))  # eef_pose = [right pos, quat xyzw, left pos, quat xyzw]
+# "quat": the env's quaternions; "rot6d": the first two columns of each rotation matrix, continuous and unique
+LOWDIM_ROTATIONS = ("quat", "rot6d")
 
 
 def hand_relative_positions(object_state, eef_pose) -> np.ndarray:
@@ -259,31 +268,69 @@ def hand_relative_positions(object_state, eef_pose) -> np.ndarray:
     What a wrist camera shows directly, and what a reach must drive to zero; from absolute poses alone a
     small policy has to learn that subtraction from demos first."""
     object_state, eef_pose = np.asarray(object_state, dtype=np.float64), np.asarray(eef_pose, dtype=np.float64)
-    if object_state.shape[-1] % OBJECT_BLOCK:
-        raise ValueError(f"object_state has {object_state.shape[-1]} values per step, not a multiple of "
-                         f"{OBJECT_BLOCK} ([pos(3), quat(4)] per object): hand-relative positions need that layout")
-    if eef_pose.shape[-1] != EEF_POSE_DIM:
-        raise ValueError(f"eef_pose has {eef_pose.shape[-1]} values per step, expected {EEF_POSE_DIM} (both hands' pos + quat)")
+    _check_blocks(object_state, eef_pose)
     objects = object_state.reshape(*object_state.shape[:-1], -1, OBJECT_BLOCK)[..., :3]  # (..., n, 3)
     hands = np.stack([eef_pose[..., s] for s in HAND_POS_SLICES], axis=-2)  # (..., 2, 3)
     rel = objects[..., :, None, :] - hands[..., None, :, :]  # (..., n, 2, 3)
     return rel.reshape(*rel.shape[:-3], -1)
 
 
-def lowdim_observation(obs, hand_relative: bool = False) -> np.ndarray:
+def _check_blocks(object_state: np.ndarray, eef_pose: np.ndarray) -> None:
+    if object_state.shape[-1] % OBJECT_BLOCK:
+        raise ValueError(f"object_state has {object_state.shape[-1]} values per step, not a multiple of "
+                         f"{OBJECT_BLOCK} ([pos(3), quat(4)] per object)")
+    if eef_pose.shape[-1] != EEF_POSE_DIM:
+        raise ValueError(f"eef_pose has {eef_pose.shape[-1]} values per step, expected {EEF_POSE_DIM} (both hands' pos + quat)")
+
+
+def rotation_6d(quat, order: str) -> np.ndarray:
+    """(..., 4) quaternions ("wxyz" or "xyzw") -> (..., 6): the first two columns of their rotation matrices.
+
+    q and -q are one rotation, and the env's quaternions take either sign: robosuite's hand quaternions
+    keep w >= 0, and a gripper pointing down has w near 0, so they flip sign many times an episode. The
+    two columns are the same for both (Zhou et al. 2019: continuous, unlike any 4-number form). A zero
+    quaternion (cups' block while a cup hides it) stays zeros."""
+    q = np.asarray(quat, dtype=np.float64)
+    if order == "xyzw":
+        q = q[..., [3, 0, 1, 2]]
+    elif order != "wxyz":
+        raise ValueError(f"rotation_6d: order must be 'wxyz' or 'xyzw', got {order!r}")
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(np.divide(q, norm, out=np.zeros_like(q), where=norm > 0), -1, 0)
+    col0 = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
+    col1 = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], axis=-1)
+    r6 = np.concatenate([col0, col1], axis=-1)
+    return np.where(norm > 0, r6, 0.0)
+
+
+def _poses_6d(poses: np.ndarray, order: str) -> np.ndarray:
+    """(..., 7 n) [pos(3), quat(4)] blocks -> (..., 9 n) [pos(3), rotation_6d(6)] blocks."""
+    blocks = poses.reshape(*poses.shape[:-1], -1, 7)
+    out = np.concatenate([blocks[..., :3], rotation_6d(blocks[..., 3:], order)], axis=-1)
+    return out.reshape(*poses.shape[:-1], -1)
+
+
+def lowdim_observation(obs, hand_relative: bool = False, rotation: str = "quat") -> np.ndarray:
     """obs=lowdim's observation vector: the visible object state and both end-effector poses, (..., D).
 
     The hand poses stand in for what the wrist cameras show (where the object is relative to each hand);
     without them a policy must learn the arm's forward kinematics from joint angles first. With
+    `rotation="rot6d"` every orientation is given as `rotation_6d` (D grows by 2 per pose); with
     `hand_relative` each object's offset from each hand is appended (`hand_relative_positions`). `obs` is
     an env observation or a demo's `obs` group (arrays with a leading time axis)."""
-    parts = [np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS]
+    if rotation not in LOWDIM_ROTATIONS:
+        raise ValueError(f"lowdim rotation must be one of {LOWDIM_ROTATIONS}, got {rotation!r}")
+    objects, hands = (np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS)
+    parts = [objects, hands]
+    if rotation == "rot6d":
+        _check_blocks(objects, hands)
+        parts = [_poses_6d(objects, "wxyz"), _poses_6d(hands, "xyzw")]
     if hand_relative:
-        parts.append(hand_relative_positions(obs["object_state"], obs["eef_pose"]))
+        parts.append(hand_relative_positions(objects, hands))
     return np.concatenate(parts, axis=-1)
 
 
-def _object_state(f: h5py.File, path: str, demo: str, hand_relative: bool) -> np.ndarray:
+def _object_state(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.ndarray:
     g = f["data"][demo]
     for key in LOWDIM_KEYS:
         if f"obs/{key}" not in g:
@@ -294,7 +341,7 @@ def _object_state(f: h5py.File, path: str, demo: str, hand_relative: bool) -> np
         store.check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
         arrays[k] = x.reshape(len(x), -1)  # one flat vector per step
     try:
-        return lowdim_observation(arrays, hand_relative)
+        return lowdim_observation(arrays, cfg.lowdim_hand_relative, cfg.lowdim_rotation)
     except ValueError as e:
         raise store.DatasetError(f"{path}: {demo}: {e}") from None
 
@@ -322,7 +369,7 @@ def _load_demo(f: h5py.File, path: str, demo: str, cfg: WindowConfig, *, wrench:
     if joint_history:
         d.joint_history = process_stream(joint_state, control_rate, cfg.history_rate, cfg.ema_alpha)
     if object_state:
-        d.object_state = _object_state(f, path, demo, cfg.lowdim_hand_relative)
+        d.object_state = _object_state(f, path, demo, cfg)
     if is_goal_repr(cfg.action_repr):
         if "obs/eef_pose" not in g:
             raise store.DatasetError(f"{path}: {demo} has no 'obs/eef_pose' (needed by action_repr={cfg.action_repr})")

@@ -96,7 +96,8 @@ class VLADataModule(L.LightningDataModule):
                  horizon: int = 30, data_dir: str = "data", tasks=("buttons",), files=None,
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
-                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, task: str | None = None,
+                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, lowdim_rotation: str = "quat",
+                 task: str | None = None,
                  action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
                  near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0)):
         super().__init__()
@@ -110,7 +111,8 @@ class VLADataModule(L.LightningDataModule):
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
-                                    lowdim_hand_relative=bool(lowdim_hand_relative), action_repr=str(action_repr),
+                                    lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_rotation=str(lowdim_rotation),
+                                    action_repr=str(action_repr),
                                     dual_hold_mm=float(dual_hold_mm))
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
         self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)

@@ -108,8 +108,9 @@ class Policy:
         if self.cfg.obs == "rgb":
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
-            # checkpoints from before the option have no key: they were trained on absolute poses only
-            lowdim = lowdim_observation(obs, self.window.get("lowdim_hand_relative", False))
+            # checkpoints from before the options have no keys: absolute poses only, quaternions
+            lowdim = lowdim_observation(obs, self.window.get("lowdim_hand_relative", False),
+                                        self.window.get("lowdim_rotation", "quat"))
             if lowdim.shape[-1] != self.cfg.lowdim_dim:
                 raise ValueError(f"obs['object_state'] + obs['eef_pose'] give {lowdim.shape[-1]} values, the policy was "
                                  f"trained on {self.cfg.lowdim_dim} (another task, or an env option that changes "

@@ -26,6 +26,7 @@ from fmvla.data.vla_dataset import (
     normalizers_from_state_dict,
     normalizers_state_dict,
     process_stream,
+    rotation_6d,
     stride_offsets,
     tap_offsets,
     vla_collate,
@@ -122,6 +123,68 @@ def test_hand_relative_lowdim_items_carry_the_offsets_and_rgb_refuses_the_option
     assert raw.shape == (episode.obs["object_state"].shape[1] + 14 + 6 * (episode.obs["object_state"].shape[1] // 7),)
     with pytest.raises(ValueError, match="lowdim_hand_relative is an obs=lowdim feature"):
         WindowConfig(obs="rgb", lowdim_hand_relative=True)
+
+
+def test_rotation_6d_is_two_rotation_matrix_columns_whatever_the_quaternion_sign():
+    import mujoco
+    from robosuite.utils import transform_utils as T
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        xyzw = rng.normal(size=4)
+        xyzw /= np.linalg.norm(xyzw)
+        wxyz = xyzw[[3, 0, 1, 2]]
+        mat = np.zeros(9)
+        mujoco.mju_quat2Mat(mat, wxyz)
+        expect = mat.reshape(3, 3)[:, :2].T.reshape(6)  # column 0, then column 1
+        np.testing.assert_allclose(rotation_6d(wxyz, "wxyz"), expect, atol=1e-12)
+        np.testing.assert_allclose(rotation_6d(xyzw, "xyzw"), T.quat2mat(xyzw)[:, :2].T.reshape(6), atol=1e-6)
+        np.testing.assert_allclose(rotation_6d(-wxyz, "wxyz"), expect, atol=1e-12)  # q and -q: one rotation
+        np.testing.assert_allclose(rotation_6d(3.0 * wxyz, "wxyz"), expect, atol=1e-12)  # scale-free
+    # a hidden object (cups' covered block) is all zeros and stays zeros; a time axis is kept
+    np.testing.assert_array_equal(rotation_6d(np.zeros((2, 4)), "wxyz"), np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="order must be"):
+        rotation_6d(np.ones(4), "zyx")
+
+
+def test_rot6d_lowdim_observation_replaces_each_quaternion_and_has_no_sign_jumps(tiny_dataset, episode):
+    objects = np.array([0.1, 0.2, 0.3, 1, 0, 0, 0, 2.0, 2.0, 2.0, 0, 0, 0, 0])  # the second one hidden (zeros)
+    down = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 1e-4])  # xyzw, a gripper pointing down: w near 0
+    eef = np.concatenate([[1, 2, 3], down, [-1, 0, 0.5], -down])
+    obs = {"object_state": objects, "eef_pose": eef}
+    x = lowdim_observation(obs, rotation="rot6d")
+    assert x.shape == (2 * 9 + 2 * 9,)
+    np.testing.assert_array_equal(x[:3], objects[:3])
+    np.testing.assert_allclose(x[3:9], [1, 0, 0, 0, 1, 0], atol=1e-12)  # the identity
+    np.testing.assert_array_equal(x[9:18], [2, 2, 2, 0, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(x[21:27], x[30:36], atol=1e-12)  # both hands hold one rotation of opposite signs
+    with_rel = lowdim_observation(obs, hand_relative=True, rotation="rot6d")
+    np.testing.assert_array_equal(with_rel, np.concatenate([x, hand_relative_positions(objects, eef)]))
+    with pytest.raises(ValueError, match="rotation must be one of"):
+        lowdim_observation(obs, rotation="euler")
+    # a hand turning slowly through 180 degrees about x, as the env reports it (robosuite's mat2quat, w >= 0):
+    # its quaternion jumps to the other sign at w = 0, the 6D rotation moves smoothly
+    from robosuite.utils import transform_utils as T
+
+    angles = np.linspace(np.pi - 0.05, np.pi + 0.05, 41)
+    quats = np.stack([T.mat2quat(T.euler2mat(np.array([a, 0.0, 0.0]))) for a in angles])
+    steps = {rot: np.abs(np.diff(lowdim_observation({"object_state": np.tile(objects, (41, 1)),
+                                                     "eef_pose": np.concatenate([np.tile(eef[:3], (41, 1)), quats,
+                                                                                 np.tile(eef[7:], (41, 1))], 1)},
+                                                    rotation=rot), axis=0)).max() for rot in ("quat", "rot6d")}
+    assert steps["quat"] > 1.5 and steps["rot6d"] < 0.01, steps
+    raw = {k: episode.obs[k] for k in ("object_state", "eef_pose")}
+    cfg = WindowConfig(obs="lowdim", lowdim_rotation="rot6d")
+    norms = fit_vla_normalizers([tiny_dataset[0]], cfg)
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", cfg, norms, train=False, seed=0)
+    t = 40
+    np.testing.assert_allclose(ds[t]["object_state"].numpy(),
+                               norms["object_state"].normalize(lowdim_observation(
+                                   {k: v[t] for k, v in raw.items()}, rotation="rot6d")), atol=1e-6)
+    with pytest.raises(ValueError, match="lowdim_rotation='rot6d' is an obs=lowdim feature"):
+        WindowConfig(obs="rgb", lowdim_rotation="rot6d")
+    with pytest.raises(ValueError, match="lowdim_rotation must be one of"):
+        WindowConfig(obs="lowdim", lowdim_rotation="matrix")
 
 
 def test_state_window_taps_clamp_at_the_episode_start(tiny_dataset, norms, episode):

@@ -523,17 +523,18 @@ def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_data
                                        atol=1e-5, rtol=0)
 
 
-def test_hand_relative_lowdim_trains_and_the_online_policy_builds_the_same_features(tiny_dataset,
-                                                                                    tiny_vae_checkpoints, tmp_path):
+def test_hand_relative_rot6d_lowdim_trains_and_the_online_policy_builds_the_same_features(tiny_dataset,
+                                                                                          tiny_vae_checkpoints, tmp_path):
     from fmvla.policy.runtime import load_policy
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "obs.hand_relative=true",
-                        "trainer.max_steps=2", "data.steps_per_epoch=2")
+                        "obs.rotation=rot6d", "trainer.max_steps=2", "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
-    assert policy.window["lowdim_hand_relative"] is True
+    assert policy.window["lowdim_hand_relative"] is True and policy.window["lowdim_rotation"] == "rot6d"
     with h5py.File(tiny_dataset[0], "r") as f:
-        objects = f["data/demo_0/obs/object_state"].shape[1]
-    assert policy.cfg.lowdim_dim == objects + 14 + 6 * (objects // 7)  # + each object's offset from both hands
+        objects = f["data/demo_0/obs/object_state"].shape[1] // 7
+    # [pos, 6D rotation] per object and hand, + each object's offset from both hands
+    assert policy.cfg.lowdim_dim == 9 * objects + 18 + 6 * objects
     item_at = _training_items(policy, tiny_dataset[0])
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
         policy.observe(obs)
