@@ -6,12 +6,17 @@
   sensitivity  drive the env with the scripted expert to the start of one of its phases, move the target
                by +-2 cm in the policy's input only, and compare the sum of the next 10 predicted x / y
                actions: d(sum)/d(target) per m. The expert steps `offset / 0.05` per step, about 20 per m.
+  flip         drive the env with the expert to the start of a phase and flip the sign of both hands'
+               quaternions in the policy's input only (q and -q are one rotation, and the env's flip by
+               themselves near w = 0): how far the next 10 predicted position goals move, cm (0 for a
+               policy trained with obs.rotation=rot6d, whose input does not change).
   takeover     drive the env with the expert to the start of one of its phases, then let the policy act:
                per replan the hand's offset from the target, the gripper opening and how many steps ahead
                the predicted chunk first closes; splits "cannot get there" from "closes in the wrong place".
 
   python experiments/grasp_diagnostics.py rollout --ckpt <best.ckpt> --seeds 1000000,1000001
   python experiments/grasp_diagnostics.py sensitivity --ckpt <best.ckpt> --phase descend
+  python experiments/grasp_diagnostics.py flip --ckpt <best.ckpt> --phase descend_front
   python experiments/grasp_diagnostics.py takeover --ckpt <best.ckpt> --phase descend --seeds 1000000,1000001
 """
 
@@ -83,6 +88,22 @@ def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list
     return gains
 
 
+def flip(policy, env, seed: int, phase: str) -> float:
+    obs = _drive_expert_to(policy, env, seed, phase)
+    noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=torch.Generator().manual_seed(0))
+    history = (list(policy._states), list(policy._frames))
+    chunks = []
+    for sign in (1.0, -1.0):
+        pose = np.array(obs["eef_pose"], copy=True)
+        pose[3:7] *= sign
+        pose[10:14] *= sign
+        policy._states, policy._frames = list(history[0]), list(history[1])
+        policy.observe(dict(obs, eef_pose=pose))
+        chunks.append(policy.predict(str(obs["instruction"]), noise=noise)[:10])
+    moved = [np.linalg.norm(chunks[1][:, s] - chunks[0][:, s], axis=1).max() for s in (slice(0, 3), slice(7, 10))]
+    return 100 * float(max(moved))
+
+
 def _drive_expert_to(policy, env, seed: int, phase: str):
     obs = env.reset(seed=seed, target=_first_target(policy.task))
     expert = make_expert(policy.task, env, expert_rng(seed))
@@ -119,7 +140,7 @@ def takeover(policy, env, seed: int, phase: str, execute_steps: int, max_steps: 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=["rollout", "sensitivity", "takeover"])
+    ap.add_argument("mode", choices=["rollout", "sensitivity", "flip", "takeover"])
     ap.add_argument("--ckpt", required=True, help="a Stage-2 checkpoint of wipe or cups")
     ap.add_argument("--seeds", default="1000000,1000001,1000002,1000003,1000004")
     ap.add_argument("--execute-steps", type=int, default=10)
@@ -145,6 +166,13 @@ def main(argv=None) -> None:
     elif args.mode == "takeover":
         for seed in seeds:
             print("\n".join(takeover(policy, env, seed, args.phase, args.execute_steps)))
+    elif args.mode == "flip":
+        if policy.action_repr == "delta":
+            raise SystemExit("flip compares position goals: a chunk_relative / chunk_absolute checkpoint")
+        moved = [flip(policy, env, seed, args.phase) for seed in seeds]
+        for seed, cm in zip(seeds, moved):
+            print(f"seed {seed}: the next 10 goals move up to {cm:.2f} cm when the hand quaternions flip sign")
+        print(f"median {np.median(moved):.2f} cm")
     else:
         gains = []
         for seed in seeds:
