@@ -442,7 +442,28 @@ def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str
             out[k] = QuantileNormalizer.fit(np.stack(chunks))
         else:
             out[k] = QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos]))
+    if "object_state" in out and cfg.lowdim_rotation == "rot6d":
+        out["object_state"] = _unit_range(out["object_state"], rot6d_channels(len(out["object_state"].q01), cfg))
     return out
+
+
+def rot6d_channels(width: int, cfg: WindowConfig) -> np.ndarray:
+    """Indices of the 6D-rotation values in a rot6d lowdim vector of `width`: [pos(3), rot(6)] per object,
+    then per hand, then (hand_relative) 6 offsets per object."""
+    per_object = 9 + (6 if cfg.lowdim_hand_relative else 0)
+    objects, rest = divmod(width - 18, per_object)
+    if rest or objects < 0:
+        raise ValueError(f"a rot6d lowdim vector of {width} values does not split into objects and two hands")
+    blocks = np.arange(objects + 2)[:, None] * 9 + np.arange(3, 9)[None, :]
+    return blocks.reshape(-1)
+
+
+def _unit_range(norm: QuantileNormalizer, channels: np.ndarray) -> QuantileNormalizer:
+    """The normaliser with [-1, 1] as the range of `channels`: rotation-matrix entries are bounded by 1,
+    and fitted quantiles of a near-constant one (an upright cup) would blow a 2-degree tilt up to ~50."""
+    q01, q99 = np.array(norm.q01, dtype=np.float64), np.array(norm.q99, dtype=np.float64)
+    q01[channels], q99[channels] = -1.0, 1.0
+    return QuantileNormalizer(q01, q99)
 
 
 def fit_vla_normalizers(paths, cfg: WindowConfig | None = None) -> dict[str, QuantileNormalizer]:

@@ -26,6 +26,7 @@ from fmvla.data.vla_dataset import (
     normalizers_from_state_dict,
     normalizers_state_dict,
     process_stream,
+    rot6d_channels,
     rotation_6d,
     stride_offsets,
     tap_offsets,
@@ -181,6 +182,18 @@ def test_rot6d_lowdim_observation_replaces_each_quaternion_and_has_no_sign_jumps
     np.testing.assert_allclose(ds[t]["object_state"].numpy(),
                                norms["object_state"].normalize(lowdim_observation(
                                    {k: v[t] for k, v in raw.items()}, rotation="rot6d")), atol=1e-6)
+    # the rotation entries keep their own [-1, 1] scale (an upright object's are near constant: fitted
+    # quantiles would blow a small tilt up); positions are fitted as before
+    channels = rot6d_channels(raw["object_state"].shape[1] // 7 * 9 + 18, cfg)
+    assert len(channels) == 6 * (raw["object_state"].shape[1] // 7 + 2)
+    np.testing.assert_array_equal(norms["object_state"].q01[channels], -1.0)
+    np.testing.assert_array_equal(norms["object_state"].q99[channels], 1.0)
+    quat_norms = fit_vla_normalizers([tiny_dataset[0]], WindowConfig(obs="lowdim"))["object_state"]
+    np.testing.assert_array_equal(norms["object_state"].q01[:3], quat_norms.q01[:3])  # the first object's position
+    rel_cfg = WindowConfig(obs="lowdim", lowdim_rotation="rot6d", lowdim_hand_relative=True)
+    np.testing.assert_array_equal(rot6d_channels(len(channels) // 6 * 15 - 12, rel_cfg), channels)
+    with pytest.raises(ValueError, match="does not split into objects and two hands"):
+        rot6d_channels(20, cfg)
     with pytest.raises(ValueError, match="lowdim_rotation='rot6d' is an obs=lowdim feature"):
         WindowConfig(obs="rgb", lowdim_rotation="rot6d")
     with pytest.raises(ValueError, match="lowdim_rotation must be one of"):
