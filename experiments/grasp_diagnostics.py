@@ -31,6 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from fmvla.data.action_repr import POS_DIMS  # noqa: E402
 from fmvla.eval.runner import eval_env_kwargs, task_protocol  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
 from fmvla.tasks.expert_base import hand_pos  # noqa: E402
@@ -71,36 +72,43 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
     return {"seed": seed, "outcome": env.outcome, "detail": env.failure_detail(), "first_close": first, "log": log}
 
 
-def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list[float]:
+def _probe(policy, env, seed: int, phase: str):
+    """Drive to `phase`, then (obs, predict): predict(changed_obs) observes a changed copy of that step on
+    the same history and predicts with the same noise, so two calls differ only by the change."""
     obs = _drive_expert_to(policy, env, seed, phase)
     noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=torch.Generator().manual_seed(0))
     history = (list(policy._states), list(policy._frames))
+
+    def predict(changed: dict) -> np.ndarray:
+        policy._states, policy._frames = list(history[0]), list(history[1])
+        policy.observe(changed)
+        return policy.predict(str(obs["instruction"]), noise=noise)
+
+    return obs, predict
+
+
+def sensitivity(policy, env, seed: int, phase: str, shift: float = 0.02) -> list[float]:
+    obs, predict = _probe(policy, env, seed, phase)
     gains = []
     for axis in (0, 1):
         sums = []
         for d in (-shift, shift):
             moved = dict(obs, object_state=np.array(obs["object_state"], copy=True))
             moved["object_state"][axis] += d  # the target's x / y (every task's object state starts with it)
-            policy._states, policy._frames = list(history[0]), list(history[1])
-            policy.observe(moved)
-            sums.append(policy.predict(str(obs["instruction"]), noise=noise)[:10, axis].sum())
+            sums.append(predict(moved)[:10, axis].sum())
         gains.append(float((sums[1] - sums[0]) / (2 * shift)))
     return gains
 
 
 def flip(policy, env, seed: int, phase: str) -> float:
-    obs = _drive_expert_to(policy, env, seed, phase)
-    noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=torch.Generator().manual_seed(0))
-    history = (list(policy._states), list(policy._frames))
+    obs, predict = _probe(policy, env, seed, phase)
     chunks = []
     for sign in (1.0, -1.0):
         pose = np.array(obs["eef_pose"], copy=True)
-        pose[3:7] *= sign
+        pose[3:7] *= sign  # the right hand's quaternion (eef_pose: [pos, quat xyzw] per hand)
         pose[10:14] *= sign
-        policy._states, policy._frames = list(history[0]), list(history[1])
-        policy.observe(dict(obs, eef_pose=pose))
-        chunks.append(policy.predict(str(obs["instruction"]), noise=noise)[:10])
-    moved = [np.linalg.norm(chunks[1][:, s] - chunks[0][:, s], axis=1).max() for s in (slice(0, 3), slice(7, 10))]
+        chunks.append(predict(dict(obs, eef_pose=pose))[:10])
+    moved = [np.linalg.norm(chunks[1][:, s] - chunks[0][:, s], axis=1).max() for s in POS_DIMS]
     return 100 * float(max(moved))
 
 
