@@ -6,5 +6,6 @@ image_dropout: 0.0
 hand_relative: false
 # how orientations enter the observation: quat (the env's quaternions) | rot6d (two rotation-matrix columns).
 # The hands' quaternions flip sign many times an episode (q and -q are one rotation; robosuite keeps w >= 0
-# and a gripper pointing down has w near 0): rot6d has no such jumps. See experiments/README.md ("Wipe and cups")
+# and a gripper pointing down has w near 0): rot6d has no such jumps,
+# but it lost the wipe grasp where quat kept it. See experiments/README.md ("Wipe and cups")
 rotation: quat
