@@ -34,7 +34,8 @@ def run(cfg: DictConfig) -> float:
     out_dir = Path(cfg.out_dir) if cfg.out_dir else default_out_dir(ckpt)
     settings = {k: OmegaConf.to_container(cfg[k]) if OmegaConf.is_config(cfg[k]) else cfg[k]
                 for k in ("trials", "seed_start", "execute_steps", "workers", "videos", "max_episode_s", "device",
-                          "policy_server", "compile", "temporal_ensemble", "hold_latch_mm")}
+                          "policy_server", "compile", "temporal_ensemble", "hold_latch_mm",
+                          "sample_temperature")}
     metrics = evaluate(ckpt, out_dir=out_dir, progress=bool(cfg.progress), **settings)
     print(summary_table(metrics))
     print(f"outputs: {out_dir}")

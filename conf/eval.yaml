@@ -13,6 +13,7 @@ device: cpu  # where the workers run the policy (cuda: every worker holds its ow
 compile: auto  # the workers run the denoising step through torch.compile: true | false | auto (from 4 trials per worker)
 temporal_ensemble: null  # null, or m: each step executes the mean over every chunk predicted for it, weights exp(-m * age) with older ones heavier for m > 0 (ACT: 0.01)
 hold_latch_mm: null  # goal-chunk policies: null, or mm; a chunk whose goals move less than this starts at the last commanded goal (holding still keeps one goal)
+sample_temperature: 1.0  # scale of the flow's starting noise at each re-plan: 1 as trained, 0 the same chunk for the same history (less spread, see experiments/README.md)
 policy_server: null  # ws://host:port of `fmvla serve ckpt=<the same ckpt>`: actions over the network, one connection per worker
 out_dir: null  # null: <the checkpoint's run folder>/eval (a loose checkpoint: this Hydra run's folder)
 name: null  # wandb group; null: the training run's name (e.g. fm_vla_buttons)

@@ -37,3 +37,4 @@ evaluation:  # after training, roll the best checkpoint out with the paper's pro
   max_episode_s: null
   compile: auto  # torch.compile the workers' denoising step: true | false | auto (from 4 trials per worker)
   temporal_ensemble: null  # null, or m: each step executes the mean over the chunks predicted for it (eval.yaml)
+  sample_temperature: 1.0  # scale of the flow's starting noise (eval.yaml)

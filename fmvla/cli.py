@@ -41,7 +41,8 @@ def _rerender(args) -> None:
                            render_geoms=args.geoms))
 
 
-SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu", "temporal_ensemble": "null"}
+SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu", "temporal_ensemble": "null",
+              "sample_temperature": "1.0"}
 
 
 def _serve(args) -> None:
@@ -61,10 +62,14 @@ def _serve(args) -> None:
         ensemble = None if opts["temporal_ensemble"] == "null" else float(opts["temporal_ensemble"])
     except ValueError:
         raise ValueError(f"serve: temporal_ensemble={opts['temporal_ensemble']!r}: expected null or a number") from None
+    try:
+        temperature = float(opts["sample_temperature"])
+    except ValueError:
+        raise ValueError(f"serve: sample_temperature={opts['sample_temperature']!r}: expected a number") from None
     print(f"serving {opts['ckpt']} on ws://{opts['host']}:{opts['port']} (health: /healthz); Ctrl-C stops", flush=True)
     try:
         serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"],
-              temporal_ensemble=ensemble)
+              temporal_ensemble=ensemble, sample_temperature=temperature)
     except KeyboardInterrupt:
         print("stopped")
 
@@ -131,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="serve a Stage-2 checkpoint over websockets (openpi's wire format)")
     p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu] "
-                   "[temporal_ensemble=null|m]")
+                   "[temporal_ensemble=null|m] [sample_temperature=1.0]")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("export-lerobot", help="write a dataset as a LeRobot v3 dataset (runs in .venv-lerobot)")

@@ -63,6 +63,29 @@ def test_a_server_with_temporal_ensembling_replies_the_ensembled_chunks(trained_
         serve(trained_fm_vla, port=0, temporal_ensemble=float("nan"))
 
 
+def test_sample_temperature_scales_the_starting_noise_in_process_and_behind_a_server(trained_fm_vla, buttons_env_kwargs,
+                                                                                   serving):
+    obs = _episode_obs(buttons_env_kwargs, 1)[0]
+    plain, cold, warm = (load_policy(trained_fm_vla, sample_temperature=t) for t in (1.0, 0.0, 0.5))
+    noise = torch.randn(1, 30, plain.model.target_dim, generator=torch.Generator().manual_seed(9))
+    for p in (plain, cold, warm):
+        p.reset()
+        p.observe(obs)
+    np.testing.assert_allclose(warm.predict(obs["instruction"], noise=noise),
+                               plain.predict(obs["instruction"], noise=0.5 * noise), rtol=0, atol=1e-6)
+    zero = plain.predict(obs["instruction"], noise=torch.zeros_like(noise))
+    for _ in range(2):  # temperature 0: every fresh draw gives the flow's path from the noise's mean
+        np.testing.assert_allclose(cold.predict(obs["instruction"]), zero, rtol=0, atol=1e-6)
+    assert not np.allclose(plain.predict(obs["instruction"]), zero, atol=1e-3)  # the trained noise does vary
+    with serving(trained_fm_vla, sample_temperature=0.5) as s:
+        _check_replies_equal_local(RemotePolicy(s["url"], seed=5), warm, _episode_obs(buttons_env_kwargs, 12))
+    for bad in (-0.1, float("nan"), "warm"):
+        with pytest.raises(ValueError, match="sample_temperature="):
+            load_policy(trained_fm_vla, sample_temperature=bad)
+    with pytest.raises(ValueError, match="sample_temperature"):  # refused before the server listens
+        serve(trained_fm_vla, port=0, sample_temperature=-1.0)
+
+
 def _check_replies_equal_local(remote, local, obs):
     local.reset()
     for t, o in enumerate(obs):
@@ -138,6 +161,7 @@ def test_the_round_trip_benchmark_times_both_paths(trained_fm_vla, capsys):
     (["serve", "port=8000"], "ckpt=<Stage-2 checkpoint> is required"),
     (["serve", "ckpt=x.ckpt", "port=eighty"], "port='eighty': expected an integer"),
     (["serve", "ckpt=x.ckpt", "temporal_ensemble=some"], "temporal_ensemble='some': expected null or a number"),
+    (["serve", "ckpt=x.ckpt", "sample_temperature=hot"], "sample_temperature='hot': expected a number"),
     (["serve", "ckpt=x.ckpt", "colour=red"], "expected key=value with key one of"),
 ])
 def test_the_serve_command_names_a_bad_setting(args, message, capsys):

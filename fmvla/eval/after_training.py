@@ -20,7 +20,8 @@ def evaluation_settings(cfg: DictConfig) -> dict:
             "execute_steps": int(ev.get("execute_steps", 10)), "workers": int(ev.get("workers", 2)),
             "videos": int(ev.get("videos", 3)), "max_episode_s": ev.get("max_episode_s"),
             "device": str(ev.get("device", "cpu")), "compile": ev.get("compile", "auto"),
-            "temporal_ensemble": ev.get("temporal_ensemble")}
+            "temporal_ensemble": ev.get("temporal_ensemble"),
+            "sample_temperature": float(ev.get("sample_temperature", 1.0))}
 
 
 def evaluate_run(cfg: DictConfig, result: dict) -> dict | None:

@@ -19,13 +19,15 @@ from lightning.pytorch.loggers import WandbLogger
 class EvaluationCallback(Callback):
     def __init__(self, every_n_steps: int, trials: dict | None = None, execute_steps: int = 10, workers: int = 2,
                  videos: int = 0, max_episode_s: float | None = None, device: str = "cpu",
-                 compile: bool | str = "auto", temporal_ensemble: float | None = None):
+                 compile: bool | str = "auto", temporal_ensemble: float | None = None,
+                 sample_temperature: float = 1.0):
         if every_n_steps < 1:
             raise ValueError(f"EvaluationCallback: every_n_steps must be >= 1, got {every_n_steps}")
         self.every_n_steps = int(every_n_steps)
         self.settings = {"trials": dict(trials) if trials is not None else None, "execute_steps": int(execute_steps),
                          "workers": int(workers), "videos": int(videos), "max_episode_s": max_episode_s,
-                         "device": device, "compile": compile, "temporal_ensemble": temporal_ensemble}
+                         "device": device, "compile": compile, "temporal_ensemble": temporal_ensemble,
+                         "sample_temperature": float(sample_temperature)}
         self._last_step = -1
         self.last_metrics: dict | None = None
         self.last_out_dir: Path | None = None

@@ -48,11 +48,15 @@ class Policy:
     predicted for it so far (fmvla.policy.ensemble); it needs every step observed, as the history does.
     `hold_latch_mm` (goal representations): null, or a distance; a chunk whose goals move less than it is
     executed from the last commanded goal (`fmvla.data.action_repr.latched_origin`), so holding still
-    keeps one goal."""
+    keeps one goal.
+    `sample_temperature`: the scale of the flow's starting noise at each re-plan (1: the distribution it was
+    trained on; 0: the same chunk for the same history, the flow's path from the noise's mean)."""
 
     def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
-                 temporal_ensemble: float | None = None, hold_latch_mm: float | None = None):
+                 temporal_ensemble: float | None = None, hold_latch_mm: float | None = None,
+                 sample_temperature: float = 1.0):
         self.model = model.to(device).eval()
+        self.sample_temperature = check_temperature(sample_temperature)
         decay = check_decay(temporal_ensemble)
         self._ensemble = TemporalEnsemble(decay) if decay is not None else None
         self.meta, self.device = meta, torch.device(device)
@@ -191,10 +195,15 @@ class Policy:
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
         """The next chunk from the buffered history, (H, 14), denormalised: env actions (clipped to the action
         space) for action_repr=delta; for the goal representations, rows that `env_action` converts (for
-        chunk_dual, the half `select_dual` picked).
+        chunk_dual, the half `select_dual` picked). `noise`: a standard normal (1, H, target_dim) draw to start
+        the flow from (None: a fresh one), scaled by `sample_temperature`.
         With temporal ensembling, each row is already the mean over the chunks predicted for its step."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
+        if self.sample_temperature != 1.0:  # `noise` is a standard normal draw; the temperature scales it
+            if noise is None:
+                noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, device=self.device)
+            noise = self.sample_temperature * noise
         normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
         actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
         if not is_goal_repr(self.action_repr):
@@ -251,6 +260,18 @@ class Policy:
         return to_env_action(row, self._chunk_start, hand_positions(obs["eef_pose"]))
 
 
+def check_temperature(value) -> float:
+    """The `sample_temperature` setting as a float >= 0, refused otherwise."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not (math.isfinite(t) and t >= 0):
+        raise ValueError(f"sample_temperature={value!r}: expected a finite number >= 0 (1: the trained noise, "
+                         "0: deterministic chunks)")
+    return t
+
+
 def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> float | None:
     """The `hold_latch_mm` setting in metres (None: off), refused where it has no meaning."""
     if hold_latch_mm is None:
@@ -270,7 +291,7 @@ def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> floa
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None,
-                hold_latch_mm: float | None = None) -> Policy:
+                hold_latch_mm: float | None = None, sample_temperature: float = 1.0) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -283,4 +304,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_e
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm)
+    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature)
