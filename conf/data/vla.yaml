@@ -4,6 +4,7 @@ memory: ${memory}
 obs: ${obs.kind}
 lowdim_hand_relative: ${oc.select:obs.hand_relative,false}  # obs=lowdim only (conf/obs/lowdim.yaml)
 lowdim_rotation: ${oc.select:obs.rotation,quat}  # obs=lowdim only (conf/obs/lowdim.yaml)
+rot6d_scale: ${oc.select:obs.rot6d_scale,unit}  # obs.rotation=rot6d only (conf/obs/lowdim.yaml)
 cameras: ${obs.cameras}
 horizon: ${model.policy.horizon}
 data_dir: ${paths.data_dir}

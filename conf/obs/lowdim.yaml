@@ -9,3 +9,5 @@ hand_relative: false
 # and a gripper pointing down has w near 0): rot6d has no such jumps,
 # but it lost the wipe grasp where quat kept it. See experiments/README.md ("Wipe and cups")
 rotation: quat
+# rot6d's normalising range: unit (the entries' bound, [-1, 1]) | fitted (their 1-99% range, at least 0.05 wide)
+rot6d_scale: unit

@@ -93,6 +93,7 @@ class WindowConfig:
     obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state + obs/eef_pose: lowdim_observation)
     lowdim_hand_relative: bool = False  # obs=lowdim: append each object's offset from each hand
     lowdim_rotation: str = "quat"  # obs=lowdim: orientations as the env gives them, or "rot6d" (lowdim_observation)
+    rot6d_scale: str = "unit"  # rot6d: its entries' normalising range, their bound [-1, 1] or "fitted" (_fit)
     cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
     arms: Sequence[str] = ("right",)  # wrist F/T streams, concatenated channel-wise in this order
     action_horizon: int = 30  # H
@@ -124,6 +125,12 @@ class WindowConfig:
         self.lowdim_rotation = str(self.lowdim_rotation)
         if self.lowdim_rotation not in LOWDIM_ROTATIONS:
             raise ValueError(f"WindowConfig.lowdim_rotation must be one of {LOWDIM_ROTATIONS}, got {self.lowdim_rotation!r}")
+        self.rot6d_scale = str(self.rot6d_scale)
+        if self.rot6d_scale not in ROT6D_SCALES:
+            raise ValueError(f"WindowConfig.rot6d_scale must be one of {ROT6D_SCALES}, got {self.rot6d_scale!r}")
+        if self.rot6d_scale != "unit" and self.lowdim_rotation != "rot6d":
+            raise ValueError(f"WindowConfig.rot6d_scale={self.rot6d_scale!r} scales 6D rotations, but "
+                             f"lowdim_rotation={self.lowdim_rotation!r}")
         if self.lowdim_rotation != "quat" and self.obs != "lowdim":
             raise ValueError(f"WindowConfig.lowdim_rotation={self.lowdim_rotation!r} is an obs=lowdim feature, "
                              f"but obs={self.obs!r}")
@@ -260,6 +267,7 @@ OBJECT_BLOCK = 7  # every task's visible object state is [pos(3), quat wxyz(4)] 
 HAND_POS_SLICES = (slice(0, 3), slice(7, 10))  # eef_pose = [right pos, quat xyzw, left pos, quat xyzw]
 # "quat": the env's quaternions; "rot6d": the first two columns of each rotation matrix, continuous and unique
 LOWDIM_ROTATIONS = ("quat", "rot6d")
+ROT6D_SCALES = ("unit", "fitted")
 
 
 def hand_relative_positions(object_state, eef_pose) -> np.ndarray:
@@ -443,7 +451,9 @@ def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str
         else:
             out[k] = QuantileNormalizer.fit(np.concatenate([getattr(d, NORM_SOURCES[k]) for d in demos]))
     if "object_state" in out and cfg.lowdim_rotation == "rot6d":
-        out["object_state"] = _unit_range(out["object_state"], rot6d_channels(len(out["object_state"].q01), cfg))
+        channels = rot6d_channels(len(out["object_state"].q01), cfg)
+        scale = _unit_range if cfg.rot6d_scale == "unit" else _floored_range
+        out["object_state"] = scale(out["object_state"], channels)
     return out
 
 
@@ -463,6 +473,18 @@ def _unit_range(norm: QuantileNormalizer, channels: np.ndarray) -> QuantileNorma
     and fitted quantiles of a near-constant one (an upright cup) would blow a 2-degree tilt up to ~50."""
     q01, q99 = np.array(norm.q01, dtype=np.float64), np.array(norm.q99, dtype=np.float64)
     q01[channels], q99[channels] = -1.0, 1.0
+    return QuantileNormalizer(q01, q99)
+
+
+ROT6D_MIN_RANGE = 0.05  # rot6d_scale=fitted: ~3 degrees of tilt spans at most the whole [-1, 1]
+
+
+def _floored_range(norm: QuantileNormalizer, channels: np.ndarray) -> QuantileNormalizer:
+    """The fitted 1-99% range of `channels`, widened to at least ROT6D_MIN_RANGE about its centre: a small
+    rotation keeps the weight its fitted range gives it, and a near-constant entry is not blown up."""
+    q01, q99 = np.array(norm.q01, dtype=np.float64), np.array(norm.q99, dtype=np.float64)
+    centre, half = (q01 + q99) / 2, np.maximum(q99 - q01, ROT6D_MIN_RANGE) / 2
+    q01[channels], q99[channels] = (centre - half)[channels], (centre + half)[channels]
     return QuantileNormalizer(q01, q99)
 
 

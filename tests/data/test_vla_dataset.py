@@ -15,6 +15,7 @@ from fmvla.data import store
 from fmvla.data.history_dataset import fit_normalizer, load_histories
 from fmvla.data.vla_dataset import (
     FIELDS,
+    ROT6D_MIN_RANGE,
     EventSampling,
     VLAWindowDataset,
     WindowConfig,
@@ -190,6 +191,21 @@ def test_rot6d_lowdim_observation_replaces_each_quaternion_and_has_no_sign_jumps
     np.testing.assert_array_equal(norms["object_state"].q99[channels], 1.0)
     quat_norms = fit_vla_normalizers([tiny_dataset[0]], WindowConfig(obs="lowdim"))["object_state"]
     np.testing.assert_array_equal(norms["object_state"].q01[:3], quat_norms.q01[:3])  # the first object's position
+    # rot6d_scale=fitted: the 1-99% ranges of the rotation entries, at least ROT6D_MIN_RANGE wide about their centre
+    fitted = fit_vla_normalizers([tiny_dataset[0]], WindowConfig(obs="lowdim", lowdim_rotation="rot6d",
+                                                                 rot6d_scale="fitted"))["object_state"]
+    train = VLAWindowDataset([tiny_dataset[0]], "train", cfg, norms, train=False)  # the unit range: raw entries
+    rot = np.concatenate([d.object_state for d in train.demos])[:, channels]
+    lo, hi = np.quantile(rot, 0.01, axis=0), np.quantile(rot, 0.99, axis=0)
+    width = fitted.q99[channels] - fitted.q01[channels]
+    np.testing.assert_allclose(width, np.maximum(hi - lo, ROT6D_MIN_RANGE), atol=1e-9)
+    np.testing.assert_allclose((fitted.q01 + fitted.q99)[channels] / 2, (lo + hi) / 2, atol=1e-9)
+    assert (width < 2.0).all() and (np.isclose(width, ROT6D_MIN_RANGE)).any()  # the floor is hit by a still object
+    np.testing.assert_array_equal(np.delete(fitted.q01, channels), np.delete(norms["object_state"].q01, channels))
+    with pytest.raises(ValueError, match="rot6d_scale='fitted' scales 6D rotations"):
+        WindowConfig(obs="lowdim", rot6d_scale="fitted")
+    with pytest.raises(ValueError, match="rot6d_scale must be one of"):
+        WindowConfig(obs="lowdim", lowdim_rotation="rot6d", rot6d_scale="wide")
     rel_cfg = WindowConfig(obs="lowdim", lowdim_rotation="rot6d", lowdim_hand_relative=True)
     np.testing.assert_array_equal(rot6d_channels(len(channels) // 6 * 15 - 12, rel_cfg), channels)
     with pytest.raises(ValueError, match="does not split into objects and two hands"):

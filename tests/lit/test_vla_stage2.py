@@ -528,9 +528,10 @@ def test_hand_relative_rot6d_lowdim_trains_and_the_online_policy_builds_the_same
     from fmvla.policy.runtime import load_policy
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "obs.hand_relative=true",
-                        "obs.rotation=rot6d", "trainer.max_steps=2", "data.steps_per_epoch=2")
+                        "obs.rotation=rot6d", "obs.rot6d_scale=fitted", "trainer.max_steps=2", "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert policy.window["lowdim_hand_relative"] is True and policy.window["lowdim_rotation"] == "rot6d"
+    assert policy.window["rot6d_scale"] == "fitted"
     with h5py.File(tiny_dataset[0], "r") as f:
         objects = f["data/demo_0/obs/object_state"].shape[1] // 7
     # [pos, 6D rotation] per object and hand, + each object's offset from both hands
