@@ -156,10 +156,12 @@ def main(argv=None) -> None:
     ap.add_argument("--phase", default="descend", help="the expert phase to probe at or take over from")
     ap.add_argument("--temporal-ensemble", type=float, default=None,
                     help="execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)")
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="scale of the flow's starting noise (eval.py's sample_temperature; 0: deterministic)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    policy = load_policy(args.ckpt, temporal_ensemble=args.temporal_ensemble)
+    policy = load_policy(args.ckpt, temporal_ensemble=args.temporal_ensemble, sample_temperature=args.temperature)
     if policy.task not in ("wipe", "cups"):
         raise SystemExit(f"{args.ckpt}: task {policy.task!r}; these diagnostics are for the grasping tasks")
     # the env the policy was trained and is evaluated on (cups: the uncovered block in its observation)

@@ -7,6 +7,7 @@ policy:
   state_bins: 256
   state_tokens: embedding  # embedding: a token per discretised state dim; text: spelled in the prompt (pi0.5); continuous: one linear token (pi0)
   state_bin_embedding: table  # table: a free vector per bin; fourier: linear map of the bin's Fourier features
+  lowdim_fourier_bands: 0  # obs=lowdim: 0, the object-state token is a linear map of the values; n: of the values + n octaves of their sines/cosines
   action_pad_dim: 32  # the loss covers only the env's real action dims (14); the rest are padding
   horizon: 30  # H
   max_text_tokens: 80  # the byte tokenizer spells the longest instruction (wipe) in ~75 tokens

@@ -92,6 +92,7 @@ class PolicyConfig:
     cameras: tuple = ("head", "right_wrist", "left_wrist")
     image_dropout: float = 0.4  # per view, training only
     lowdim_dim: int = 0  # object_state width (set from the data)
+    lowdim_fourier_bands: int = 0  # 0: the lowdim token is a linear map of the values; n: of them + n octaves of sines/cosines
     state_dim: int = 16
     state_bins: int = 256
     state_tokens: str = "embedding"  # embedding: one token per discretised dim; text: "State: 12 200 ..." in the prompt;
@@ -115,6 +116,8 @@ class PolicyConfig:
             raise ValueError(f"state_tokens: {self.state_tokens!r} must be one of {STATE_TOKENS}")
         if self.state_bin_embedding not in ("table", "fourier"):
             raise ValueError(f"state_bin_embedding: {self.state_bin_embedding!r} must be 'table' or 'fourier'")
+        if not (isinstance(self.lowdim_fourier_bands, int) and 0 <= self.lowdim_fourier_bands <= 12):
+            raise ValueError(f"lowdim_fourier_bands: {self.lowdim_fourier_bands!r} must be an integer in [0, 12]")
         if self.action_dim > self.action_pad_dim:
             raise ValueError(f"action_dim {self.action_dim} > action_pad_dim {self.action_pad_dim}")
         if self.memory.visual_frames > 1 and self.obs != "rgb":

@@ -56,6 +56,24 @@ class FourierBinEmbedding(nn.Module):
         return self.proj(self.features[bins].to(self.proj.weight.dtype))
 
 
+class FourierFeatures(nn.Module):
+    """A low-dim observation (..., D) -> (..., D (1 + 2 bands)): each value, then its sines and cosines
+    at `bands` octaves from pi. With inputs normalised to [-1, 1], the finest period is 2 / 2**(bands-1)
+    of the range: a few mm of a hand-to-object offset become a feature of order one, where the raw value
+    moves by ~0.01 (the spectral bias of networks on low-dim inputs, Tancik et al. 2020)."""
+
+    def __init__(self, bands: int):
+        super().__init__()
+        self.register_buffer("octaves", torch.pi * 2.0 ** torch.arange(bands, dtype=torch.float32), persistent=False)
+
+    def out_dim(self, dim: int) -> int:
+        return dim * (1 + 2 * len(self.octaves))
+
+    def forward(self, x: Tensor) -> Tensor:
+        angles = (x[..., None] * self.octaves.to(x.dtype)).flatten(-2)
+        return torch.cat([x, angles.sin(), angles.cos()], -1)
+
+
 class MemoryBranch(nn.Module):
     """Long history -> memory tokens in the expert width: the memory kind's encoder (fmvla.policy.memories)
     and a zero-init projector."""
@@ -108,7 +126,9 @@ class VLAPolicy(nn.Module):
             self.vision = VisionTower(backbone.vision, lm_w)
         else:
             self.vision = None
-            self.lowdim_proj = nn.Linear(cfg.lowdim_dim, lm_w)
+            self.lowdim_features = FourierFeatures(cfg.lowdim_fourier_bands) if cfg.lowdim_fourier_bands else None
+            width = self.lowdim_features.out_dim(cfg.lowdim_dim) if self.lowdim_features is not None else cfg.lowdim_dim
+            self.lowdim_proj = nn.Linear(width, lm_w)
         if cfg.state_tokens == "embedding":
             self.state_embed = (nn.Embedding(cfg.state_bins, lm_w) if cfg.state_bin_embedding == "table"
                                 else FourierBinEmbedding(cfg.state_bins, lm_w))
@@ -154,7 +174,10 @@ class VLAPolicy(nn.Module):
                 tokens.append(tok)
                 masks.append(keep[:, None].expand(-1, tok.shape[1]))
         else:
-            tokens.append(self.lowdim_proj(batch["object_state"].to(self.lowdim_proj.weight.dtype))[:, None])
+            lowdim = batch["object_state"].to(self.lowdim_proj.weight.dtype)
+            if self.lowdim_features is not None:
+                lowdim = self.lowdim_features(lowdim)
+            tokens.append(self.lowdim_proj(lowdim)[:, None])
             masks.append(torch.ones(B, 1, dtype=torch.bool, device=device))
         ids, text_mask = self.tokenizer.encode(self._prompts(batch), self.cfg.max_text_tokens)
         # padded only to the batch's longest prompt: pad tokens are masked and take no position, so the

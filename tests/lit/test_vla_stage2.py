@@ -523,12 +523,27 @@ def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_data
                                        atol=1e-5, rtol=0)
 
 
+def test_fourier_features_of_the_lowdim_values_and_bad_band_counts():
+    from fmvla.policy.config import PolicyConfig
+    from fmvla.policy.model import FourierFeatures
+
+    x = torch.tensor([[0.0, 0.25, -1.0]])
+    out = FourierFeatures(2)(x)
+    angles = torch.pi * torch.tensor([0.0, 0.0, 0.25, 0.5, -1.0, -2.0])  # value-major, octaves pi and 2 pi
+    torch.testing.assert_close(out, torch.cat([x, angles.sin()[None], angles.cos()[None]], -1))
+    assert FourierFeatures(2).out_dim(3) == out.shape[-1] == 15
+    for bad in (-1, 13, 2.5):
+        with pytest.raises(ValueError, match="lowdim_fourier_bands"):
+            PolicyConfig(obs="lowdim", lowdim_fourier_bands=bad)
+
+
 def test_hand_relative_rot6d_lowdim_trains_and_the_online_policy_builds_the_same_features(tiny_dataset,
                                                                                           tiny_vae_checkpoints, tmp_path):
     from fmvla.policy.runtime import load_policy
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "obs.hand_relative=true",
-                        "obs.rotation=rot6d", "obs.rot6d_scale=fitted", "trainer.max_steps=2", "data.steps_per_epoch=2")
+                        "obs.rotation=rot6d", "obs.rot6d_scale=fitted", "model.policy.lowdim_fourier_bands=3",
+                        "trainer.max_steps=2", "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert policy.window["lowdim_hand_relative"] is True and policy.window["lowdim_rotation"] == "rot6d"
     assert policy.window["rot6d_scale"] == "fitted"
@@ -536,6 +551,8 @@ def test_hand_relative_rot6d_lowdim_trains_and_the_online_policy_builds_the_same
         objects = f["data/demo_0/obs/object_state"].shape[1] // 7
     # [pos, 6D rotation] per object and hand, + each object's offset from both hands
     assert policy.cfg.lowdim_dim == 9 * objects + 18 + 6 * objects
+    # the token reads each value and its sines and cosines at 3 octaves
+    assert policy.cfg.lowdim_fourier_bands == 3 and policy.model.lowdim_proj.in_features == 7 * policy.cfg.lowdim_dim
     item_at = _training_items(policy, tiny_dataset[0])
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):
         policy.observe(obs)
