@@ -7,7 +7,8 @@ hand_relative: false
 # how orientations enter the observation: quat (the env's quaternions) | rot6d (two rotation-matrix columns).
 # The hands' quaternions flip sign many times an episode (q and -q are one rotation; robosuite keeps w >= 0
 # and a gripper pointing down has w near 0): rot6d has no such jumps,
-# but it lost the wipe grasp where quat kept it. See experiments/README.md ("Wipe and cups")
+# and on cups it made the policy lift; on wipe single runs differ by no more than two training seeds of quat do.
+# See experiments/README.md ("Wipe and cups", "What rot6d loses on wipe")
 rotation: quat
 # rot6d's normalising range: unit (the entries' bound, [-1, 1]) | fitted (their 1-99% range, at least 0.05 wide)
 rot6d_scale: unit
