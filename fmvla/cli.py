@@ -46,6 +46,7 @@ SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu"
 
 
 def _serve(args) -> None:
+    from fmvla.policy.runtime import check_temperature
     from fmvla.serve.server import serve
 
     opts = dict(SERVE_KEYS)
@@ -62,10 +63,7 @@ def _serve(args) -> None:
         ensemble = None if opts["temporal_ensemble"] == "null" else float(opts["temporal_ensemble"])
     except ValueError:
         raise ValueError(f"serve: temporal_ensemble={opts['temporal_ensemble']!r}: expected null or a number") from None
-    try:
-        temperature = float(opts["sample_temperature"])
-    except ValueError:
-        raise ValueError(f"serve: sample_temperature={opts['sample_temperature']!r}: expected a number") from None
+    temperature = check_temperature(opts["sample_temperature"])
     print(f"serving {opts['ckpt']} on ws://{opts['host']}:{opts['port']} (health: /healthz); Ctrl-C stops", flush=True)
     try:
         serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"],

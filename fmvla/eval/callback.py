@@ -15,6 +15,8 @@ import lightning as L
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import WandbLogger
 
+from fmvla.policy.runtime import check_temperature
+
 
 class EvaluationCallback(Callback):
     def __init__(self, every_n_steps: int, trials: dict | None = None, execute_steps: int = 10, workers: int = 2,
@@ -27,7 +29,7 @@ class EvaluationCallback(Callback):
         self.settings = {"trials": dict(trials) if trials is not None else None, "execute_steps": int(execute_steps),
                          "workers": int(workers), "videos": int(videos), "max_episode_s": max_episode_s,
                          "device": device, "compile": compile, "temporal_ensemble": temporal_ensemble,
-                         "sample_temperature": float(sample_temperature)}
+                         "sample_temperature": check_temperature(sample_temperature)}
         self._last_step = -1
         self.last_metrics: dict | None = None
         self.last_out_dir: Path | None = None

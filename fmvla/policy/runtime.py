@@ -267,8 +267,8 @@ def check_temperature(value) -> float:
     except (TypeError, ValueError):
         t = float("nan")
     if not (math.isfinite(t) and t >= 0):
-        raise ValueError(f"sample_temperature={value!r}: expected a finite number >= 0 (1: the trained noise, "
-                         "0: deterministic chunks)")
+        raise ValueError(f"sample_temperature={value!r}: expected a number, finite and >= 0 (1: the trained "
+                         "noise, 0: deterministic chunks)")
     return t
 
 
