@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from fmvla.config import compose_config, compose_train_config
+from fmvla.eval.outcomes import compare, load_evaluation
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
@@ -114,6 +115,11 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     assert all(set(r["events"]) == {"click"} and r["steps"] > 0 for r in trials)
     assert all(r["success"] or r["reason"] in ("timeout", "undercount", "overcount") for r in trials)
     assert all(r["detail"] is None for r in trials)  # buttons: the click count says how far a trial got
+    # the trial records are what fmvla.eval.outcomes reads to compare arms of runs
+    (arm,), seeds = compare({"pi05": [load_evaluation(out)]})
+    assert seeds == [1_000_000, 1_000_001] and arm.trials == 2
+    assert arm.counts["success"] == metrics["successes"]
+    assert arm.counts["click >= 1"] == metrics["events_reached"].get("click", 0)
     first, second = trials
     assert (out / first["video"]).stat().st_size > 0 and first["video"].endswith(".mp4")
     assert (out / first["wrench_plot"]).stat().st_size > 0
