@@ -1,7 +1,9 @@
 """Roll the policy out during training: `callbacks=eval` (conf/callbacks/eval.yaml).
 
 Every `every_n_steps` training steps the current weights go to a temporary checkpoint, `evaluate`
-rolls it out into <run>/eval_step<N>/, and `eval/success_rate` is logged: into the callback metrics
+rolls it out into <run>/eval_step<N>/ on selection seeds (from fmvla.eval.runner.SELECTION_SEED_START,
+disjoint from the protocol's test seeds, so the trials that report a policy are not the ones that
+picked it), and `eval/success_rate` is logged: into the callback metrics
 (so `ModelCheckpoint(monitor="eval/success_rate", mode="max")` keeps the best policy by success,
 not by loss) and to every logger at that step; a wandb logger also gets the trial table, the videos and
 the wrench plots (fmvla.eval.wandb_log).
@@ -22,14 +24,17 @@ class EvaluationCallback(Callback):
     def __init__(self, every_n_steps: int, trials: dict | None = None, execute_steps: int = 10, workers: int = 2,
                  videos: int = 0, max_episode_s: float | None = None, device: str = "cpu",
                  compile: bool | str = "auto", temporal_ensemble: float | None = None,
-                 sample_temperature: float = 1.0):
+                 sample_temperature: float = 1.0, seed_start: int | None = None):
+        from fmvla.eval.runner import SELECTION_SEED_START
+
         if every_n_steps < 1:
             raise ValueError(f"EvaluationCallback: every_n_steps must be >= 1, got {every_n_steps}")
+        seed_start = SELECTION_SEED_START if seed_start is None else int(seed_start)
         self.every_n_steps = int(every_n_steps)
         self.settings = {"trials": dict(trials) if trials is not None else None, "execute_steps": int(execute_steps),
                          "workers": int(workers), "videos": int(videos), "max_episode_s": max_episode_s,
                          "device": device, "compile": compile, "temporal_ensemble": temporal_ensemble,
-                         "sample_temperature": check_temperature(sample_temperature)}
+                         "sample_temperature": check_temperature(sample_temperature), "seed_start": seed_start}
         self._last_step = -1
         self.last_metrics: dict | None = None
         self.last_out_dir: Path | None = None

@@ -37,6 +37,9 @@ from fmvla.shapes import ACTION_DIM
 from fmvla.utils import atomic_path, exit_on_interrupt, exit_with_parent, write_json_atomic
 
 DEMO_SEED_LIMIT = 1_000_000  # demo seeds count up from 0; evaluation seeds start here unless the data says otherwise
+# in-training evaluations (callbacks=eval) pick the checkpoint: they roll out seeds from here, disjoint from the
+# protocol's test seeds (task eval.seed_start, 1000000 and up), so the reported trials never chose the checkpoint
+SELECTION_SEED_START = 1_500_000
 VIDEO_CAMERA = "head"
 VIDEO_SIZE = 128  # px; lowdim policies render no camera themselves, so videos need not be as small as rgb inputs
 # compile=auto compiles from this many trials per worker: compiling costs about what one or two trials save

@@ -183,6 +183,7 @@ def test_workers_that_cannot_start_stop_the_evaluation_instead_of_failing_trials
 
 # ----------------------------------------------------------------------------- training integration
 def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, tiny_vae_checkpoints, tmp_path):
+    import fmvla.eval.runner as runner
     from fmvla.training import run_training
 
     cfg = stage2_config("fm_vla", tiny_dataset[0], tmp_path, "callbacks=eval", "callbacks.evaluation.every_n_steps=2",
@@ -198,6 +199,8 @@ def test_callback_logs_success_rate_and_checkpoint_keeps_the_best(tiny_dataset, 
     metrics = json.loads((step_dir / "metrics.json").read_text())
     assert (metrics["row"], metrics["memory"], metrics["num_memory_tokens"], metrics["trials"]) == \
         ("fm_vla", "fm_vae", 8, 1)  # the streaming VAE memory ran in the worker
+    # the checkpoint is chosen on selection seeds, not on the protocol's test seeds (1000000 and up)
+    assert [r["seed"] for r in _lines(step_dir / "trials.jsonl")] == [runner.SELECTION_SEED_START]
     assert not list(step_dir.glob("*.ckpt"))  # the temporary checkpoint is gone
     (log,) = (tmp_path / "csv").glob("version_*/metrics.csv")
     with open(log) as fh:
