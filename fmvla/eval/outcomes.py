@@ -10,7 +10,7 @@ on the same trials even when an evaluation was stopped early.
   python -m fmvla.eval.outcomes quat=RUN_A/eval,RUN_B/eval18+RUN_B/eval18b nosw=RUN_C/eval [--task wipe]
 
 Each outcome of a trial is a yes/no: `success`; `<event> >= 1` for each event the env counts; `count = N`
-(the task's memory event reached the target, whatever happened after); and each failure detail the env
+(buttons, wipe: the task's memory event reached the target, whatever happened after); and each failure detail the env
 wrote (e.g. "sponge never grasped"). The p value beside an arm's count is Fisher's one-sided test against
 the first arm, in the direction the counts differ.
 """
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fmvla.eval.stats import fisher_one_sided
-from fmvla.tasks.registry import MEMORY_EVENT
+from fmvla.tasks.registry import MEMORY_EVENT, TARGET_IS_EVENT_COUNT
 
 TRIALS_FILE, METRICS_FILE = "trials.jsonl", "metrics.json"  # fmvla.eval.runner's outputs
 
@@ -73,7 +73,8 @@ def trial_outcomes(record: dict, task: str) -> dict[str, bool]:
     out = {"success": bool(record["success"])}
     for name, count in sorted(events.items()):
         out[f"{name} >= 1"] = int(count) >= 1
-    out["count = N"] = int(events.get(MEMORY_EVENT[task], 0)) == int(record["target"])
+    if task in TARGET_IS_EVENT_COUNT:
+        out["count = N"] = int(events.get(MEMORY_EVENT[task], 0)) == int(record["target"])
     if not record["success"] and record.get("detail"):
         out[str(record["detail"])] = True
     return out
@@ -118,7 +119,7 @@ def compare(arms: dict[str, list[Evaluation]], common_seeds: bool = True) -> tup
         trials = 0
         for e in evals:
             for seed in (seeds if common_seeds else sorted(e.trials)):
-                counts.update(k for k, v in trial_outcomes(e.trials[seed], task).items() if v)
+                counts.update({k: int(v) for k, v in trial_outcomes(e.trials[seed], task).items()})  # zeros keep a column
                 trials += 1
         result.append(Arm(label, trials, counts))
     return result, seeds
@@ -126,7 +127,8 @@ def compare(arms: dict[str, list[Evaluation]], common_seeds: bool = True) -> tup
 
 def format_table(arms: list[Arm]) -> str:
     """A markdown table: an arm per row, an outcome per column, `k/n` with Fisher's p against the first arm."""
-    names = ["success"] + sorted({k for a in arms for k in a.counts} - {"success", "count = N"}) + ["count = N"]
+    seen = {k for a in arms for k in a.counts}
+    names = ["success"] + sorted(seen - {"success", "count = N"}) + ["count = N"] * ("count = N" in seen)
     lines = ["| arm | trials | " + " | ".join(names) + " |", "| --- " * (len(names) + 2) + "|"]
     base = arms[0]
     for arm in arms:

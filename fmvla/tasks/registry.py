@@ -18,6 +18,9 @@ TASKS: dict[str, tuple[str, str]] = {
 
 # The event whose running count is the task's memory: what a policy must remember to act right.
 MEMORY_EVENT: dict[str, str] = {"buttons": "click", "wipe": "round", "cups": "lift"}
+# Tasks whose trial target N is how many memory events to make (presses, rounds); cups' target says which
+# cup hides the block (0 front, 1 back).
+TARGET_IS_EVENT_COUNT = frozenset({"buttons", "wipe"})
 
 
 def _load(ref: str):

@@ -31,6 +31,9 @@ def test_trial_outcomes_name_what_the_trial_reached():
     assert over["count = N"] is False  # past the target is not the count reached
     never = trial_outcomes(_trial(1_000_002, 1, 0, detail="sponge never grasped"), "wipe")
     assert never["sponge never grasped"] and not never["round >= 1"]
+    cups = trial_outcomes({"seed": 1, "target": 1, "success": False, "detail": "no cup lifted",
+                           "events": {"lift": 0, "return": 0}}, "cups")
+    assert cups == {"success": False, "lift >= 1": False, "return >= 1": False, "no cup lifted": True}
 
 
 def test_arms_pool_their_folders_on_the_seeds_every_folder_has(tmp_path):
@@ -45,6 +48,7 @@ def test_arms_pool_their_folders_on_the_seeds_every_folder_has(tmp_path):
     ab, cc = arms
     assert (ab.trials, ab.counts["round >= 1"], ab.counts["sponge never grasped"], ab.counts["count = N"]) == (4, 2, 2, 2)
     assert (cc.trials, cc.counts["sponge never grasped"], cc.counts["round >= 1"]) == (2, 2, 0)
+    assert "count = N" in cc.counts and "success" in cc.counts  # a column even where no trial has it
 
     table = format_table(arms).splitlines()
     assert table[0].startswith("| arm | trials | success |") and table[0].rstrip(" |").endswith("count = N")
