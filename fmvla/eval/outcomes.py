@@ -24,10 +24,9 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+from fmvla.eval.runner import METRICS_FILE, TRIALS_FILE
 from fmvla.eval.stats import fisher_one_sided
 from fmvla.tasks.registry import MEMORY_EVENT, TARGET_IS_EVENT_COUNT
-
-TRIALS_FILE, METRICS_FILE = "trials.jsonl", "metrics.json"  # fmvla.eval.runner's outputs
 
 
 @dataclass(frozen=True)
@@ -126,7 +125,8 @@ def compare(arms: dict[str, list[Evaluation]], common_seeds: bool = True) -> tup
 
 
 def format_table(arms: list[Arm]) -> str:
-    """A markdown table: an arm per row, an outcome per column, `k/n` with Fisher's p against the first arm."""
+    """A markdown table: an arm per row (with its trial count), an outcome per column, each cell the number of
+    trials with it and, after the first arm, Fisher's one-sided p against the first arm."""
     seen = {k for a in arms for k in a.counts}
     names = ["success"] + sorted(seen - {"success", "count = N"}) + ["count = N"] * ("count = N" in seen)
     lines = ["| arm | trials | " + " | ".join(names) + " |", "| --- " * (len(names) + 2) + "|"]
