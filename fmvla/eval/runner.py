@@ -244,6 +244,7 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "detail": None if success else env.failure_detail(),
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
+              "longest_still_s": float(env.longest_still_s),
               "video": None, "wrench_plot": None}
     for key in ("hold_fraction", "latched_fraction"):  # chunk_dual's relative share, hold_latch_mm's latched one
         value = getattr(state["policy"], key, None)
@@ -483,7 +484,7 @@ def append_jsonl(path: Path, record: dict) -> None:
 
 def _failed_record(job: dict, reason: str, wall_s: float) -> dict:
     return {**_job_fields(job), "success": False, "reason": reason, "detail": None, "events": {}, "duration_s": 0.0,
-            "steps": 0, "instruction": None, "video": None, "wrench_plot": None, "wall_s": wall_s}
+            "longest_still_s": 0.0, "steps": 0, "instruction": None, "video": None, "wrench_plot": None, "wall_s": wall_s}
 
 
 # ----------------------------------------------------------------------------- the entry

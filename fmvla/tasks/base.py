@@ -186,6 +186,12 @@ class BimanualWrenchEnv(TwoArmEnv):
         whether the tool was ever picked up); written to the trial record. None: nothing to add."""
         return None
 
+    @property
+    def longest_still_s(self) -> float:
+        """The longest stretch so far (s) that counted towards the still rule (`_update_stillness`): how near
+        a timed-out policy came to the ending, `still_duration_s`."""
+        return self._longest_still_steps / self.control_freq
+
     def event_times(self) -> dict[str, list[float]]:
         """Episode time (s) of every ground-truth event so far, by event name."""
         return {}
@@ -284,6 +290,7 @@ class BimanualWrenchEnv(TwoArmEnv):
         self.sim.forward()
         self._substep = 0
         self._still_steps = 0
+        self._longest_still_steps = 0
         self._still_anchor = self._hand_positions()
         self.peak_force = {arm: 0.0 for arm in ARMS}  # N, the largest force held over the limit's window
         self._last_obs_sample = -1
@@ -377,6 +384,7 @@ class BimanualWrenchEnv(TwoArmEnv):
         open_ = self.gripper_openings()[0] >= self.gripper_open_threshold
         if self._task_started() and open_ and drift <= self.still_radius:
             self._still_steps += 1
+            self._longest_still_steps = max(self._longest_still_steps, self._still_steps)
         else:
             self._still_steps = 0
             self._still_anchor = hands

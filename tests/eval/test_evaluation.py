@@ -23,7 +23,8 @@ SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_ta
           "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble", "hold_latch_mm",
           "sample_temperature",
           "failure_details", "events_reached"}
-TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "steps", "wall_s", "video"}
+TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "longest_still_s", "steps",
+              "wall_s", "video"}
 # the Stage-2 pattern of tests/lit/test_vla_stage2.py, shrunk to seconds (no evaluation after training)
 SMALL = ["+preset=sim", "logger=csv", "data.num_workers=0", "data.batch_size=2", "data.val_batch_size=2",
          "data.val_items=4", "data.prepad_max_frames=30", "evaluation.enabled=false"]
@@ -115,6 +116,7 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     assert all(set(r["events"]) == {"click"} and r["steps"] > 0 for r in trials)
     assert all(r["success"] or r["reason"] in ("timeout", "undercount", "overcount") for r in trials)
     assert all(r["detail"] is None for r in trials)  # buttons: the click count says how far a trial got
+    assert all(0.0 <= r["longest_still_s"] <= r["duration_s"] for r in trials)
     # the trial records are what fmvla.eval.outcomes reads to compare arms of runs
     (arm,), seeds = compare({"pi05": [load_evaluation(out)]})
     assert seeds == [1_000_000, 1_000_001] and arm.trials == 2

@@ -248,6 +248,33 @@ def test_letting_the_sponge_go_outside_the_bowl_after_the_last_round_fails(wipe)
     assert np.linalg.norm(env.sponge_pos()[:2] - env.bowl_center()[:2]) > env.bowl.rim_radius
 
 
+def test_a_missed_ending_after_the_last_round_is_named(wipe):
+    """After the right count, the trial record says which part of the ending did not come: the sponge still
+    in the hand, or a robot that never stood still for the rule's 3 s (and how long it managed)."""
+    env, _, expert_cfg = wipe
+    env.reset(seed=20, target=1)
+    expert = make_expert("wipe", env, expert_rng(20), expert_cfg)
+    release = next(i for i, (name, _) in enumerate(expert.plan) if name == "release")
+    ending = expert.plan[release:]
+    expert.plan[release:] = [("hold", expert._wait(40))]  # keep the sponge after the round
+    while not expert.finished:
+        env.step(expert.act())
+    assert len(env.round_times) == 1 and env.welded and env.outcome is None
+    assert env.failure_detail() == "sponge held after the last round"
+    assert env.longest_still_s == 0.0  # a closed gripper never counts towards the still rule
+    expert.plan += ending[:1] + [(f"bob{i}", expert._goto_relative((0.0, 0.0, 0.02 * (-1) ** i), tol=0.005))
+                                 for i in range(6)]  # let go, then keep moving
+    while not expert.finished:
+        env.step(expert.act())
+    assert not env.welded and env.outcome is None
+    assert env.failure_detail() == "not still after the last round"
+    assert 0.0 < env.longest_still_s < env.still_duration_s
+    done = False
+    while not done:  # holding still ends it, the env's success
+        _, _, done, _ = env.step(expert.act())
+    assert env.outcome == (True, None) and env.longest_still_s >= env.still_duration_s
+
+
 def test_a_closed_empty_gripper_pushing_the_sponge_does_not_pick_it_up(wipe):
     env, _, expert_cfg = wipe
     env.reset(seed=18, target=1)
