@@ -38,3 +38,4 @@ evaluation:  # after training, roll the best checkpoint out with the paper's pro
   compile: auto  # torch.compile the workers' denoising step: true | false | auto (from 4 trials per worker)
   temporal_ensemble: null  # null, or m: each step executes the mean over the chunks predicted for it (eval.yaml)
   sample_temperature: 1.0  # scale of the flow's starting noise (eval.yaml)
+  gripper_temperature: null  # that scale on the gripper channels alone (eval.yaml)

@@ -42,7 +42,7 @@ def _rerender(args) -> None:
 
 
 SERVE_KEYS = {"ckpt": None, "host": "127.0.0.1", "port": "8000", "device": "cpu", "temporal_ensemble": "null",
-              "sample_temperature": "1.0"}
+              "sample_temperature": "1.0", "gripper_temperature": "null"}
 
 
 def _serve(args) -> None:
@@ -64,10 +64,12 @@ def _serve(args) -> None:
     except ValueError:
         raise ValueError(f"serve: temporal_ensemble={opts['temporal_ensemble']!r}: expected null or a number") from None
     temperature = check_temperature(opts["sample_temperature"])
+    gripper = opts["gripper_temperature"]
+    gripper = check_temperature(None if gripper == "null" else gripper, "gripper_temperature", none_ok=True)
     print(f"serving {opts['ckpt']} on ws://{opts['host']}:{opts['port']} (health: /healthz); Ctrl-C stops", flush=True)
     try:
         serve(opts["ckpt"], host=opts["host"], port=int(opts["port"]), device=opts["device"],
-              temporal_ensemble=ensemble, sample_temperature=temperature)
+              temporal_ensemble=ensemble, sample_temperature=temperature, gripper_temperature=gripper)
     except KeyboardInterrupt:
         print("stopped")
 
@@ -134,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="serve a Stage-2 checkpoint over websockets (openpi's wire format)")
     p.add_argument("settings", nargs="+", metavar="key=value", help="ckpt=PATH [port=8000] [host=127.0.0.1] [device=cpu] "
-                   "[temporal_ensemble=null|m] [sample_temperature=1.0]")
+                   "[temporal_ensemble=null|m] [sample_temperature=1.0] [gripper_temperature=null|t]")
     p.set_defaults(func=_serve)
 
     p = sub.add_parser("export-lerobot", help="write a dataset as a LeRobot v3 dataset (runs in .venv-lerobot)")

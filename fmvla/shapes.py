@@ -9,6 +9,7 @@ EEF_POSE_DIM = 14  # per arm [pos(3), quat xyzw(4)] (robosuite's order; MuJoCo b
 POS_SCALE = 0.05  # m of OSC goal displacement per unit of a position action (robosuite OSC_POSE's output range)
 ROT_SCALE = 0.5  # rad per unit of a rotation action
 ACTION_POS_DIMS = (slice(0, 3), slice(7, 10))  # each arm's position part of an action, right arm first
+ACTION_GRIPPER_DIMS = (6, 13)  # each arm's gripper command in an action (and in every goal-chunk row), right arm first
 
 # Per-value names, in the layouts above (LeRobot's `names`, plots, error messages).
 _ARM_ACTION = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")

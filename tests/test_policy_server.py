@@ -86,6 +86,31 @@ def test_sample_temperature_scales_the_starting_noise_in_process_and_behind_a_se
         serve(trained_fm_vla, port=0, sample_temperature=-1.0)
 
 
+def test_gripper_temperature_scales_only_the_grippers_noise(trained_fm_vla, buttons_env_kwargs, serving):
+    from fmvla.shapes import ACTION_GRIPPER_DIMS
+
+    obs = _episode_obs(buttons_env_kwargs, 1)[0]
+    plain = load_policy(trained_fm_vla)
+    mixed = load_policy(trained_fm_vla, sample_temperature=0.0, gripper_temperature=1.0)
+    noise = torch.randn(1, 30, plain.model.target_dim, generator=torch.Generator().manual_seed(3))
+    grippers_only = torch.zeros_like(noise)
+    grippers_only[..., list(ACTION_GRIPPER_DIMS)] = noise[..., list(ACTION_GRIPPER_DIMS)]
+    for p in (plain, mixed):
+        p.reset()
+        p.observe(obs)
+    np.testing.assert_allclose(mixed.predict(obs["instruction"], noise=noise),
+                               plain.predict(obs["instruction"], noise=grippers_only), rtol=0, atol=1e-6)
+    same = load_policy(trained_fm_vla, sample_temperature=0.5, gripper_temperature=0.5)
+    same.reset()
+    same.observe(obs)
+    np.testing.assert_allclose(same.predict(obs["instruction"], noise=noise),
+                               plain.predict(obs["instruction"], noise=0.5 * noise), rtol=0, atol=1e-6)
+    with serving(trained_fm_vla, sample_temperature=0.0, gripper_temperature=1.0) as s:
+        _check_replies_equal_local(RemotePolicy(s["url"], seed=5), mixed, _episode_obs(buttons_env_kwargs, 12))
+    with pytest.raises(ValueError, match="gripper_temperature=-1"):
+        load_policy(trained_fm_vla, gripper_temperature=-1)
+
+
 def _check_replies_equal_local(remote, local, obs):
     local.reset()
     for t, o in enumerate(obs):
@@ -162,6 +187,7 @@ def test_the_round_trip_benchmark_times_both_paths(trained_fm_vla, capsys):
     (["serve", "ckpt=x.ckpt", "port=eighty"], "port='eighty': expected an integer"),
     (["serve", "ckpt=x.ckpt", "temporal_ensemble=some"], "temporal_ensemble='some': expected null or a number"),
     (["serve", "ckpt=x.ckpt", "sample_temperature=hot"], "sample_temperature='hot': expected a number"),
+    (["serve", "ckpt=x.ckpt", "gripper_temperature=cold"], "gripper_temperature='cold': expected a number"),
     (["serve", "ckpt=x.ckpt", "colour=red"], "expected key=value with key one of"),
 ])
 def test_the_serve_command_names_a_bad_setting(args, message, capsys):

@@ -21,7 +21,8 @@ def evaluation_settings(cfg: DictConfig) -> dict:
             "videos": int(ev.get("videos", 3)), "max_episode_s": ev.get("max_episode_s"),
             "device": str(ev.get("device", "cpu")), "compile": ev.get("compile", "auto"),
             "temporal_ensemble": ev.get("temporal_ensemble"),
-            "sample_temperature": ev.get("sample_temperature", 1.0)}
+            "sample_temperature": ev.get("sample_temperature", 1.0),
+            "gripper_temperature": ev.get("gripper_temperature")}
 
 
 def evaluate_run(cfg: DictConfig, result: dict) -> dict | None:

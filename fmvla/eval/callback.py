@@ -24,7 +24,8 @@ class EvaluationCallback(Callback):
     def __init__(self, every_n_steps: int, trials: dict | None = None, execute_steps: int = 10, workers: int = 2,
                  videos: int = 0, max_episode_s: float | None = None, device: str = "cpu",
                  compile: bool | str = "auto", temporal_ensemble: float | None = None,
-                 sample_temperature: float = 1.0, seed_start: int | None = None):
+                 sample_temperature: float = 1.0, gripper_temperature: float | None = None,
+                 seed_start: int | None = None):
         from fmvla.eval.runner import SELECTION_SEED_START
 
         if every_n_steps < 1:
@@ -34,7 +35,10 @@ class EvaluationCallback(Callback):
         self.settings = {"trials": dict(trials) if trials is not None else None, "execute_steps": int(execute_steps),
                          "workers": int(workers), "videos": int(videos), "max_episode_s": max_episode_s,
                          "device": device, "compile": compile, "temporal_ensemble": temporal_ensemble,
-                         "sample_temperature": check_temperature(sample_temperature), "seed_start": seed_start}
+                         "sample_temperature": check_temperature(sample_temperature),
+                         "gripper_temperature": check_temperature(gripper_temperature, "gripper_temperature",
+                                                                  none_ok=True),
+                         "seed_start": seed_start}
         self._last_step = -1
         self.last_metrics: dict | None = None
         self.last_out_dir: Path | None = None

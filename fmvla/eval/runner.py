@@ -221,7 +221,7 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
         from fmvla.policy.runtime import load_policy
 
         policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"), settings.get("hold_latch_mm"),
-                             settings.get("sample_temperature", 1.0))
+                             settings.get("sample_temperature", 1.0), settings.get("gripper_temperature"))
         if settings.get("compile"):
             policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
@@ -448,7 +448,8 @@ def _rate_entry(metric: SuccessRate) -> dict:
 
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
               execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None,
-              hold_latch_mm: float | None = None, sample_temperature: float = 1.0) -> dict:
+              hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
+              gripper_temperature: float | None = None) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -471,7 +472,7 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
             "temporal_ensemble": temporal_ensemble, "hold_latch_mm": hold_latch_mm,
-            "sample_temperature": float(sample_temperature)}
+            "sample_temperature": float(sample_temperature), "gripper_temperature": gripper_temperature}
 
 
 # ----------------------------------------------------------------------------- files
@@ -522,21 +523,25 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
              execute_steps: int = 10, workers: int = 2, videos: int = 3, max_episode_s: float | None = None,
              device: str = "cpu", progress: bool = True, policy_server: str | None = None,
              compile: bool | str = "auto", temporal_ensemble: float | None = None,
-             hold_latch_mm: float | None = None, sample_temperature: float = 1.0) -> dict:
+             hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
+             gripper_temperature: float | None = None) -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
     `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
     `compile` (true | false | auto): run the denoising step through torch.compile in the workers.
     `temporal_ensemble` (null | m): execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble).
     `hold_latch_mm` (null | mm; goal-chunk policies): a chunk whose goals move less than this starts at the last
     commanded goal (fmvla.policy.runtime.Policy).
-    `sample_temperature` (>= 0): the scale of the flow's starting noise (1: as trained, 0: deterministic chunks)."""
+    `sample_temperature` (>= 0): the scale of the flow's starting noise (1: as trained, 0: deterministic chunks);
+    `gripper_temperature` (null | >= 0): that scale on the gripper channels alone (null: sample_temperature)."""
     from fmvla.policy.runtime import check_temperature
 
     checkpoint = Path(checkpoint).resolve()
     sample_temperature = check_temperature(sample_temperature)
-    if sample_temperature != 1.0 and policy_server:
-        raise ValueError("sample_temperature with policy_server: the server samples the chunks; start it with "
-                         f"`fmvla serve ckpt=... sample_temperature={sample_temperature}` and leave it 1 here")
+    gripper_temperature = check_temperature(gripper_temperature, "gripper_temperature", none_ok=True)
+    if (sample_temperature != 1.0 or gripper_temperature is not None) and policy_server:
+        raise ValueError("sample_temperature / gripper_temperature with policy_server: the server samples the "
+                         "chunks; start it with `fmvla serve ckpt=... sample_temperature=... gripper_temperature=...` "
+                         "and leave them 1 / null here")
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
     seed_start = int(seed_start if seed_start is not None else facts["protocol"].get("seed_start", DEMO_SEED_LIMIT))
@@ -566,14 +571,15 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     (out_dir / METRICS_FILE).unlink(missing_ok=True)
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
                 "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble,
-                "hold_latch_mm": hold_latch_mm, "sample_temperature": sample_temperature}
+                "hold_latch_mm": hold_latch_mm, "sample_temperature": sample_temperature,
+                "gripper_temperature": gripper_temperature}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
                         execute_steps=int(execute_steps), compiled_policy=compiled,
                         temporal_ensemble=temporal_ensemble, hold_latch_mm=hold_latch_mm,
-                        sample_temperature=sample_temperature)
+                        sample_temperature=sample_temperature, gripper_temperature=gripper_temperature)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

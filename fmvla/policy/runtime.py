@@ -41,6 +41,7 @@ from fmvla.modules.history_encoder import CheckpointError, check_history, read_c
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.ensemble import TemporalEnsemble, check_decay
 from fmvla.policy.model import VLAPolicy
+from fmvla.shapes import ACTION_GRIPPER_DIMS
 
 
 class Policy:
@@ -50,13 +51,16 @@ class Policy:
     executed from the last commanded goal (`fmvla.data.action_repr.latched_origin`), so holding still
     keeps one goal.
     `sample_temperature`: the scale of the flow's starting noise at each re-plan (1: the distribution it was
-    trained on; 0: the same chunk for the same history, the flow's path from the noise's mean)."""
+    trained on; 0: the same chunk for the same history, the flow's path from the noise's mean).
+    `gripper_temperature`: that scale on the grippers' channels alone (None: `sample_temperature`), so that
+    the open/close decision can stay sampled while the positions come from the noise's mean."""
 
     def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
                  temporal_ensemble: float | None = None, hold_latch_mm: float | None = None,
-                 sample_temperature: float = 1.0):
+                 sample_temperature: float = 1.0, gripper_temperature: float | None = None):
         self.model = model.to(device).eval()
         self.sample_temperature = check_temperature(sample_temperature)
+        self.gripper_temperature = check_temperature(gripper_temperature, "gripper_temperature", none_ok=True)
         decay = check_decay(temporal_ensemble)
         self._ensemble = TemporalEnsemble(decay) if decay is not None else None
         self.meta, self.device = meta, torch.device(device)
@@ -69,6 +73,7 @@ class Policy:
         self.wrench_freq = float(meta["data_meta"].get("wrench_freq", 100.0))
         # chunk_dual: relative goals below this motion over a chunk (m); settable to try another threshold
         self.dual_hold_m = float(self.window.get("dual_hold_mm", 5.0)) / 1000.0
+        self._noise_scale = noise_scale(self.model.target_dim, self.sample_temperature, self.gripper_temperature)
         self.reset()
 
     # ----------------------------------------------------------------- facts
@@ -196,14 +201,14 @@ class Policy:
         """The next chunk from the buffered history, (H, 14), denormalised: env actions (clipped to the action
         space) for action_repr=delta; for the goal representations, rows that `env_action` converts (for
         chunk_dual, the half `select_dual` picked). `noise`: a standard normal (1, H, target_dim) draw to start
-        the flow from (None: a fresh one), scaled by `sample_temperature`.
+        the flow from (None: a fresh one), scaled by `sample_temperature` (and `gripper_temperature`).
         With temporal ensembling, each row is already the mean over the chunks predicted for its step."""
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
-        if self.sample_temperature != 1.0:  # `noise` is a standard normal draw; the temperature scales it
+        if self._noise_scale is not None:  # `noise` is a standard normal draw; the temperatures scale it
             if noise is None:
                 noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, device=self.device)
-            noise = self.sample_temperature * noise
+            noise = self._noise_scale.to(noise.device) * noise
         normed = self.model.sample_actions(self._batch(instruction), noise=noise)[0]
         actions = denormalize_actions(normed.cpu().numpy().astype(np.float64), self.norms)
         if not is_goal_repr(self.action_repr):
@@ -260,16 +265,26 @@ class Policy:
         return to_env_action(row, self._chunk_start, hand_positions(obs["eef_pose"]))
 
 
-def check_temperature(value) -> float:
-    """The `sample_temperature` setting as a float >= 0, refused otherwise."""
+def check_temperature(value, name: str = "sample_temperature", none_ok: bool = False) -> float | None:
+    """A temperature setting as a float >= 0 (None kept where `none_ok`), refused otherwise."""
+    if value is None and none_ok:
+        return None
     try:
         t = float(value)
     except (TypeError, ValueError):
         t = float("nan")
     if not (math.isfinite(t) and t >= 0):
-        raise ValueError(f"sample_temperature={value!r}: expected a number, finite and >= 0 (1: the trained "
-                         "noise, 0: deterministic chunks)")
+        raise ValueError(f"{name}={value!r}: expected a number, finite and >= 0 (1: the trained "
+                         f"noise, 0: deterministic chunks){' or null' if none_ok else ''}")
     return t
+
+
+def noise_scale(target_dim: int, temperature: float, gripper_temperature: float | None) -> torch.Tensor | None:
+    """Per channel of a chunk row, the scale of the flow's starting noise, (target_dim,); None: all 1 (as trained)."""
+    scale = torch.full((target_dim,), float(temperature))
+    if gripper_temperature is not None:
+        scale[list(ACTION_GRIPPER_DIMS)] = float(gripper_temperature)
+    return None if bool((scale == 1.0).all()) else scale
 
 
 def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> float | None:
@@ -291,7 +306,8 @@ def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> floa
 
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None,
-                hold_latch_mm: float | None = None, sample_temperature: float = 1.0) -> Policy:
+                hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
+                gripper_temperature: float | None = None) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -304,4 +320,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_e
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature)
+    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature, gripper_temperature)

@@ -140,18 +140,21 @@ def _health(connection, request):
 
 
 def serve(ckpt, host: str = "127.0.0.1", port: int = 8000, device: str = "cpu", on_start=None,
-          temporal_ensemble: float | None = None, sample_temperature: float = 1.0) -> None:
+          temporal_ensemble: float | None = None, sample_temperature: float = 1.0,
+          gripper_temperature: float | None = None) -> None:
     """Serve `ckpt` until interrupted (or `server.shutdown()`); `on_start(server)` is called once it listens
     (port 0 picks a free port: `server.socket.getsockname()[1]`). `temporal_ensemble` (fmvla.policy.ensemble):
     each reply's rows are the means over the connection's chunks predicted for their steps. `sample_temperature`:
-    the scale of the flow's starting noise (fmvla.policy.runtime.Policy)."""
+    the scale of the flow's starting noise, `gripper_temperature` that on the grippers alone (fmvla.policy.runtime.Policy)."""
     from websockets.sync.server import serve as ws_serve
 
-    base = load_policy(ckpt, device, temporal_ensemble, sample_temperature=sample_temperature)  # checked before listening
+    base = load_policy(ckpt, device, temporal_ensemble, sample_temperature=sample_temperature,
+                       gripper_temperature=gripper_temperature)  # checked before listening
     lock = threading.Lock()  # one forward pass at a time: connections share the weights
 
     def handler(connection):
-        policy = Policy(base.model, base.meta, device, temporal_ensemble, sample_temperature=sample_temperature)
+        policy = Policy(base.model, base.meta, device, temporal_ensemble, sample_temperature=sample_temperature,
+                        gripper_temperature=gripper_temperature)
         connection.send(wire.pack(metadata(policy)))
         for message in connection:
             try:

@@ -21,7 +21,7 @@ from fmvla.eval.outcomes import compare, load_evaluation
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
           "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble", "hold_latch_mm",
-          "sample_temperature",
+          "sample_temperature", "gripper_temperature",
           "failure_details", "events_reached"}
 TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "longest_still_s", "steps",
               "wall_s", "video"}
@@ -232,6 +232,7 @@ def test_evaluate_run_follows_the_evaluation_block(tmp_path, monkeypatch):
     assert ckpt == "last.ckpt" and kw["out_dir"] == tmp_path / "eval"
     assert kw["trials"] == {2: 3} and kw["videos"] == 0 and kw["execute_steps"] == 10
     assert kw["temporal_ensemble"] is None and kw["sample_temperature"] == 1.0  # off unless asked for
+    assert kw["gripper_temperature"] is None
     cfg.evaluation.enabled = False
     assert evaluate_run(cfg, result) is None and len(calls) == 1
 

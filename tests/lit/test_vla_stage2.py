@@ -616,13 +616,14 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
     if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
         return
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=2,
-                       progress=False, temporal_ensemble=0.01, sample_temperature=0.0)
+                       progress=False, temporal_ensemble=0.01, sample_temperature=0.0, gripper_temperature=1.0)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
                                               for r in metrics["failure_reasons"])
     assert metrics["temporal_ensemble"] == 0.01 and metrics["sample_temperature"] == 0.0
-    with pytest.raises(ValueError, match="the server samples the chunks"):
-        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1",
-                 sample_temperature=0.5)
+    assert metrics["gripper_temperature"] == 1.0
+    for temperatures in ({"sample_temperature": 0.5}, {"gripper_temperature": 1.0}):
+        with pytest.raises(ValueError, match="the server samples the chunks"):
+            evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1", **temperatures)
     with pytest.raises(ValueError, match="the server ensembles"):
         evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1",
                  temporal_ensemble=0.01)
