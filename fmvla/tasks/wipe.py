@@ -299,7 +299,8 @@ class WipeEnv(BimanualWrenchEnv):
             return "sponge never grasped"
         if self.dropped:
             return "sponge let go outside the bowl"
-        if len(self.round_times) == self.target:  # the count was right: the ending is what did not come
+        succeeded = self.outcome is not None and self.outcome[0]
+        if len(self.round_times) == self.target and not succeeded:  # the count was right, the ending did not come
             return "sponge held after the last round" if self.welded else "not still after the last round"
         return None
 

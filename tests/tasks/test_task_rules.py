@@ -273,6 +273,7 @@ def test_a_missed_ending_after_the_last_round_is_named(wipe):
     while not done:  # holding still ends it, the env's success
         _, _, done, _ = env.step(expert.act())
     assert env.outcome == (True, None) and env.longest_still_s >= env.still_duration_s
+    assert env.failure_detail() is None  # a success has nothing to add
 
 
 def test_a_closed_empty_gripper_pushing_the_sponge_does_not_pick_it_up(wipe):
