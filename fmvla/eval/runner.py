@@ -221,7 +221,8 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
         from fmvla.policy.runtime import load_policy
 
         policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"), settings.get("hold_latch_mm"),
-                             settings.get("sample_temperature", 1.0), settings.get("gripper_temperature"))
+                             settings.get("sample_temperature", 1.0), settings.get("gripper_temperature"),
+                             settings.get("gripper_hold_s"))
         if settings.get("compile"):
             policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
@@ -246,7 +247,8 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "longest_still_s": float(env.longest_still_s),
               "video": None, "wrench_plot": None}
-    for key in ("hold_fraction", "latched_fraction"):  # chunk_dual's relative share, hold_latch_mm's latched one
+    # chunk_dual's relative share, hold_latch_mm's latched one, gripper_hold_s's replaced gripper commands
+    for key in ("hold_fraction", "latched_fraction", "gripper_held_fraction"):
         value = getattr(state["policy"], key, None)
         if value is not None:
             record[key] = float(value)
@@ -449,7 +451,7 @@ def _rate_entry(metric: SuccessRate) -> dict:
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
               execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None,
               hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-              gripper_temperature: float | None = None) -> dict:
+              gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -472,7 +474,8 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "mean_episode_s": mean_s if math.isfinite(mean_s) else 0.0,
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
             "temporal_ensemble": temporal_ensemble, "hold_latch_mm": hold_latch_mm,
-            "sample_temperature": float(sample_temperature), "gripper_temperature": gripper_temperature}
+            "sample_temperature": float(sample_temperature), "gripper_temperature": gripper_temperature,
+            "gripper_hold_s": gripper_hold_s}
 
 
 # ----------------------------------------------------------------------------- files
@@ -524,7 +527,7 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
              device: str = "cpu", progress: bool = True, policy_server: str | None = None,
              compile: bool | str = "auto", temporal_ensemble: float | None = None,
              hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-             gripper_temperature: float | None = None) -> dict:
+             gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
     `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
     `compile` (true | false | auto): run the denoising step through torch.compile in the workers.
@@ -532,7 +535,10 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     `hold_latch_mm` (null | mm; goal-chunk policies): a chunk whose goals move less than this starts at the last
     commanded goal (fmvla.policy.runtime.Policy).
     `sample_temperature` (>= 0): the scale of the flow's starting noise (1: as trained, 0: deterministic chunks);
-    `gripper_temperature` (null | >= 0): that scale on the gripper channels alone (null: sample_temperature)."""
+    `gripper_temperature` (null | >= 0): that scale on the gripper channels alone (null: sample_temperature).
+    `gripper_hold_s` (null | s > 0): a gripper keeps an executed change of its open/close command this long
+    (fmvla.policy.gripper_hold)."""
+    from fmvla.policy.gripper_hold import check_gripper_hold
     from fmvla.policy.runtime import check_temperature
 
     checkpoint = Path(checkpoint).resolve()
@@ -542,6 +548,10 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
         raise ValueError("sample_temperature / gripper_temperature with policy_server: the server samples the "
                          "chunks; start it with `fmvla serve ckpt=... sample_temperature=... gripper_temperature=...` "
                          "and leave them 1 / null here")
+    gripper_hold_s = check_gripper_hold(gripper_hold_s)
+    if gripper_hold_s is not None and policy_server:
+        raise ValueError("gripper_hold_s with policy_server: the hold acts on the chunks as they execute here; "
+                         "evaluate gripper_hold_s in process (policy_server=null)")
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
     seed_start = int(seed_start if seed_start is not None else facts["protocol"].get("seed_start", DEMO_SEED_LIMIT))
@@ -572,14 +582,15 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
                 "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble,
                 "hold_latch_mm": hold_latch_mm, "sample_temperature": sample_temperature,
-                "gripper_temperature": gripper_temperature}
+                "gripper_temperature": gripper_temperature, "gripper_hold_s": gripper_hold_s}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
                         checkpoint=str(checkpoint), num_memory_tokens=facts["num_memory_tokens"],
                         execute_steps=int(execute_steps), compiled_policy=compiled,
                         temporal_ensemble=temporal_ensemble, hold_latch_mm=hold_latch_mm,
-                        sample_temperature=sample_temperature, gripper_temperature=gripper_temperature)
+                        sample_temperature=sample_temperature, gripper_temperature=gripper_temperature,
+                        gripper_hold_s=gripper_hold_s)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

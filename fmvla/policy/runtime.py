@@ -40,6 +40,7 @@ from fmvla.data.vla_dataset import (
 from fmvla.modules.history_encoder import CheckpointError, check_history, read_checkpoint
 from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.ensemble import TemporalEnsemble, check_decay
+from fmvla.policy.gripper_hold import GripperHold, check_gripper_hold
 from fmvla.policy.model import VLAPolicy
 from fmvla.shapes import ACTION_GRIPPER_DIMS
 
@@ -53,11 +54,14 @@ class Policy:
     `sample_temperature`: the scale of the flow's starting noise at each re-plan (1: the distribution it was
     trained on; 0: the same chunk for the same history, the flow's path from the noise's mean).
     `gripper_temperature`: that scale on the grippers' channels alone (None: `sample_temperature`), so that
-    the open/close decision can stay sampled while the positions come from the noise's mean."""
+    the open/close decision can stay sampled while the positions come from the noise's mean.
+    `gripper_hold_s`: null, or a duration; once a gripper's executed command changes between open and closed,
+    it keeps that command for this long (fmvla.policy.gripper_hold)."""
 
     def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
                  temporal_ensemble: float | None = None, hold_latch_mm: float | None = None,
-                 sample_temperature: float = 1.0, gripper_temperature: float | None = None):
+                 sample_temperature: float = 1.0, gripper_temperature: float | None = None,
+                 gripper_hold_s: float | None = None):
         self.model = model.to(device).eval()
         self.sample_temperature = check_temperature(sample_temperature)
         self.gripper_temperature = check_temperature(gripper_temperature, "gripper_temperature", none_ok=True)
@@ -74,6 +78,9 @@ class Policy:
         # chunk_dual: relative goals below this motion over a chunk (m); settable to try another threshold
         self.dual_hold_m = float(self.window.get("dual_hold_mm", 5.0)) / 1000.0
         self._noise_scale = noise_scale(self.model.target_dim, self.sample_temperature, self.gripper_temperature)
+        self.gripper_hold_s = check_gripper_hold(gripper_hold_s)
+        self._gripper_hold = None if self.gripper_hold_s is None else GripperHold(
+            max(1, round(self.gripper_hold_s * self.control_freq)), ACTION_GRIPPER_DIMS)
         self.reset()
 
     # ----------------------------------------------------------------- facts
@@ -107,6 +114,8 @@ class Policy:
         self._last_chunk: tuple | None = None  # (chunk, origin, steps observed when it was predicted)
         if self._ensemble is not None:
             self._ensemble.reset()
+        if self._gripper_hold is not None:
+            self._gripper_hold.reset()
 
     def observe(self, obs: dict) -> None:
         """Take one control step's observation into the history buffers (call it every step)."""
@@ -202,7 +211,14 @@ class Policy:
         space) for action_repr=delta; for the goal representations, rows that `env_action` converts (for
         chunk_dual, the half `select_dual` picked). `noise`: a standard normal (1, H, target_dim) draw to start
         the flow from (None: a fresh one), scaled by `sample_temperature` (and `gripper_temperature`).
-        With temporal ensembling, each row is already the mean over the chunks predicted for its step."""
+        With temporal ensembling, each row is already the mean over the chunks predicted for its step; with
+        `gripper_hold_s`, the gripper channels are as they will execute."""
+        actions = self._predict_rows(instruction, noise)
+        if self._gripper_hold is None:
+            return actions
+        return self._gripper_hold.apply(actions, self._steps - 1)  # row 0 runs at the step just observed
+
+    def _predict_rows(self, instruction: str, noise: torch.Tensor | None) -> np.ndarray:
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         if self._noise_scale is not None:  # `noise` is a standard normal draw; the temperatures scale it
@@ -241,6 +257,11 @@ class Policy:
         chunk, origin, at = self._last_chunk
         row = min(max(self._steps - at - 1, 0), len(chunk) - 1)
         return origin + row_positions(chunk[row])
+
+    @property
+    def gripper_held_fraction(self) -> float | None:
+        """gripper_hold_s: the share of this episode's executed gripper commands the hold replaced."""
+        return None if self._gripper_hold is None else self._gripper_hold.replaced_fraction
 
     @property
     def latched_fraction(self) -> float | None:
@@ -307,7 +328,7 @@ def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> floa
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None,
                 hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-                gripper_temperature: float | None = None) -> Policy:
+                gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -320,4 +341,5 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_e
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature, gripper_temperature)
+    return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature, gripper_temperature,
+                  gripper_hold_s)

@@ -612,6 +612,7 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
         policy.observe(obs)
     _check_ensembled_goal_chunks(ckpt, env, policy)
     _check_hold_latch(ckpt, env)
+    _check_gripper_hold(ckpt, env)
     env.close()
     if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
         return
@@ -676,15 +677,65 @@ def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold
         np.testing.assert_allclose(remote.env_action(got[0], obs), local.env_action(want[0], obs), rtol=0, atol=1e-6)
     env.close()
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=1,
-                       execute_steps=3, progress=False, hold_latch_mm=5.0)
+                       execute_steps=3, progress=False, hold_latch_mm=5.0, gripper_hold_s=0.5)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
                                               for r in metrics["failure_reasons"])
-    assert metrics["hold_latch_mm"] == 5.0
+    assert metrics["hold_latch_mm"] == 5.0 and metrics["gripper_hold_s"] == 0.5
     record = json.loads((tmp_path / "eval" / "trials.jsonl").read_text().splitlines()[0])
     assert 0.0 <= record["hold_fraction"] <= 1.0 and 0.0 <= record["latched_fraction"] <= 1.0
+    assert 0.0 <= record["gripper_held_fraction"] <= 1.0
+    with pytest.raises(ValueError, match="gripper_hold_s with policy_server"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, execute_steps=3, policy_server="ws://127.0.0.1:1",
+                 gripper_hold_s=0.5)
+    with pytest.raises(ValueError, match="gripper_hold_s='soon'"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, gripper_hold_s="soon")
     with pytest.raises(ValueError, match="hold_latch_mm with policy_server"):
         evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, execute_steps=3, policy_server="ws://127.0.0.1:1",
                  hold_latch_mm=5.0)
+
+
+def _check_gripper_hold(ckpt, env):
+    """gripper_hold_s: each chunk is the plain policy's from the same noise, but a gripper whose executed command
+    changed keeps it over the hold: with a hold longer than the episode, each gripper's executed command changes
+    sign at most once (the first command is no change); with a hold of one step the chunks are the plain ones."""
+    from fmvla.policy.runtime import load_policy
+    from fmvla.shapes import ACTION_GRIPPER_DIMS
+
+    grippers = list(ACTION_GRIPPER_DIMS)
+    for hold_s, forever in ((1e3, True), (1e-6, False)):
+        plain, held = load_policy(ckpt), load_policy(ckpt, gripper_hold_s=hold_s)
+        obs = env.reset(seed=321)
+        plain.reset()
+        held.reset()
+        executed, planned = [], []  # the gripper commands of the rows that ran, held and plain
+        for plan in range(4):
+            noise = torch.randn(1, plain.cfg.horizon, plain.model.target_dim,
+                                generator=torch.Generator().manual_seed(plan))
+            plain.observe(obs)
+            held.observe(obs)
+            want, got = plain.predict(obs["instruction"], noise=noise), held.predict(obs["instruction"], noise=noise)
+            np.testing.assert_array_equal(np.delete(got, grippers, 1), np.delete(want, grippers, 1))
+            agrees = np.sign(want[:, grippers]) == np.sign(got[:, grippers])  # those rows keep their own command
+            np.testing.assert_array_equal(got[:, grippers][agrees], want[:, grippers][agrees])
+            if not forever:
+                np.testing.assert_array_equal(got, want)
+            executed.append(got[:3, grippers])
+            planned.append(want[:3, grippers])
+            for k in range(3):
+                obs, *_ = env.step(held.env_action(got[k], obs))
+                if k < 2:
+                    plain.observe(obs)
+                    held.observe(obs)
+        changes = lambda rows: (np.diff(np.sign(np.concatenate(rows)), axis=0) != 0).sum(0)  # noqa: E731
+        assert changes(planned).max() > 1  # the plain policy's rows flip a gripper more than once: work to do
+        if forever:
+            assert changes(executed).max() <= 1
+            assert 0.0 < held.gripper_held_fraction <= 1.0
+        else:
+            assert held.gripper_held_fraction == 0.0
+    assert load_policy(ckpt).gripper_held_fraction is None
+    with pytest.raises(ValueError, match="gripper_hold_s=-1"):
+        load_policy(ckpt, gripper_hold_s=-1)
 
 
 def _check_hold_latch(ckpt, env):
