@@ -42,15 +42,14 @@ class GripperHold:
 
     def reset(self) -> None:
         n = len(self.dims)
-        # per gripper: executed sign (0: nothing executed yet), the step it took that sign, the command then
-        self._start = (np.zeros(n), np.full(n, -10**9), np.zeros(n))
-        self._plan: tuple[int, list] | None = None  # (first step of the latest chunk, state before each row + after)
+        # per gripper: executed sign (0: nothing executed yet), the step it took that sign, the command then, and
+        # the rows the hold replaced; a plan of no rows stands for the episode's start
+        start = (np.zeros(n), np.full(n, -10**9), np.zeros(n), np.zeros(n, int))
+        self._plan: tuple[int, list] = (0, [start])  # (first step of the latest chunk, state before each row + after)
         self._replaced = self._rows = 0  # gripper commands the hold replaced / gripper commands, of the rows that ran
 
     def _state_at(self, step: int):
         """The state after the latest chunk's rows that ran before `step` (all of it if it ran out)."""
-        if self._plan is None:
-            return tuple(a.copy() for a in self._start)
         first, states = self._plan
         ran = min(max(step - first, 0), len(states) - 1)
         self._replaced += int(states[ran][3].sum())
