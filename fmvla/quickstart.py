@@ -77,15 +77,13 @@ class Budget:
         return dataclasses.replace(self, name=f"{self.name}-custom", expected_s=expected, **sizes)
 
 
-# FULL: the paper's 350 buttons demos, a 3500-step VAE, then 10000 Stage-2 steps with the windows near a click
-# drawn 3x as often: two pairs at two training seeds kept FM-VLA above pi0.5 (14/36 vs 4/36, 15/36 vs 7/36);
-# 16000 uniform steps did too (13/36 vs 4/36) but ~8 min slower, and 10000 uniform steps did not (6/36 vs 7/36)
-# (experiments/README.md, "Quickstart end to end"). Its times are the 10000-step x3 fresh-clone run's, job by job
-# on 2 cores (57.8 min with the install), which a run rescales by its own pace (Pace); QUICK's are session 16's
-# candidate-A rates
-FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=10000, trials_per_target=12, latent_draws=4,
-              near_event_weight=3.0,
-              expected_s=(("demonstrations", 1170.0), ("force_vae", 600.0), ("pi05", 1530.0), ("fm_vla", 1530.0),
+# FULL: the paper's 350 buttons demos, a 3500-step VAE and 16000 Stage-2 steps, where FM-VLA led pi0.5 16/36
+# to 3/36 (experiments/README.md, "350 demos"); with 150 demos it led by only 4-10 trials of 36, and with a
+# 2500-step VAE and 10000 steps FM-VLA's validation loss was still falling and it scored 6/36 against 7/36.
+# Its times are its timed fresh-clone run's, job by job on 2 cores (53.4 min with the install; FM-VLA 13/36
+# vs pi0.5 4/36), which a run rescales by its own pace (Pace); QUICK's are session 16's candidate-A rates
+FULL = Budget("full", demos=350, vae_steps=3500, policy_steps=16000, trials_per_target=12, latent_draws=4,
+              expected_s=(("demonstrations", 780.0), ("force_vae", 540.0), ("pi05", 1650.0), ("fm_vla", 1740.0),
                           ("tables", 30.0)))
 QUICK = Budget("quick", demos=100, vae_steps=1500, policy_steps=3000, trials_per_target=6,
                expected_s=(("demonstrations", 330.0), ("force_vae", 245.0), ("pi05", 460.0), ("fm_vla", 620.0),

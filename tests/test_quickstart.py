@@ -3,7 +3,6 @@ evaluation -> report; a re-run continues from the finished stages; a failing sta
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import pytest
@@ -94,31 +93,27 @@ def test_near_event_sampling_and_the_seed_reach_both_rows_and_compose(tmp_path):
 
     from fmvla.quickstart import FULL, REPO_ROOT, Budget, StageFailed, check_budget, stages
 
-    repeat = FULL.resized(near_event_weight=2.0, seed=1)
+    repeat = FULL.resized(near_event_weight=3.0, seed=1)
     assert repeat.name == "full-custom" and repeat.expected_s == FULL.expected_s  # neither changes the work
     jobs = {j.key: j for stage in stages(tmp_path / "qs", repeat) for j in stage.jobs()}
     for row in ("pi05", "fm_vla"):
         argv = jobs[row].argv()
-        assert "seed=1" in argv and "data.near_event_weight=2.0" in argv
+        assert "seed=1" in argv and "data.near_event_weight=3.0" in argv
         overrides = argv[argv.index("train.py") + 1:]
         with initialize_config_dir(str(REPO_ROOT / "conf"), version_base=None):
             cfg = compose("train", overrides=overrides)
-        assert cfg.seed == 1 and cfg.data.near_event_weight == 2.0
+        assert cfg.seed == 1 and cfg.data.near_event_weight == 3.0
 
-    # a folder whose budget.json predates these fields ran their defaults (uniform windows, seed 0): it is a
-    # uniform budget's, not FULL's near-event one
-    uniform = dataclasses.replace(FULL, near_event_weight=1.0)
+    # a folder whose budget.json predates these fields ran their defaults: it is FULL's, not another budget's
     out = tmp_path / "old"
-    check_budget(out, uniform)
+    check_budget(out, FULL)
     held = json.loads((out / "budget.json").read_text())
     for key in ("near_event_weight", "seed"):
         assert held.pop(key) == getattr(Budget, key)
     (out / "budget.json").write_text(json.dumps(held))
-    check_budget(out, uniform)
+    check_budget(out, FULL)
     with pytest.raises(StageFailed, match="holds a quickstart run of budget 'full'"):
-        check_budget(out, FULL)  # a near-event budget must not reuse a uniform run's folder
-    with pytest.raises(StageFailed, match="holds a quickstart run of budget 'full'"):
-        check_budget(out, repeat)
+        check_budget(out, repeat)  # a near-event budget must not reuse a uniform run's folder
 
 
 def test_the_pace_of_finished_jobs_scales_the_expected_time_of_later_ones(tmp_path, capsys):
