@@ -80,11 +80,24 @@ class CupsExpert(PhaseExpert):
         self.hover = self._hover_over(0)
         self.right = HandTarget(hand_pos(env, "right"), FINGERS_X, GRIP_OPEN, self._speed("transit_speed"))
         self.left = HandTarget(self.left_home.copy(), FINGERS_Y, GRIP_OPEN, self._speed("transit_speed"))
+        return self._plan_for(env.target)
+
+    def possible_phases(self) -> list[str]:
+        """The plan branches on the target: list both branches' phases. Building a plan draws durations, so
+        the listing draws from a throwaway stream and this episode's own draws stay as they were."""
+        own_rng, self.rng = self.rng, np.random.default_rng(0)
+        try:
+            return [name for target in range(2) for name, _ in self._plan_for(target)]
+        finally:
+            self.rng = own_rng
+
+    def _plan_for(self, target: int) -> list:
+        cfg = self.cfg
         plan = [("start", self._wait(self.seconds(*cfg.start_delay_s))),
                 ("to_hover", self._move_right(self.hover, "transit_speed")),
                 ("dwell_0", self._wait(self.seconds(*cfg.hover_dwell_s)))]
         plan += self._lift_aside(0, "front")
-        if env.target == 0:
+        if target == 0:
             return plan + self._pick_block() + self._put_back(0, "front", self.hover)
         plan += self._put_back(0, "front", self.hover)
         plan += [("dwell_1", self._wait(self.seconds(*cfg.hover_dwell_s)))]

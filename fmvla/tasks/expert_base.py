@@ -77,6 +77,11 @@ class PhaseExpert:
     def build_plan(self) -> list:
         raise NotImplementedError
 
+    def possible_phases(self) -> list[str]:
+        """Every phase name this expert's config can plan in some episode of its task (a noise config names
+        phases for a whole dataset, whose episodes plan different branches); by default this episode's."""
+        return [name for name, _ in self.plan]
+
     @property
     def phase_name(self) -> str:
         return self.plan[min(self.phase, len(self.plan) - 1)][0]

@@ -88,7 +88,7 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
 
     def start_expert():
         holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
-        noise_config.check_phases([name for name, _ in expert.plan])
+        noise_config.check_phases(expert.possible_phases())
         holder["noise"] = ActionNoise(noise_config, env.control_freq, noise_rng(seed))
 
     def execute(action):

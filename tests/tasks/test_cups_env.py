@@ -193,3 +193,20 @@ def test_hover_looks_the_same_before_and_after_the_front_cup_but_wrench_differs(
         return max(abs(m - rest) for m in medians)
     assert sustained_load(hist0) < 0.6
     assert sustained_load(hist1) > 1.2
+
+
+def test_noise_phases_may_name_either_cups_branch_and_listing_them_draws_nothing(cups_env, cups_kwargs):
+    from fmvla.tasks.demo_noise import ActionNoiseConfig
+
+    cups_env.reset(seed=5, target=0)
+    expert = make_expert("cups", cups_env, expert_rng(5), cups_kwargs[1])
+    own_phases = [name for name, _ in expert.plan]
+    before = expert.rng.bit_generator.state
+    possible = expert.possible_phases()
+    assert expert.rng.bit_generator.state == before  # this episode's draws are unchanged by the listing
+    assert "descend_back" not in own_phases and {"descend_front", "descend_back", "to_back"} <= set(possible)
+    assert set(own_phases) <= set(possible)
+    # a DART config that perturbs both reaches is valid for a front-target episode; a typo still is not
+    ActionNoiseConfig(std=0.3, phases=("to_hover", "descend_front", "to_back", "descend_back")).check_phases(possible)
+    with pytest.raises(ValueError, match="descend_bakc"):
+        ActionNoiseConfig(std=0.3, phases=("descend_bakc",)).check_phases(possible)
