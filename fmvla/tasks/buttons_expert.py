@@ -44,9 +44,9 @@ class ButtonsExpert(PhaseExpert):
     def describe(self) -> dict:
         return {"expert": "buttons", **asdict(self.cfg), "hover": self.hover.tolist(), "presses": self.presses}
 
-    def build_plan(self):
+    def build_plan(self, target: int):
         env, cfg, u = self.env, self.cfg, self.rng.uniform
-        self.presses = env.target if cfg.presses is None else int(cfg.presses)
+        self.presses = target if cfg.presses is None else int(cfg.presses)
         cap_top = env.cap_top().astype(float)
         self.hover = cap_top + (0.0, 0.0, u(*cfg.hover_height))
         self.grip = GRIP_OPEN

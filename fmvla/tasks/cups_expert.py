@@ -71,7 +71,7 @@ class CupsExpert(PhaseExpert):
         return {"expert": "cups", **asdict(self.cfg), "drawn": dict(self.draws), "hover": self.hover.tolist()}
 
     # ------------------------------------------------------------------ plan
-    def build_plan(self):
+    def build_plan(self, target: int):
         env, cfg, u = self.env, self.cfg, self.rng.uniform
         self.draws = {k: float(u(*getattr(cfg, k))) for k in (
             "hover_height", "transit_speed", "carry_speed", "approach_speed", "lift_clearance", "aside_dy",
@@ -80,19 +80,6 @@ class CupsExpert(PhaseExpert):
         self.hover = self._hover_over(0)
         self.right = HandTarget(hand_pos(env, "right"), FINGERS_X, GRIP_OPEN, self._speed("transit_speed"))
         self.left = HandTarget(self.left_home.copy(), FINGERS_Y, GRIP_OPEN, self._speed("transit_speed"))
-        return self._plan_for(env.target)
-
-    def possible_phases(self) -> list[str]:
-        """The plan branches on the target: list both branches' phases. Building a plan draws durations, so
-        the listing draws from a throwaway stream and this episode's own draws stay as they were."""
-        own_rng, self.rng = self.rng, np.random.default_rng(0)
-        try:
-            return [name for target in range(2) for name, _ in self._plan_for(target)]
-        finally:
-            self.rng = own_rng
-
-    def _plan_for(self, target: int) -> list:
-        cfg = self.cfg
         plan = [("start", self._wait(self.seconds(*cfg.start_delay_s))),
                 ("to_hover", self._move_right(self.hover, "transit_speed")),
                 ("dwell_0", self._wait(self.seconds(*cfg.hover_dwell_s)))]

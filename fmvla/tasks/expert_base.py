@@ -72,15 +72,26 @@ class PhaseExpert:
         pose = env.eef_pose()
         self.start_rot = {"right": T.quat2mat(pose[3:7]), "left": T.quat2mat(pose[10:14])}
         self.phase_log: list[tuple[str, float]] = []  # (phase name, episode time it started)
-        self.plan = self.build_plan()
+        self.plan = self.build_plan(env.target)
 
-    def build_plan(self) -> list:
+    def build_plan(self, target: int) -> list:
+        """The episode's phases for instruction `target` (draws its random parameters from self.rng)."""
         raise NotImplementedError
 
     def possible_phases(self) -> list[str]:
-        """Every phase name this expert's config can plan in some episode of its task (a noise config names
-        phases for a whole dataset, whose episodes plan different branches); by default this episode's."""
-        return [name for name, _ in self.plan]
+        """Every phase name a plan of this expert's config has for some target of the task: a noise config
+        names phases for a whole dataset, whose episodes plan different branches or counts. Replanning draws
+        from a throwaway stream, and the expert's state is restored, so this episode stays as it was."""
+        own_state = dict(self.__dict__)
+        try:
+            names = []
+            for target in self.env.targets:
+                self.rng = np.random.default_rng(0)
+                names += [name for name, _ in self.build_plan(target)]
+            return list(dict.fromkeys(names))
+        finally:
+            self.__dict__.clear()
+            self.__dict__.update(own_state)
 
     @property
     def phase_name(self) -> str:

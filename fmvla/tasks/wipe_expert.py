@@ -42,9 +42,9 @@ class WipeExpert(PhaseExpert):
     def describe(self) -> dict:
         return {"expert": "wipe", **asdict(self.cfg), "rounds": self.rounds}
 
-    def build_plan(self):
+    def build_plan(self, target: int):
         env, cfg, u = self.env, self.cfg, self.rng.uniform
-        self.rounds = env.target if cfg.rounds is None else int(cfg.rounds)
+        self.rounds = target if cfg.rounds is None else int(cfg.rounds)
         self.grip = GRIP_OPEN
         self.hold_target = hand_pos(env, "right")
         self.press = u(*cfg.press)

@@ -204,6 +204,7 @@ def test_noise_phases_may_name_either_cups_branch_and_listing_them_draws_nothing
     before = expert.rng.bit_generator.state
     possible = expert.possible_phases()
     assert expert.rng.bit_generator.state == before  # this episode's draws are unchanged by the listing
+    assert [name for name, _ in expert.plan] == own_phases
     assert "descend_back" not in own_phases and {"descend_front", "descend_back", "to_back"} <= set(possible)
     assert set(own_phases) <= set(possible)
     # a DART config that perturbs both reaches is valid for a front-target episode; a typo still is not

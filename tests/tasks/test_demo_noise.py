@@ -93,3 +93,12 @@ def test_noise_limited_to_one_phase_leaves_the_steps_before_it_as_the_clean_demo
     n = min(len(noisy.actions), len(clean.actions))
     assert not np.allclose(noisy.obs["eef_pose"][start:n], clean.obs["eef_pose"][start:n], atol=1e-3)
     assert list(noisy.info["action_noise"]["phases"]) == [second]
+
+
+def test_noise_may_name_a_press_this_episodes_count_lacks(buttons_env, buttons_env_kwargs):
+    # a dataset mixes N = 1..3: naming press_2 must not stop the N = 1 episodes, and they run unperturbed
+    clean = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1)
+    noisy = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1,
+                                  expert_config={"action_noise": {"std": 0.15, "phases": ["press_2"]}})
+    assert "press_2" not in [name for name, _ in clean.info["phases"]]
+    assert np.array_equal(noisy.obs["eef_pose"], clean.obs["eef_pose"])
