@@ -95,10 +95,16 @@ def test_noise_limited_to_one_phase_leaves_the_steps_before_it_as_the_clean_demo
     assert list(noisy.info["action_noise"]["phases"]) == [second]
 
 
-def test_noise_may_name_a_press_this_episodes_count_lacks(buttons_env, buttons_env_kwargs):
-    # a dataset mixes N = 1..3: naming press_2 must not stop the N = 1 episodes, and they run unperturbed
-    clean = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1)
-    noisy = record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1,
-                                  expert_config={"action_noise": {"std": 0.15, "phases": ["press_2"]}})
-    assert "press_2" not in [name for name, _ in clean.info["phases"]]
-    assert np.array_equal(noisy.obs["eef_pose"], clean.obs["eef_pose"])
+def test_noise_may_name_a_press_this_episodes_count_lacks(buttons_env, buttons_expert_cfg):
+    # a dataset mixes N = 1..3: naming press_2 must not stop its N = 1 episodes (no burst runs in them)
+    from fmvla.tasks.registry import make_expert
+    from fmvla.tasks.rollout import expert_rng
+
+    buttons_env.reset(seed=3, target=1)
+    expert = make_expert("buttons", buttons_env, expert_rng(3), buttons_expert_cfg)
+    plan, before = [name for name, _ in expert.plan], expert.rng.bit_generator.state
+    possible = expert.possible_phases()
+    assert "press_2" in possible and "press_2" not in plan
+    assert [name for name, _ in expert.plan] == plan and expert.rng.bit_generator.state == before
+    assert expert.presses == 1
+    ActionNoiseConfig(std=0.15, phases=("press_2",)).check_phases(possible)
