@@ -43,12 +43,13 @@ class ActionNoiseConfig:
             raise ValueError(f"expert.action_noise.arms: unknown arms {sorted(unknown)}; valid: ['left', 'right']")
         return out
 
-    def check_phases(self, plan_phases) -> None:
-        """Refuse phase names the task's expert does not have (a typo would silently mean 'no noise')."""
-        unknown = set(self.phases or ()) - set(plan_phases)
+    def check_phases(self, known_phases) -> None:
+        """Refuse phase names the task's expert does not have (a typo would silently mean 'no noise');
+        `known_phases`: every phase the expert can plan (PhaseExpert.possible_phases)."""
+        unknown = set(self.phases or ()) - set(known_phases)
         if unknown:
             raise ValueError(f"expert.action_noise.phases: unknown phases {sorted(unknown)}; this expert's: "
-                             f"{list(dict.fromkeys(plan_phases))}")
+                             f"{list(known_phases)}")
 
 
 def noise_rng(seed: int) -> np.random.Generator:

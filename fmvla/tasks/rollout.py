@@ -88,7 +88,8 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
 
     def start_expert():
         holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
-        noise_config.check_phases(expert.possible_phases())
+        if noise_config.phases:  # listing every target's phases replans the expert: only when names are given
+            noise_config.check_phases(expert.possible_phases())
         holder["noise"] = ActionNoise(noise_config, env.control_freq, noise_rng(seed))
 
     def execute(action):
