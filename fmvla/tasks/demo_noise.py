@@ -8,13 +8,15 @@ really wanders (white noise at 20 Hz would be filtered out by the OSC), and mean
 stays bounded. It comes in bursts (a fraction `duty` of the time, `burst_s` long on average): between
 them the expert gets back on its path and reaches the tolerances that end its phases, which a
 perturbation that never stops would keep it from. `phases` limits the bursts to some of the expert's
-phases (wipe: the reach, not the strokes, whose contact a burst breaks). Rotations and grippers are never
-perturbed.
+phases (wipe: the reach, not the strokes, whose contact a burst breaks). Several processes may run at once
+(`action_noise` a list of them, e.g. a weak one everywhere plus a strong one on the reaches); they are
+independent and add up. Rotations and grippers are never perturbed.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,14 +35,14 @@ class ActionNoiseConfig:
     phases: tuple[str, ...] | None = None  # the expert phases a burst may run in (None: all)
 
     @classmethod
-    def from_dict(cls, cfg: dict | None) -> ActionNoiseConfig:
-        out = dataclass_from_dict(cls, cfg, "expert.action_noise")
+    def from_dict(cls, cfg: dict | None, where: str = "expert.action_noise") -> ActionNoiseConfig:
+        out = dataclass_from_dict(cls, cfg, where)
         if out.std < 0 or out.corr_s <= 0 or out.burst_s <= 0 or not 0 < out.duty <= 1:
-            raise ValueError(f"expert.action_noise: need std >= 0, corr_s > 0, burst_s > 0 and 0 < duty <= 1; got "
+            raise ValueError(f"{where}: need std >= 0, corr_s > 0, burst_s > 0 and 0 < duty <= 1; got "
                              f"std={out.std}, corr_s={out.corr_s}, burst_s={out.burst_s}, duty={out.duty}")
         unknown = set(out.arms) - {"right", "left"}
         if unknown:
-            raise ValueError(f"expert.action_noise.arms: unknown arms {sorted(unknown)}; valid: ['left', 'right']")
+            raise ValueError(f"{where}.arms: unknown arms {sorted(unknown)}; valid: ['left', 'right']")
         return out
 
     def check_phases(self, known_phases) -> None:
@@ -52,9 +54,20 @@ class ActionNoiseConfig:
                              f"{list(known_phases)}")
 
 
-def noise_rng(seed: int) -> np.random.Generator:
-    """The perturbation's own stream: the expert's draws stay those of the noise-free demo of a seed."""
-    return np.random.default_rng([int(seed), 104729])
+def noise_configs(cfg) -> tuple[ActionNoiseConfig, ...]:
+    """`expert.action_noise` as a tuple of processes: one mapping, a list of them, or nothing."""
+    if cfg is None or isinstance(cfg, Mapping):
+        return (ActionNoiseConfig.from_dict(cfg),)
+    if isinstance(cfg, str) or not isinstance(cfg, Sequence) or not cfg:
+        raise ValueError(f"expert.action_noise must be a mapping of ActionNoiseConfig fields or a non-empty list "
+                         f"of them, got {cfg!r}")
+    return tuple(ActionNoiseConfig.from_dict(c, f"expert.action_noise[{i}]") for i, c in enumerate(cfg))
+
+
+def noise_rng(seed: int, process: int = 0) -> np.random.Generator:
+    """A perturbation's own stream: the expert's draws stay those of the noise-free demo of a seed. Process
+    0 keeps the stream a single process had, so a one-process dataset regenerates unchanged."""
+    return np.random.default_rng([int(seed), 104729] + ([process] if process else []))
 
 
 class ActionNoise:

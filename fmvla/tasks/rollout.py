@@ -9,7 +9,7 @@ import numpy as np
 
 from fmvla.shapes import ARMS
 from fmvla.tasks.base import BimanualWrenchEnv
-from fmvla.tasks.demo_noise import ActionNoise, ActionNoiseConfig, noise_rng
+from fmvla.tasks.demo_noise import ActionNoise, noise_configs, noise_rng
 from fmvla.tasks.episode import Episode
 from fmvla.tasks.registry import make_expert
 
@@ -79,27 +79,34 @@ def record_episode(
 
 def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert_config: dict | None = None,
                           target: int | None = None) -> Episode:
-    """One expert demo. `expert_config["action_noise"]` (an `ActionNoiseConfig` mapping), if given,
-    perturbs what is executed and not what is recorded, until the expert's last phase is done (the
-    episode ends only once the robot stands still); the rest configures the task's expert."""
+    """One expert demo. `expert_config["action_noise"]` (an `ActionNoiseConfig` mapping or a list of
+    them), if given, perturbs what is executed and not what is recorded, until the expert's last phase is
+    done (the episode ends only once the robot stands still); the rest configures the task's expert."""
     expert_config = dict(expert_config or {})
-    noise_config = ActionNoiseConfig.from_dict(expert_config.pop("action_noise", None))
+    processes = noise_configs(expert_config.pop("action_noise", None))
     holder = {}
 
     def start_expert():
         holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
-        if noise_config.phases:  # listing every target's phases replans the expert: only when names are given
-            noise_config.check_phases(expert.possible_phases())
-        holder["noise"] = ActionNoise(noise_config, env.control_freq, noise_rng(seed))
+        if any(c.phases for c in processes):  # listing every target's phases replans the expert
+            known = expert.possible_phases()
+            for config in processes:
+                config.check_phases(known)
+        holder["noises"] = [ActionNoise(config, env.control_freq, noise_rng(seed, i))
+                            for i, config in enumerate(processes)]
 
     def execute(action):
         expert = holder["expert"]
-        return action if expert.finished else holder["noise"].executed(action, expert.phase_name)
+        if not expert.finished:
+            for noise in holder["noises"]:
+                action = noise.executed(action, expert.phase_name)
+        return action
 
     episode = record_episode(env, lambda obs: holder["expert"].act(), task=task, seed=seed, env_kwargs=env_kwargs,
                              target=target, on_reset=start_expert, execute=execute)
     episode.info["expert"] = holder["expert"].describe()
-    if noise_config.std > 0:
-        episode.info["action_noise"] = dataclasses.asdict(noise_config)
+    active = [dataclasses.asdict(c) for c in processes if c.std > 0]
+    if active:
+        episode.info["action_noise"] = active[0] if len(active) == 1 else active
     episode.info["phases"] = holder["expert"].phase_log
     return episode
