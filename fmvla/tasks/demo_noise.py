@@ -45,12 +45,12 @@ class ActionNoiseConfig:
             raise ValueError(f"{where}.arms: unknown arms {sorted(unknown)}; valid: ['left', 'right']")
         return out
 
-    def check_phases(self, known_phases) -> None:
+    def check_phases(self, known_phases, where: str = "expert.action_noise") -> None:
         """Refuse phase names the task's expert does not have (a typo would silently mean 'no noise');
         `known_phases`: every phase the expert can plan (PhaseExpert.possible_phases)."""
         unknown = set(self.phases or ()) - set(known_phases)
         if unknown:
-            raise ValueError(f"expert.action_noise.phases: unknown phases {sorted(unknown)}; this expert's: "
+            raise ValueError(f"{where}.phases: unknown phases {sorted(unknown)}; this expert's: "
                              f"{list(known_phases)}")
 
 

@@ -90,8 +90,8 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
         holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
         if any(c.phases for c in processes):  # listing every target's phases replans the expert
             known = expert.possible_phases()
-            for config in processes:
-                config.check_phases(known)
+            for i, config in enumerate(processes):
+                config.check_phases(known, f"expert.action_noise[{i}]" if len(processes) > 1 else "expert.action_noise")
         holder["noises"] = [ActionNoise(config, env.control_freq, noise_rng(seed, i))
                             for i, config in enumerate(processes)]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmvla.tasks.demo_noise import ActionNoise, ActionNoiseConfig
+from fmvla.tasks.demo_noise import ActionNoise, ActionNoiseConfig, noise_configs
 from fmvla.tasks.rollout import record_expert_episode
 
 
@@ -108,3 +108,38 @@ def test_noise_may_name_a_press_this_episodes_count_lacks(buttons_env, buttons_e
     assert [name for name, _ in expert.plan] == plan and expert.rng.bit_generator.state == before
     assert expert.presses == 1
     ActionNoiseConfig(std=0.15, phases=("press_2",)).check_phases(possible)
+
+
+@pytest.mark.parametrize("bad, where", [([], "non-empty list"), ("std=0.1", "mapping"),
+                                        ([{"std": 0.1}, {"sdt": 0.1}], r"expert.action_noise\[1\]")])
+def test_bad_noise_list_names_the_entry(bad, where):
+    with pytest.raises(ValueError, match=where):
+        noise_configs(bad)
+
+
+def test_noise_processes_add_up_and_the_first_keeps_its_stream(buttons_env, buttons_env_kwargs):
+    # process 0 alone, then with a second process in a later phase: the same episode until that phase
+    # starts (process 0's stream is the single-process one), different after it (the second one adds)
+    kwargs = dict(task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1)
+    clean = record_expert_episode(buttons_env, **kwargs)
+    second, third = clean.info["phases"][1][0], clean.info["phases"][2][0]
+    first_only = {"std": 0.15, "phases": [second]}
+    single = record_expert_episode(buttons_env, **kwargs, expert_config={"action_noise": first_only})
+    with_zero = record_expert_episode(buttons_env, **kwargs, expert_config={"action_noise": [first_only, {"std": 0.0}]})
+    assert np.array_equal(with_zero.obs["eef_pose"], single.obs["eef_pose"])
+    assert with_zero.info["action_noise"] == single.info["action_noise"]  # the idle process is not listed
+    both = record_expert_episode(buttons_env, **kwargs, expert_config={
+        "action_noise": [first_only, {"std": 0.15, "phases": [third]}]})
+    start = int(round(single.info["phases"][2][1] * buttons_env.control_freq))
+    assert start > int(round(single.info["phases"][1][1] * buttons_env.control_freq)) + 5
+    assert np.array_equal(both.obs["eef_pose"][:start], single.obs["eef_pose"][:start])
+    n = min(len(both.actions), len(single.actions))
+    assert not np.allclose(both.obs["eef_pose"][start:n], single.obs["eef_pose"][start:n], atol=1e-3)
+    assert [list(p["phases"]) for p in both.info["action_noise"]] == [[second], [third]]
+
+
+def test_unknown_phase_in_a_noise_list_names_its_entry(buttons_env, buttons_env_kwargs):
+    noise = [{"std": 0.1}, {"std": 0.1, "phases": ["reach_the_moon"]}]
+    with pytest.raises(ValueError, match=r"expert.action_noise\[1\].phases.*reach_the_moon"):
+        record_expert_episode(buttons_env, task="buttons", seed=3, env_kwargs=buttons_env_kwargs,
+                              expert_config={"action_noise": noise}, target=1)
