@@ -6,6 +6,8 @@ PIP := $(VENV)/bin/pip
 TORCH_VERSION ?= 2.13.0
 STAMP := $(VENV)/.fmvla-installed
 LEROBOT_VENV ?= .venv-lerobot
+# pytest-xdist processes for `make test`, one per core (0: all tests in one process)
+TEST_WORKERS ?= 2
 LEROBOT_STAMP := $(LEROBOT_VENV)/.fmvla-installed
 
 # Headless rendering, offline logging, caches inside the checkout.
@@ -42,10 +44,10 @@ $(LEROBOT_STAMP): pyproject.toml requirements-lerobot.txt
 lerobot-env: $(LEROBOT_STAMP) ## create .venv-lerobot: LeRobot's dataset code for `fmvla export-lerobot` / `import-lerobot` (its pins clash with ours)
 
 test: install lerobot-env ## run the whole test suite (real MuJoCo physics, real files, a real server; 362 tests; 12.5-17.7 min of pytest on 2 cores in a fresh-clone CI rehearsal, 22.6-28 min on a ~2x slower machine or beside other jobs)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-fast: install lerobot-env ## the tests not marked slow
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow"
 
 lint: install ## ruff over the code
 	$(VENV)/bin/ruff check fmvla tests experiments generate.py
