@@ -117,12 +117,16 @@ def test_bad_noise_list_names_the_entry(bad, where):
         noise_configs(bad)
 
 
-def test_noise_processes_add_up_and_the_first_keeps_its_stream(buttons_env, buttons_env_kwargs):
+def test_noise_processes_add_up_and_the_first_keeps_its_stream(buttons_env, buttons_env_kwargs, buttons_expert_cfg):
     # process 0 alone, then with a second process in a later phase: the same episode until that phase
     # starts (process 0's stream is the single-process one), different after it (the second one adds)
+    from fmvla.tasks.registry import make_expert
+    from fmvla.tasks.rollout import expert_rng
+
+    buttons_env.reset(seed=3, target=1)
+    plan = [name for name, _ in make_expert("buttons", buttons_env, expert_rng(3), buttons_expert_cfg).plan]
+    second, third = plan[1], plan[2]
     kwargs = dict(task="buttons", seed=3, env_kwargs=buttons_env_kwargs, target=1)
-    clean = record_expert_episode(buttons_env, **kwargs)
-    second, third = clean.info["phases"][1][0], clean.info["phases"][2][0]
     first_only = {"std": 0.15, "phases": [second]}
     single = record_expert_episode(buttons_env, **kwargs, expert_config={"action_noise": first_only})
     with_zero = record_expert_episode(buttons_env, **kwargs, expert_config={"action_noise": [first_only, {"std": 0.0}]})
