@@ -61,7 +61,17 @@ def noise_configs(cfg) -> tuple[ActionNoiseConfig, ...]:
     if isinstance(cfg, str) or not isinstance(cfg, Sequence) or not cfg:
         raise ValueError(f"expert.action_noise must be a mapping of ActionNoiseConfig fields or a non-empty list "
                          f"of them, got {cfg!r}")
-    return tuple(ActionNoiseConfig.from_dict(c, f"expert.action_noise[{i}]") for i, c in enumerate(cfg))
+    return tuple(ActionNoiseConfig.from_dict(c, _where(i, len(cfg))) for i, c in enumerate(cfg))
+
+
+def check_noise_phases(processes, known_phases) -> None:
+    """`ActionNoiseConfig.check_phases` for each process, named as `noise_configs` names them."""
+    for i, config in enumerate(processes):
+        config.check_phases(known_phases, _where(i, len(processes)))
+
+
+def _where(index: int, count: int) -> str:
+    return f"expert.action_noise[{index}]" if count > 1 else "expert.action_noise"
 
 
 def noise_rng(seed: int, process: int = 0) -> np.random.Generator:

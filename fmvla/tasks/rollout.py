@@ -9,7 +9,7 @@ import numpy as np
 
 from fmvla.shapes import ARMS
 from fmvla.tasks.base import BimanualWrenchEnv
-from fmvla.tasks.demo_noise import ActionNoise, noise_configs, noise_rng
+from fmvla.tasks.demo_noise import ActionNoise, check_noise_phases, noise_configs, noise_rng
 from fmvla.tasks.episode import Episode
 from fmvla.tasks.registry import make_expert
 
@@ -89,9 +89,7 @@ def record_expert_episode(env, *, task: str, seed: int, env_kwargs: dict, expert
     def start_expert():
         holder["expert"] = expert = make_expert(task, env, expert_rng(seed), expert_config)
         if any(c.phases for c in processes):  # listing every target's phases replans the expert
-            known = expert.possible_phases()
-            for i, config in enumerate(processes):
-                config.check_phases(known, f"expert.action_noise[{i}]" if len(processes) > 1 else "expert.action_noise")
+            check_noise_phases(processes, expert.possible_phases())
         holder["noises"] = [ActionNoise(config, env.control_freq, noise_rng(seed, i))
                             for i, config in enumerate(processes)]
 
