@@ -10,6 +10,9 @@
                quaternions in the policy's input only (q and -q are one rotation, and the env's flip by
                themselves near w = 0): how far the next 10 predicted position goals move, cm (0 for a
                policy trained with obs.rotation=rot6d, whose input does not change).
+  closes       cups only: roll a whole episode out (eval.py's protocol: the trial's own target) and log
+               every close of the right gripper: the hand's offset from the nearest cup's knob grasp site,
+               whether the pads then hold that cup, and whether it is lifted before the gripper reopens.
   takeover     drive the env with the expert to the start of one of its phases, then let the policy act:
                per replan the hand's offset from the target, the gripper opening and how many steps ahead
                the predicted chunk first closes; splits "cannot get there" from "closes in the wrong place".
@@ -17,6 +20,8 @@
   python experiments/grasp_diagnostics.py rollout --ckpt <best.ckpt> --seeds 1000000,1000001
   python experiments/grasp_diagnostics.py sensitivity --ckpt <best.ckpt> --phase descend
   python experiments/grasp_diagnostics.py flip --ckpt <best.ckpt> --phase descend_front
+  python experiments/grasp_diagnostics.py closes --ckpt <best.ckpt> --seeds 1000000,1000001 --max-episode-s 75 \
+      --execute-steps 3 --temperature 0 --gripper-temperature 1
   python experiments/grasp_diagnostics.py takeover --ckpt <best.ckpt> --phase descend --seeds 1000000,1000001
 """
 
@@ -34,6 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fmvla.data.action_repr import POS_DIMS  # noqa: E402
 from fmvla.eval.runner import eval_env_kwargs, task_protocol  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
+from fmvla.tasks.cups import CUP_NAMES  # noqa: E402
+from fmvla.tasks.cups_expert import KNOB_GRIP  # noqa: E402
 from fmvla.tasks.expert_base import hand_pos  # noqa: E402
 from fmvla.tasks.registry import make_env, make_expert  # noqa: E402
 from fmvla.tasks.rollout import expert_rng  # noqa: E402
@@ -70,6 +77,38 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
     closes = np.flatnonzero(log[:, 4] > 0)
     first = None if not len(closes) else {"t": float(log[closes[0], 0]), "offset_cm": (100 * log[closes[0], 1:4]).tolist()}
     return {"seed": seed, "outcome": env.outcome, "detail": env.failure_detail(), "first_close": first, "log": log}
+
+
+def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]:
+    """Every close of the right gripper in one cups episode: where it happened and what it led to."""
+    obs = env.reset(seed=seed, target=target)
+    policy.reset()
+    torch.manual_seed(seed)
+    grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifted]
+    while not done:
+        chunk = policy.act(obs)
+        for k, row in enumerate(chunk[:execute_steps]):
+            action = policy.env_action(row, obs)
+            if action[RIGHT_GRIPPER] > 0 and not closed:
+                sites = [env.cup_pos(i) + (0.0, 0.0, KNOB_GRIP) for i in range(2)]
+                offsets = [hand_pos(env, "right") - site for site in sites]
+                cup = int(np.argmin([np.hypot(*o[:2]) for o in offsets]))
+                grips.append([env.episode_time, cup, 100 * offsets[cup], False, env.cup_lifts[cup]])
+            closed = action[RIGHT_GRIPPER] > 0
+            obs, _, done, _ = env.step(action)
+            if grips and closed:
+                grips[-1][3] |= env.holds(0, env._cup_geoms[grips[-1][1]])
+            if done:
+                break
+            if k < execute_steps - 1:
+                policy.observe(obs)
+    lines = [f"seed {seed} target {target}: {env.outcome} ({env.failure_detail()}), {len(grips)} closes, "
+             f"lifts {env.cup_lifts}"]
+    for i, (t, cup, offset, held, lifts_before) in enumerate(grips):
+        lifts_after = grips[i + 1][4] if i + 1 < len(grips) and grips[i + 1][1] == cup else env.cup_lifts[cup]
+        lines.append(f"  {t:5.1f} s {CUP_NAMES[cup]:5s} offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, "
+                     f"{offset[2]:+5.1f}) held {'yes' if held else 'no '} lifted {'yes' if lifts_after > lifts_before else 'no'}")
+    return lines
 
 
 def _probe(policy, env, seed: int, phase: str):
@@ -148,7 +187,7 @@ def takeover(policy, env, seed: int, phase: str, execute_steps: int, max_steps: 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=["rollout", "sensitivity", "flip", "takeover"])
+    ap.add_argument("mode", choices=["rollout", "sensitivity", "flip", "takeover", "closes"])
     ap.add_argument("--ckpt", required=True, help="a Stage-2 checkpoint of wipe or cups")
     ap.add_argument("--seeds", default="1000000,1000001,1000002,1000003,1000004")
     ap.add_argument("--execute-steps", type=int, default=10)
@@ -158,10 +197,13 @@ def main(argv=None) -> None:
                     help="execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="scale of the flow's starting noise (eval.py's sample_temperature; 0: deterministic)")
+    ap.add_argument("--gripper-temperature", type=float, default=None,
+                    help="the gripper dimension's own noise scale (eval.py's gripper_temperature)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    policy = load_policy(args.ckpt, temporal_ensemble=args.temporal_ensemble, sample_temperature=args.temperature)
+    policy = load_policy(args.ckpt, temporal_ensemble=args.temporal_ensemble, sample_temperature=args.temperature,
+                         gripper_temperature=args.gripper_temperature)
     if policy.task not in ("wipe", "cups"):
         raise SystemExit(f"{args.ckpt}: task {policy.task!r}; these diagnostics are for the grasping tasks")
     # the env the policy was trained and is evaluated on (cups: the uncovered block in its observation)
@@ -173,6 +215,11 @@ def main(argv=None) -> None:
             dist = np.hypot(r["log"][:, 1], r["log"][:, 2])
             print(f"seed {seed}: {r['outcome']} ({r['detail']}); closest x-y approach {100 * dist.min():.1f} cm; "
                   f"first close {r['first_close']}")
+    elif args.mode == "closes":
+        if policy.task != "cups":
+            raise SystemExit(f"{args.ckpt}: closes is for cups, this checkpoint is {policy.task!r}")
+        for seed in seeds:
+            print("\n".join(closes(policy, env, seed, (seed - 1000000) % 2, args.execute_steps)), flush=True)
     elif args.mode == "takeover":
         for seed in seeds:
             print("\n".join(takeover(policy, env, seed, args.phase, args.execute_steps)))

@@ -29,6 +29,7 @@ env:  # kwargs of fmvla.tasks.cups.CupsEnv (everything needed to rebuild the env
   block_offset: 0.004  # m, largest offset of the block from the centre of its cup
   lift_height: 0.03  # m of the rim above the table that counts as a lift (re-armed once it rests again)
   grasp_height: 0.02  # m the block must be above the table in the left hand to count as grasped
+  knob_length: 0.024  # m along y, across the right fingers' closing axis (width 2.4 cm): how far off in y a grasp may close
   observe_uncovered_block: true  # object_state shows the block once no cup covers it (as the cameras do); false: never (before 2026-12-17)
 
 expert:  # fmvla.tasks.cups_expert.CupsExpertConfig: ranges are drawn per episode (dwells per dwell)

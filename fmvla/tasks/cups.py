@@ -31,6 +31,7 @@ CUP_NAMES = ("front", "back")  # index = target value
 CUP_RADIUS = 0.035  # m, outer
 CUP_INNER_RADIUS = 0.030
 KNOB_CENTER = 0.095  # m above the cup's rim: where the right gripper holds it
+KNOB_WIDTH = 0.024  # m along world x, the axis the right fingers close on (cup.xml's knob is this square)
 BLOCK_HALF = 0.0125  # m: a 2.5 cm cube
 BLOCK_RGBA = (0.72, 0.52, 0.3, 1.0)  # wooden
 REST_HEIGHT = 0.008  # m: a cup whose rim is this close to the table (and upright) rests on it
@@ -53,6 +54,7 @@ class CupsEnv(BimanualWrenchEnv):
         block_offset: float = 0.004,
         lift_height: float = 0.03,
         grasp_height: float = 0.02,
+        knob_length: float = KNOB_WIDTH,
         observe_uncovered_block: bool = False,
         **kwargs,
     ):
@@ -61,6 +63,9 @@ class CupsEnv(BimanualWrenchEnv):
                              f"got {spacing_range}")
         if not 0 <= block_offset <= CUP_INNER_RADIUS - BLOCK_HALF * np.sqrt(2):
             raise ValueError(f"block_offset: the block must fit inside the cup, got {block_offset}")
+        if not KNOB_WIDTH <= knob_length <= 2 * CUP_RADIUS:
+            raise ValueError(f"knob_length: between the knob's width {KNOB_WIDTH} m and the cup's diameter "
+                             f"{2 * CUP_RADIUS} m, got {knob_length}")
         if not REST_HEIGHT < lift_height:
             raise ValueError(f"lift_height must exceed the resting tolerance {REST_HEIGHT} m, got {lift_height}")
         self.front_x_range = tuple(front_x_range)
@@ -69,6 +74,9 @@ class CupsEnv(BimanualWrenchEnv):
         self.block_offset = float(block_offset)
         self.lift_height = float(lift_height)
         self.grasp_height = float(grasp_height)
+        # Along world y (the cups stand unrotated), across the fingers' closing axis: how far off in y a grasp
+        # may close and still hold the knob. The default is the square knob of every set before 2026-12-24.
+        self.knob_length = float(knob_length)
         # False: the cups' poses only (14 values; the data and checkpoints from before 2026-12-17)
         self.observe_uncovered_block = bool(observe_uncovered_block)
         super().__init__(**kwargs)
@@ -77,6 +85,14 @@ class CupsEnv(BimanualWrenchEnv):
     def _load_task_objects(self, arena):
         self.cups = [MujocoXMLObject(str(ASSETS / "cup.xml"), name=f"cup_{name}", obj_type="all",
                                      duplicate_collision_geoms=True) for name in CUP_NAMES]
+        for cup in self.cups:
+            knobs = [g for g in cup.worldbody.iter("geom") if g.get("name") in (f"{cup.naming_prefix}knob",
+                                                                              f"{cup.naming_prefix}knob_visual")]
+            if len(knobs) != 2:
+                raise RuntimeError(f"{ASSETS / 'cup.xml'}: expected a geom named 'knob' (and its visual copy)")
+            for geom in knobs:
+                half_x, _, half_z = geom.get("size").split()
+                geom.set("size", f"{half_x} {self.knob_length / 2} {half_z}")
         self.block = BoxObject(name="block", size=[BLOCK_HALF] * 3, rgba=list(BLOCK_RGBA), density=600.0,
                                friction=(1.0, 0.005, 0.0001))
         return [*self.cups, self.block]

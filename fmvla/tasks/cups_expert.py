@@ -51,6 +51,7 @@ class CupsExpertConfig:
     grip_settle_s: tuple[float, float] = (0.2, 0.4)  # wait after a grasp closes before lifting
     tol: float = 0.003  # m: a move is done this close to its goal
     reinspect_front: bool = False  # tests: after the front cup, lift it again (a re-inspection failure)
+    grasp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m, tests: grasp each knob this far off its centre
 
     @classmethod
     def from_dict(cls, cfg: dict | None) -> CupsExpertConfig:
@@ -141,7 +142,7 @@ class CupsExpert(PhaseExpert):
     def _knob(self, i: int, rim: np.ndarray | None = None) -> np.ndarray:
         """Right-hand grasp pose on cup i's knob (cup i standing at `rim`, default: where it is now)."""
         rim = self.env.cup_pos(i) if rim is None else rim
-        return rim + (0.0, 0.0, KNOB_GRIP)
+        return rim + (0.0, 0.0, KNOB_GRIP) + np.asarray(self.cfg.grasp_offset)
 
     def _cup_to(self, i: int, rim_goal: np.ndarray) -> np.ndarray:
         """Hand goal that brings cup i's rim centre to `rim_goal`: corrects any slip of the cup in the hand."""

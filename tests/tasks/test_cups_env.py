@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fmvla.shapes import ACTION_DIM, JOINT_STATE_DIM
-from fmvla.tasks.cups import INSTRUCTION
+from fmvla.tasks.cups import CUP_NAMES, INSTRUCTION, KNOB_WIDTH
 from fmvla.tasks.registry import make_env, make_expert
 from fmvla.tasks.rollout import expert_rng, record_expert_episode
 
@@ -94,7 +94,9 @@ def test_targets_are_balanced_and_layouts_in_range(cups_env):
 
 
 @pytest.mark.parametrize("bad, error", [({"spacing_range": [0.05, 0.1]}, "spacing_range"),
-                                        ({"block_offset": 0.02}, "block_offset")])
+                                        ({"block_offset": 0.02}, "block_offset"),
+                                        ({"knob_length": 0.1}, "knob_length"),
+                                        ({"knob_length": 0.01}, "knob_length")])
 def test_bad_options_name_the_field(cups_kwargs, bad, error):
     with pytest.raises(ValueError, match=error):
         make_env("cups", **{**cups_kwargs[0], **bad})
@@ -112,6 +114,22 @@ def test_expert_finds_the_block_and_succeeds(cups_env, cups_kwargs, target, seed
     np.testing.assert_allclose(ep.obs["object_state"][-1][:14], ep.obs["object_state"][0][:14], atol=0.01)
     assert not ep.obs["object_state"][0][14:].any()
     np.testing.assert_allclose(ep.obs["object_state"][-1][14:17], cups_env.block_pos(), atol=0.01)
+
+
+def test_knob_length_lengthens_both_knobs_along_y_only(cups_env, cups_kwargs):
+    long_env = make_env("cups", **{**cups_kwargs[0], "knob_length": 0.06})
+    try:
+        for env, half_y in ((cups_env, KNOB_WIDTH / 2), (long_env, 0.03)):
+            model = env.sim.model
+            for name in CUP_NAMES:  # the collision geom and its visual copy
+                for geom in (f"cup_{name}_knob", f"cup_{name}_knob_visual"):
+                    np.testing.assert_allclose(model.geom_size[model.geom_name2id(geom)], [KNOB_WIDTH / 2, half_y, 0.015])
+        # the longer knob is real material: the cup weighs what the extra 2.4 x 3.6 x 3 cm of it (1200 kg/m3) add
+        extra = [long_env.sim.model.body_mass[long_env._cup_bodies[i]] - cups_env.sim.model.body_mass[cups_env._cup_bodies[i]]
+                 for i in range(2)]
+        np.testing.assert_allclose(extra, 1200 * KNOB_WIDTH * 0.036 * 0.03, rtol=1e-3)
+    finally:
+        long_env.close()
 
 
 def test_lifting_a_cup_twice_is_a_reinspection_and_ends_at_once(cups_env, cups_kwargs):
