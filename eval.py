@@ -35,7 +35,7 @@ def run(cfg: DictConfig) -> float:
     settings = {k: OmegaConf.to_container(cfg[k]) if OmegaConf.is_config(cfg[k]) else cfg[k]
                 for k in ("trials", "seed_start", "execute_steps", "workers", "videos", "max_episode_s", "device",
                           "policy_server", "compile", "temporal_ensemble", "hold_latch_mm",
-                          "sample_temperature", "gripper_temperature", "gripper_hold_s")}
+                          "sample_temperature", "gripper_temperature", "gripper_hold_s", "unstick_s")}
     metrics = evaluate(ckpt, out_dir=out_dir, progress=bool(cfg.progress), **settings)
     print(summary_table(metrics))
     print(f"outputs: {out_dir}")

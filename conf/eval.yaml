@@ -16,6 +16,7 @@ hold_latch_mm: null  # goal-chunk policies: null, or mm; a chunk whose goals mov
 sample_temperature: 1.0  # scale of the flow's starting noise at each re-plan: 1 as trained, 0 the same chunk for the same history (less spread, see experiments/README.md)
 gripper_temperature: null  # that scale on the gripper channels alone (null: sample_temperature): e.g. positions from the noise's mean, the open/close sampled
 gripper_hold_s: null  # null, or seconds: once a gripper's executed command changes between open and closed it keeps it this long (fmvla.policy.gripper_hold)
+unstick_s: null  # null, or seconds: once both hands have held still this long (longer than the demos' longest wait), re-plans sample at temperature 1 until they move (fmvla.policy.stall)
 policy_server: null  # ws://host:port of `fmvla serve ckpt=<the same ckpt>`: actions over the network, one connection per worker
 out_dir: null  # null: <the checkpoint's run folder>/eval (a loose checkpoint: this Hydra run's folder)
 name: null  # wandb group; null: the training run's name (e.g. fm_vla_buttons)

@@ -49,7 +49,7 @@ def main(argv=None) -> None:
     seeds, targets = [int(v) for v in args.seeds.split(",")], [int(v) for v in args.targets.split(",")]
     print("| knob length cm | dx cm | dy cm | success | failures |\n| --- | --- | --- | --- | --- |")
     for length in floats(args.knob_lengths):
-        env = make_env("cups", **env_kwargs, knob_length=length)
+        env = make_env("cups", **{**env_kwargs, "knob_length": length})
         for dx in floats(args.dx_cm):
             for dy in floats(args.dy_cm):
                 offset = np.array([dx, dy, 0.0]) / 100

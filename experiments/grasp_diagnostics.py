@@ -85,13 +85,16 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
     policy.reset()
     torch.manual_seed(seed)
     grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifted]
+    nearest = [(np.inf, None, None)] * 2  # per cup: (distance, t, offset) of the hand's closest approach
     while not done:
         chunk = policy.act(obs)
         for k, row in enumerate(chunk[:execute_steps]):
             action = policy.env_action(row, obs)
+            sites = [env.cup_pos(i) + (0.0, 0.0, KNOB_GRIP) for i in range(2)]
+            offsets = [hand_pos(env, "right") - site for site in sites]
+            nearest = [min(n, (float(np.linalg.norm(o)), env.episode_time, 100 * o), key=lambda v: v[0])
+                       for n, o in zip(nearest, offsets)]
             if action[RIGHT_GRIPPER] > 0 and not closed:
-                sites = [env.cup_pos(i) + (0.0, 0.0, KNOB_GRIP) for i in range(2)]
-                offsets = [hand_pos(env, "right") - site for site in sites]
                 cup = int(np.argmin([np.hypot(*o[:2]) for o in offsets]))
                 grips.append([env.episode_time, cup, 100 * offsets[cup], False, env.cup_lifts[cup]])
             closed = action[RIGHT_GRIPPER] > 0
@@ -104,6 +107,9 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
                 policy.observe(obs)
     lines = [f"seed {seed} target {target}: {env.outcome} ({env.failure_detail()}), {len(grips)} closes, "
              f"lifts {env.cup_lifts}"]
+    for cup, (_, t, offset) in enumerate(nearest):
+        lines.append(f"  closest to the {CUP_NAMES[cup]} knob at {t:5.1f} s: offset cm ({offset[0]:+5.1f}, "
+                     f"{offset[1]:+5.1f}, {offset[2]:+5.1f})")
     for i, (t, cup, offset, held, lifts_before) in enumerate(grips):
         lifts_after = grips[i + 1][4] if i + 1 < len(grips) and grips[i + 1][1] == cup else env.cup_lifts[cup]
         lines.append(f"  {t:5.1f} s {CUP_NAMES[cup]:5s} offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, "

@@ -5,9 +5,23 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+
+
+def optional_seconds(value, name: str) -> float | None:
+    """A setting that is null (off) or a duration in seconds > 0, as a float; refused otherwise, by `name`."""
+    if value is None:
+        return None
+    try:
+        seconds = float(value)
+    except (TypeError, ValueError):
+        seconds = float("nan")
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"{name}={value!r}: expected null (off) or a duration in seconds > 0")
+    return seconds
 
 
 def dataclass_from_dict(cls, cfg, where: str):

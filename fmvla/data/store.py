@@ -305,6 +305,17 @@ def file_task(path) -> str:
         return str(f["data"].attrs["task"])
 
 
+def file_env_kwargs(path) -> dict:
+    """The env settings a dataset file's demos were recorded with (root `env_kwargs`; {} when none were kept)."""
+    with h5py.File(path, "r") as f:
+        if "data" not in f or "env_kwargs" not in f["data"].attrs:
+            raise DatasetError(f"{path}: no data/ group with an 'env_kwargs' attribute (not an fmvla dataset)")
+        try:
+            return dict(json.loads(f["data"].attrs["env_kwargs"]))
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f"{path}: data attr 'env_kwargs' is not valid JSON ({e})") from e
+
+
 def split_demos(names: list[str], valid_fraction: float = 0.1, split_seed: int = 0) -> tuple[list, list]:
     """Deterministic train/valid split; at least one valid demo when there are two or more demos."""
     if not 0.0 <= valid_fraction < 1.0:

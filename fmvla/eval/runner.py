@@ -222,7 +222,7 @@ def _init_eval_worker(checkpoint: str, device: str, task: str, env_kwargs: dict,
 
         policy = load_policy(checkpoint, device, settings.get("temporal_ensemble"), settings.get("hold_latch_mm"),
                              settings.get("sample_temperature", 1.0), settings.get("gripper_temperature"),
-                             settings.get("gripper_hold_s"))
+                             settings.get("gripper_hold_s"), settings.get("unstick_s"))
         if settings.get("compile"):
             policy.model.compile_for_inference()
     return {"policy": policy, "env": make_env(task, **env_kwargs), "task": task, "env_kwargs": env_kwargs, **settings}
@@ -247,8 +247,9 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
               "longest_still_s": float(env.longest_still_s),
               "video": None, "wrench_plot": None}
-    # chunk_dual's relative share, hold_latch_mm's latched one, gripper_hold_s's replaced gripper commands
-    for key in ("hold_fraction", "latched_fraction", "gripper_held_fraction"):
+    # chunk_dual's relative share, hold_latch_mm's latched one, gripper_hold_s's replaced gripper commands,
+    # unstick_s's re-plans out of a stall
+    for key in ("hold_fraction", "latched_fraction", "gripper_held_fraction", "unstuck_fraction"):
         value = getattr(state["policy"], key, None)
         if value is not None:
             record[key] = float(value)
@@ -451,7 +452,8 @@ def _rate_entry(metric: SuccessRate) -> dict:
 def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoint: str, num_memory_tokens: int,
               execute_steps: int, compiled_policy: bool = False, temporal_ensemble: float | None = None,
               hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-              gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> dict:
+              gripper_temperature: float | None = None, gripper_hold_s: float | None = None,
+              unstick_s: float | None = None) -> dict:
     """The metrics.json schema fmvla.eval.table reads."""
     overall, by_target, seconds, total = SuccessRate(), {}, MeanMetric(), SumMetric()
     for r in sorted(records, key=lambda r: r["index"]):
@@ -475,7 +477,7 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
             "temporal_ensemble": temporal_ensemble, "hold_latch_mm": hold_latch_mm,
             "sample_temperature": float(sample_temperature), "gripper_temperature": gripper_temperature,
-            "gripper_hold_s": gripper_hold_s}
+            "gripper_hold_s": gripper_hold_s, "unstick_s": unstick_s}
 
 
 # ----------------------------------------------------------------------------- files
@@ -527,7 +529,8 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
              device: str = "cpu", progress: bool = True, policy_server: str | None = None,
              compile: bool | str = "auto", temporal_ensemble: float | None = None,
              hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-             gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> dict:
+             gripper_temperature: float | None = None, gripper_hold_s: float | None = None,
+             unstick_s: float | None = None) -> dict:
     """Evaluate a Stage-2 checkpoint; returns (and writes to out_dir/metrics.json) the aggregate metrics.
     `policy_server` (ws://host:port, serving this checkpoint): the trials' actions come over the network.
     `compile` (true | false | auto): run the denoising step through torch.compile in the workers.
@@ -537,9 +540,12 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     `sample_temperature` (>= 0): the scale of the flow's starting noise (1: as trained, 0: deterministic chunks);
     `gripper_temperature` (null | >= 0): that scale on the gripper channels alone (null: sample_temperature).
     `gripper_hold_s` (null | s > 0): a gripper keeps an executed change of its open/close command this long
-    (fmvla.policy.gripper_hold)."""
+    (fmvla.policy.gripper_hold).
+    `unstick_s` (null | s > 0): once both hands have held still this long, re-plans sample at temperature 1
+    until they move (fmvla.policy.stall)."""
     from fmvla.policy.gripper_hold import check_gripper_hold
     from fmvla.policy.runtime import check_temperature
+    from fmvla.policy.stall import check_unstick
 
     checkpoint = Path(checkpoint).resolve()
     sample_temperature = check_temperature(sample_temperature)
@@ -552,6 +558,10 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     if gripper_hold_s is not None and policy_server:
         raise ValueError("gripper_hold_s with policy_server: the hold acts on the chunks as they execute here; "
                          "evaluate gripper_hold_s in process (policy_server=null)")
+    unstick_s = check_unstick(unstick_s)
+    if unstick_s is not None and policy_server:
+        raise ValueError("unstick_s with policy_server: the server samples the chunks; evaluate unstick_s in "
+                         "process (policy_server=null)")
     facts = _facts(checkpoint)
     trials = normalize_trials(trials if trials is not None else facts["protocol"]["trials"])
     seed_start = int(seed_start if seed_start is not None else facts["protocol"].get("seed_start", DEMO_SEED_LIMIT))
@@ -582,7 +592,7 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
     settings = {"execute_steps": int(execute_steps), "horizon": facts["horizon"], "out_dir": str(out_dir),
                 "policy_server": policy_server, "compile": compiled, "temporal_ensemble": temporal_ensemble,
                 "hold_latch_mm": hold_latch_mm, "sample_temperature": sample_temperature,
-                "gripper_temperature": gripper_temperature, "gripper_hold_s": gripper_hold_s}
+                "gripper_temperature": gripper_temperature, "gripper_hold_s": gripper_hold_s, "unstick_s": unstick_s}
     records = _run_trials(jobs, int(workers), (str(checkpoint), device, facts["task"], env_kwargs, settings),
                           trials_path, progress, facts["task"])
     metrics = aggregate(records, task=facts["task"], row=facts["row"], memory=facts["memory"],
@@ -590,7 +600,7 @@ def evaluate(checkpoint, *, out_dir, trials: dict | None = None, seed_start: int
                         execute_steps=int(execute_steps), compiled_policy=compiled,
                         temporal_ensemble=temporal_ensemble, hold_latch_mm=hold_latch_mm,
                         sample_temperature=sample_temperature, gripper_temperature=gripper_temperature,
-                        gripper_hold_s=gripper_hold_s)
+                        gripper_hold_s=gripper_hold_s, unstick_s=unstick_s)
     write_json_atomic(out_dir / METRICS_FILE, metrics, indent=2)
     return metrics
 

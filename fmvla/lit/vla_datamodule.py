@@ -9,10 +9,12 @@ input exactly as the VAE was trained; every other statistic is fitted on this da
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from collections.abc import Mapping
 
 import lightning as L
+from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Subset
 
 from fmvla.data import store
@@ -32,6 +34,7 @@ from fmvla.lit.latent_cache import CachedLatentDataset
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
 from fmvla.policy.memories import memory_kind
+from fmvla.tasks.registry import env_setting_differences
 from fmvla.utils import dataclass_from_dict
 
 log = logging.getLogger(__name__)
@@ -99,7 +102,7 @@ class VLADataModule(L.LightningDataModule):
                  prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, lowdim_rotation: str = "quat",
                  rot6d_scale: str = "unit", task: str | None = None,
                  action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
-                 near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0)):
+                 near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0), task_env=None):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         if task is not None:  # the run's `task` also picks the env its evaluation builds: they must agree
@@ -108,6 +111,8 @@ class VLADataModule(L.LightningDataModule):
                 if held != task:
                     raise ValueError(f"data: {path} holds task '{held}' but the run's task={task} (whose env "
                                      f"settings the evaluation uses); pass task={held}, or data of task {task}")
+        if task_env is not None:
+            self._check_env_settings(task_env)
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
@@ -129,6 +134,23 @@ class VLADataModule(L.LightningDataModule):
                              f"encoder={self.memory.encoder}, which trains with the policy: set it to 0")
         self.normalizers: dict[str, QuantileNormalizer] | None = None
         self.train_set = self.valid_set = None
+
+    def _check_env_settings(self, task_env) -> None:
+        """The evaluation builds its env from the run's task.env: the demos must come from that env."""
+        if isinstance(task_env, DictConfig):
+            task_env = OmegaConf.to_container(task_env, resolve=True)
+        for path in self.paths:
+            recorded = store.file_env_kwargs(path)
+            if not recorded:  # imported data that kept no env settings: nothing to compare
+                continue
+            differences = env_setting_differences(store.file_task(path), recorded, dict(task_env))
+            if differences:
+                listed = "; ".join(f"task.env.{k}: data {a!r}, run {b!r}" for k, a, b in
+                                   ((k, *v) for k, v in differences.items()))
+                fix = " ".join(f"task.env.{k}={json.dumps(v[0]).replace(' ', '')}" for k, v in differences.items())
+                raise ValueError(f"data: {path} was recorded in another env than the run's task config, which the "
+                                 f"evaluation builds ({listed}); train with the data's settings ({fix}), or "
+                                 f"regenerate the data")
 
     def setup(self, stage: str | None = None) -> None:
         if self.normalizers is not None:

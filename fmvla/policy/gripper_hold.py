@@ -13,22 +13,14 @@ starts from the state after the rows that ran.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from fmvla.utils import optional_seconds
 
 
 def check_gripper_hold(value) -> float | None:
     """The `gripper_hold_s` setting as seconds > 0 (None: off), refused otherwise."""
-    if value is None:
-        return None
-    try:
-        seconds = float(value)
-    except (TypeError, ValueError):
-        seconds = float("nan")
-    if not (math.isfinite(seconds) and seconds > 0):
-        raise ValueError(f"gripper_hold_s={value!r}: expected null (off) or a duration in seconds > 0")
-    return seconds
+    return optional_seconds(value, "gripper_hold_s")
 
 
 class GripperHold:

@@ -42,6 +42,7 @@ from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.ensemble import TemporalEnsemble, check_decay
 from fmvla.policy.gripper_hold import GripperHold, check_gripper_hold
 from fmvla.policy.model import VLAPolicy
+from fmvla.policy.stall import StallWatch, check_unstick
 from fmvla.shapes import ACTION_GRIPPER_DIMS
 
 
@@ -56,12 +57,14 @@ class Policy:
     `gripper_temperature`: that scale on the grippers' channels alone (None: `sample_temperature`), so that
     the open/close decision can stay sampled while the positions come from the noise's mean.
     `gripper_hold_s`: null, or a duration; once a gripper's executed command changes between open and closed,
-    it keeps that command for this long (fmvla.policy.gripper_hold)."""
+    it keeps that command for this long (fmvla.policy.gripper_hold).
+    `unstick_s`: null, or a duration; once both hands have held still this long, each re-plan samples at
+    temperature 1 on every channel until they move (fmvla.policy.stall)."""
 
     def __init__(self, model: VLAPolicy, meta: dict, device: str | torch.device = "cpu",
                  temporal_ensemble: float | None = None, hold_latch_mm: float | None = None,
                  sample_temperature: float = 1.0, gripper_temperature: float | None = None,
-                 gripper_hold_s: float | None = None):
+                 gripper_hold_s: float | None = None, unstick_s: float | None = None):
         self.model = model.to(device).eval()
         self.sample_temperature = check_temperature(sample_temperature)
         self.gripper_temperature = check_temperature(gripper_temperature, "gripper_temperature", none_ok=True)
@@ -81,6 +84,8 @@ class Policy:
         self.gripper_hold_s = check_gripper_hold(gripper_hold_s)
         self._gripper_hold = None if self.gripper_hold_s is None else GripperHold(
             max(1, round(self.gripper_hold_s * self.control_freq)), ACTION_GRIPPER_DIMS)
+        self.unstick_s = check_unstick(unstick_s)
+        self._stall = None if self.unstick_s is None else StallWatch(max(1, round(self.unstick_s * self.control_freq)))
         self.reset()
 
     # ----------------------------------------------------------------- facts
@@ -116,6 +121,9 @@ class Policy:
             self._ensemble.reset()
         if self._gripper_hold is not None:
             self._gripper_hold.reset()
+        self._replans = self._unstuck = 0  # re-plans / of them sampled at temperature 1 out of a stall (unstick_s)
+        if self._stall is not None:
+            self._stall.reset()
 
     def observe(self, obs: dict) -> None:
         """Take one control step's observation into the history buffers (call it every step)."""
@@ -123,6 +131,10 @@ class Policy:
         self._states.append(state)
         if "eef_pose" in obs:
             self._hands = hand_positions(obs["eef_pose"])
+            if self._stall is not None:
+                self._stall.observe(self._hands)
+        elif self._stall is not None:
+            raise ValueError("unstick_s needs obs['eef_pose'] (the hands' positions) at every step")
         if self.cfg.obs == "rgb":
             self._frames.append(np.stack([obs[f"{c}_rgb"] for c in self.cfg.cameras]))
         else:
@@ -221,7 +233,9 @@ class Policy:
     def _predict_rows(self, instruction: str, noise: torch.Tensor | None) -> np.ndarray:
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
-        if self._noise_scale is not None:  # `noise` is a standard normal draw; the temperatures scale it
+        stalled = self._stall is not None and self._stall.stalled
+        self._replans, self._unstuck = self._replans + 1, self._unstuck + stalled
+        if self._noise_scale is not None and not stalled:  # `noise` is a standard normal draw; the temperatures scale it
             if noise is None:
                 noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, device=self.device)
             noise = self._noise_scale.to(noise.device) * noise
@@ -257,6 +271,13 @@ class Policy:
         chunk, origin, at = self._last_chunk
         row = min(max(self._steps - at - 1, 0), len(chunk) - 1)
         return origin + row_positions(chunk[row])
+
+    @property
+    def unstuck_fraction(self) -> float | None:
+        """unstick_s: the fraction of this episode's re-plans sampled at temperature 1 out of a stall."""
+        if self._stall is None:
+            return None
+        return self._unstuck / max(self._replans, 1)
 
     @property
     def gripper_held_fraction(self) -> float | None:
@@ -328,7 +349,8 @@ def check_hold_latch(hold_latch_mm, action_repr: str, temporal_ensemble) -> floa
 
 def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_ensemble: float | None = None,
                 hold_latch_mm: float | None = None, sample_temperature: float = 1.0,
-                gripper_temperature: float | None = None, gripper_hold_s: float | None = None) -> Policy:
+                gripper_temperature: float | None = None, gripper_hold_s: float | None = None,
+                unstick_s: float | None = None) -> Policy:
     """A Stage-2 checkpoint -> a ready policy; needs nothing but the file (the VAE weights are inside)."""
     ckpt = read_checkpoint(path)
     meta = ckpt.get(CHECKPOINT_KEY)
@@ -342,4 +364,4 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", temporal_e
         raise CheckpointError(f"checkpoint {path}: weights do not match its config "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
     return Policy(model, meta, device, temporal_ensemble, hold_latch_mm, sample_temperature, gripper_temperature,
-                  gripper_hold_s)
+                  gripper_hold_s, unstick_s)

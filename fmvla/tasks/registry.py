@@ -42,6 +42,34 @@ def make_env(task: str, **env_kwargs):
     return env_class(task)(**env_kwargs)
 
 
+# env settings that change what is rendered or how long an episode may run, not the task the demos show
+PRESENTATION_ENV_KEYS = frozenset({"render", "cameras", "camera_height", "camera_width", "render_geoms", "horizon_s"})
+
+
+def env_setting_differences(task: str, recorded: dict, configured: dict) -> dict[str, tuple]:
+    """{key: (recorded, configured)} for the task's env settings on which a dataset (`recorded`) and a run's
+    task config (`configured`) disagree; a key one side lacks counts as the env class's default."""
+    import inspect
+    import json
+
+    defaults = {}
+    for cls in env_class(task).__mro__:  # subclass defaults first: they override the base env's
+        if "__init__" in vars(cls):
+            for name, param in inspect.signature(cls.__init__).parameters.items():
+                if param.default is not inspect.Parameter.empty:
+                    defaults.setdefault(name, param.default)
+
+    def plain(value):  # tuples from defaults and lists from JSON / YAML compare equal
+        return json.loads(json.dumps(value))
+
+    differences = {}
+    for key in sorted((set(recorded) | set(configured)) - PRESENTATION_ENV_KEYS):
+        have = [plain(side[key] if key in side else defaults.get(key)) for side in (recorded, configured)]
+        if have[0] != have[1]:
+            differences[key] = tuple(have)
+    return differences
+
+
 # keys of a task's `expert` config section that configure how its demos are executed, not the expert
 ROLLOUT_KEYS = ("action_noise",)
 

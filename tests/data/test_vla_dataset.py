@@ -452,6 +452,30 @@ def test_stage2_data_of_another_task_is_refused_at_start(tiny_dataset):
     assert same.paths == [tiny_dataset[0]]
 
 
+def test_stage2_data_from_another_env_is_refused_at_start(tiny_dataset, buttons_env_kwargs):
+    """Data of a changed env trained under the default task config used to be evaluated in the default env."""
+    from hydra import compose, initialize_config_dir
+
+    from fmvla.config import CONF_DIR
+    from fmvla.lit.vla_datamodule import VLADataModule
+
+    kwargs = dict(memory={"name": "none", "encoder": "none"}, obs="lowdim", cameras=[], files=[str(tiny_dataset[0])],
+                  task="buttons")
+    changed = {**buttons_env_kwargs, "force_limit": 50.0}
+    with pytest.raises(ValueError, match=r"buttons.hdf5 was recorded in another env.*task.env.force_limit: data 70.0, "
+                                         r"run 50.0.*\(task.env.force_limit=70.0\)"):
+        VLADataModule(task_env=changed, **kwargs)
+    # what is rendered and how long an episode may run are the evaluation's to choose; a key the run's config
+    # lacks is the env's default, here the same value the data holds
+    shown = {**buttons_env_kwargs, "horizon_s": 5.0, "cameras": [], "camera_height": 32, "render": True}
+    shown.pop("force_limit_window_s")
+    assert VLADataModule(task_env=shown, **kwargs).paths == [tiny_dataset[0]]
+    with initialize_config_dir(str(CONF_DIR), version_base=None):  # train.py hands the run's task.env over
+        cfg = compose("train", overrides=["+experiment=paper/pi05", "+preset=sim", "task=cups",
+                                          "task.env.knob_length=0.06"])
+    assert cfg.data.task_env.knob_length == 0.06 and cfg.data.task_env.cup_y_range == cfg.task.env.cup_y_range
+
+
 def test_the_datamodule_samples_training_windows_near_events_as_configured(tiny_dataset):
     from fmvla.lit.vla_datamodule import VLADataModule
 

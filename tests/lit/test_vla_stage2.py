@@ -613,6 +613,7 @@ def test_goal_chunks_train_and_the_loaded_policy_acts_through_the_same_conversio
     _check_ensembled_goal_chunks(ckpt, env, policy)
     _check_hold_latch(ckpt, env)
     _check_gripper_hold(ckpt, env)
+    _check_unstick(ckpt, env)
     env.close()
     if action_repr == "chunk_absolute":  # the evaluation runs the same policy.env_action: once is enough
         return
@@ -677,13 +678,17 @@ def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold
         np.testing.assert_allclose(remote.env_action(got[0], obs), local.env_action(want[0], obs), rtol=0, atol=1e-6)
     env.close()
     metrics = evaluate(ckpt, out_dir=tmp_path / "eval", trials={1: 1}, workers=1, videos=0, max_episode_s=1,
-                       execute_steps=3, progress=False, hold_latch_mm=5.0, gripper_hold_s=0.5)
+                       execute_steps=3, progress=False, hold_latch_mm=5.0, gripper_hold_s=0.5, unstick_s=0.5)
     assert metrics["trials"] == 1 and not any(r.startswith(("policy_error", "env_error"))
                                               for r in metrics["failure_reasons"])
-    assert metrics["hold_latch_mm"] == 5.0 and metrics["gripper_hold_s"] == 0.5
+    assert metrics["hold_latch_mm"] == 5.0 and metrics["gripper_hold_s"] == 0.5 and metrics["unstick_s"] == 0.5
     record = json.loads((tmp_path / "eval" / "trials.jsonl").read_text().splitlines()[0])
     assert 0.0 <= record["hold_fraction"] <= 1.0 and 0.0 <= record["latched_fraction"] <= 1.0
-    assert 0.0 <= record["gripper_held_fraction"] <= 1.0
+    assert 0.0 <= record["gripper_held_fraction"] <= 1.0 and 0.0 <= record["unstuck_fraction"] <= 1.0
+    with pytest.raises(ValueError, match="unstick_s with policy_server"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, policy_server="ws://127.0.0.1:1", unstick_s=2.0)
+    with pytest.raises(ValueError, match="unstick_s=0"):
+        evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, unstick_s=0)
     with pytest.raises(ValueError, match="gripper_hold_s with policy_server"):
         evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, execute_steps=3, policy_server="ws://127.0.0.1:1",
                  gripper_hold_s=0.5)
@@ -692,6 +697,36 @@ def test_dual_goal_chunks_train_and_the_loaded_policy_executes_the_half_the_hold
     with pytest.raises(ValueError, match="hold_latch_mm with policy_server"):
         evaluate(ckpt, out_dir=tmp_path / "eval2", trials={1: 1}, execute_steps=3, policy_server="ws://127.0.0.1:1",
                  hold_latch_mm=5.0)
+
+
+def _check_unstick(ckpt, env):
+    """unstick_s: at temperature 0 the policy re-plans from the noise's mean while the hands move; once they
+    have held still for the setting, a re-plan is the temperature-1 chunk from the same noise, until they move."""
+    from fmvla.policy.runtime import load_policy
+
+    stuck, cold, warm = (load_policy(ckpt, sample_temperature=0.0, unstick_s=0.1),  # 0.1 s: 2 steps at 20 Hz
+                         load_policy(ckpt, sample_temperature=0.0), load_policy(ckpt))
+    obs = env.reset(seed=321)
+    for policy in (stuck, cold, warm):
+        policy.reset()
+    noise = torch.randn(1, cold.cfg.horizon, cold.model.target_dim, generator=torch.Generator().manual_seed(5))
+    sampled = []
+    for step in range(4):  # the same observation again and again: hands that do not move
+        for policy in (stuck, cold, warm):
+            policy.observe(obs)
+        got = stuck.predict(obs["instruction"], noise=noise)
+        want = (warm if step >= 2 else cold).predict(obs["instruction"], noise=noise)
+        np.testing.assert_array_equal(got, want)
+        sampled.append(not np.array_equal(got, cold.predict(obs["instruction"], noise=noise)))
+    assert sampled == [False, False, True, True] and stuck.unstuck_fraction == 0.5
+    moved = dict(obs, eef_pose=np.asarray(obs["eef_pose"]) + np.r_[0.02, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+    stuck.observe(moved)  # the right hand 2 cm away: no longer still, back to the noise's mean
+    cold.observe(moved)
+    np.testing.assert_array_equal(stuck.predict(obs["instruction"], noise=noise),
+                                  cold.predict(obs["instruction"], noise=noise))
+    assert cold.unstuck_fraction is None
+    with pytest.raises(ValueError, match="unstick_s=-1"):
+        load_policy(ckpt, unstick_s=-1)
 
 
 def _check_gripper_hold(ckpt, env):

@@ -132,6 +132,19 @@ def test_knob_length_lengthens_both_knobs_along_y_only(cups_env, cups_kwargs):
         long_env.close()
 
 
+def test_a_grasp_2cm_off_the_knob_drops_the_cup_unless_the_knob_is_longer(cups_env, cups_kwargs):
+    # the expert's grasp pose moved 2 cm along y (across the fingers): the square knob slips out on the way
+    # (experiments/cups_knob_tolerance.py: 1.5 cm still holds), a 6 cm knob holds it and the episode succeeds
+    off = run_expert(cups_env, cups_kwargs, 101, 0, grasp_offset=[0.0, 0.02, 0.0])
+    assert not off.success and off.failure_reason == "dropped"
+    long_env = make_env("cups", **{**cups_kwargs[0], "knob_length": 0.06})
+    try:
+        long_kwargs = ({**cups_kwargs[0], "knob_length": 0.06}, cups_kwargs[1])
+        assert run_expert(long_env, long_kwargs, 101, 0, grasp_offset=[0.0, 0.02, 0.0]).success
+    finally:
+        long_env.close()
+
+
 def test_lifting_a_cup_twice_is_a_reinspection_and_ends_at_once(cups_env, cups_kwargs):
     ep = run_expert(cups_env, cups_kwargs, 103, 1, reinspect_front=True)
     assert not ep.success and ep.failure_reason == "re-inspection"
