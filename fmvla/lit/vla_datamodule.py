@@ -145,9 +145,8 @@ class VLADataModule(L.LightningDataModule):
                 continue
             differences = env_setting_differences(store.file_task(path), recorded, dict(task_env))
             if differences:
-                listed = "; ".join(f"task.env.{k}: data {a!r}, run {b!r}" for k, a, b in
-                                   ((k, *v) for k, v in differences.items()))
-                fix = " ".join(f"task.env.{k}={json.dumps(v[0]).replace(' ', '')}" for k, v in differences.items())
+                listed = "; ".join(f"task.env.{k}: data {a!r}, run {b!r}" for k, (a, b) in differences.items())
+                fix = " ".join(f"task.env.{k}={json.dumps(a).replace(' ', '')}" for k, (a, _) in differences.items())
                 raise ValueError(f"data: {path} was recorded in another env than the run's task config, which the "
                                  f"evaluation builds ({listed}); train with the data's settings ({fix}), or "
                                  f"regenerate the data")
