@@ -10,7 +10,8 @@
                quaternions in the policy's input only (q and -q are one rotation, and the env's flip by
                themselves near w = 0): how far the next 10 predicted position goals move, cm (0 for a
                policy trained with obs.rotation=rot6d, whose input does not change).
-  closes       cups only: roll a whole episode out (eval.py's protocol: the trial's own target) and log
+  closes       cups only: roll a whole episode out (the evaluation's target for the seed under
+               `trials={0: n, 1: n}` from seed 1000000: the parity of the seed; --targets to name them) and log
                every close of the right gripper: the hand's offset from the nearest cup's knob grasp site,
                whether the pads then hold that cup, and whether it is lifted before the gripper reopens.
   takeover     drive the env with the expert to the start of one of its phases, then let the policy act:
@@ -84,7 +85,7 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
     obs = env.reset(seed=seed, target=target)
     policy.reset()
     torch.manual_seed(seed)
-    grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifted]
+    grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifts at the close, lifted]
     nearest = [(np.inf, None, None)] * 2  # per cup: (distance, t, offset) of the hand's closest approach
     while not done:
         chunk = policy.act(obs)
@@ -96,7 +97,9 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
                        for n, o in zip(nearest, offsets)]
             if action[RIGHT_GRIPPER] > 0 and not closed:
                 cup = int(np.argmin([np.hypot(*o[:2]) for o in offsets]))
-                grips.append([env.episode_time, cup, 100 * offsets[cup], False, env.cup_lifts[cup]])
+                grips.append([env.episode_time, cup, 100 * offsets[cup], False, env.cup_lifts[cup], False])
+            if closed and action[RIGHT_GRIPPER] <= 0:  # reopens: did that close lift its cup?
+                grips[-1][5] = env.cup_lifts[grips[-1][1]] > grips[-1][4]
             closed = action[RIGHT_GRIPPER] > 0
             obs, _, done, _ = env.step(action)
             if grips and closed:
@@ -105,15 +108,16 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
                 break
             if k < execute_steps - 1:
                 policy.observe(obs)
+    if grips and closed:  # still closed at the end
+        grips[-1][5] = env.cup_lifts[grips[-1][1]] > grips[-1][4]
     lines = [f"seed {seed} target {target}: {env.outcome} ({env.failure_detail()}), {len(grips)} closes, "
              f"lifts {env.cup_lifts}"]
     for cup, (_, t, offset) in enumerate(nearest):
         lines.append(f"  closest to the {CUP_NAMES[cup]} knob at {t:5.1f} s: offset cm ({offset[0]:+5.1f}, "
                      f"{offset[1]:+5.1f}, {offset[2]:+5.1f})")
-    for i, (t, cup, offset, held, lifts_before) in enumerate(grips):
-        lifts_after = grips[i + 1][4] if i + 1 < len(grips) and grips[i + 1][1] == cup else env.cup_lifts[cup]
+    for t, cup, offset, held, _, lifted in grips:
         lines.append(f"  {t:5.1f} s {CUP_NAMES[cup]:5s} offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, "
-                     f"{offset[2]:+5.1f}) held {'yes' if held else 'no '} lifted {'yes' if lifts_after > lifts_before else 'no'}")
+                     f"{offset[2]:+5.1f}) held {'yes' if held else 'no '} lifted {'yes' if lifted else 'no'}")
     return lines
 
 
@@ -203,6 +207,7 @@ def main(argv=None) -> None:
                     help="execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="scale of the flow's starting noise (eval.py's sample_temperature; 0: deterministic)")
+    ap.add_argument("--targets", default=None, help="closes: one target per seed (default: the seed's parity)")
     ap.add_argument("--gripper-temperature", type=float, default=None,
                     help="the gripper dimension's own noise scale (eval.py's gripper_temperature)")
     args = ap.parse_args(argv)
@@ -224,8 +229,11 @@ def main(argv=None) -> None:
     elif args.mode == "closes":
         if policy.task != "cups":
             raise SystemExit(f"{args.ckpt}: closes is for cups, this checkpoint is {policy.task!r}")
-        for seed in seeds:
-            print("\n".join(closes(policy, env, seed, (seed - 1000000) % 2, args.execute_steps)), flush=True)
+        targets = [int(t) for t in args.targets.split(",")] if args.targets else [(s - 1000000) % 2 for s in seeds]
+        if len(targets) != len(seeds):
+            raise SystemExit(f"--targets: {len(targets)} targets for {len(seeds)} seeds")
+        for seed, target in zip(seeds, targets):
+            print("\n".join(closes(policy, env, seed, target, args.execute_steps)), flush=True)
     elif args.mode == "takeover":
         for seed in seeds:
             print("\n".join(takeover(policy, env, seed, args.phase, args.execute_steps)))

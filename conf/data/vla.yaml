@@ -13,7 +13,7 @@ files: null
 action_repr: delta  # delta (the env's per-step OSC deltas, the paper) | chunk_relative (position goals relative to the chunk's start) | chunk_absolute (world-frame position goals) | chunk_dual (both; relative when holding): fmvla/data/action_repr.py
 dual_hold_mm: 5.0  # chunk_dual: a chunk's relative goals are executed when they move less than this (recorded in the checkpoint)
 task: ${task.name}  # every data file must hold this task (refused at start otherwise: the evaluation builds its env)
-task_env: ${task.env}  # ... and come from an env with these settings (all but the rendering ones and horizon_s)
+task_env: ${task.env}  # ... and come from an env with these settings (all but those the evaluation sets: rendering, horizon_s, targets; render_geoms counts for obs=rgb); null: unchecked
 batch_size: 32  # paper: global batch 32
 val_batch_size: 32
 steps_per_epoch: 1000

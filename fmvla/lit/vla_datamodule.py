@@ -111,9 +111,9 @@ class VLADataModule(L.LightningDataModule):
                 if held != task:
                     raise ValueError(f"data: {path} holds task '{held}' but the run's task={task} (whose env "
                                      f"settings the evaluation uses); pass task={held}, or data of task {task}")
-        if task_env is not None:
-            self._check_env_settings(task_env)
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
+        if task_env is not None and task is not None:  # task_env is that one task's
+            self._check_env_settings(task_env, images=obs == "rgb")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
                                     lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_rotation=str(lowdim_rotation),
@@ -135,7 +135,7 @@ class VLADataModule(L.LightningDataModule):
         self.normalizers: dict[str, QuantileNormalizer] | None = None
         self.train_set = self.valid_set = None
 
-    def _check_env_settings(self, task_env) -> None:
+    def _check_env_settings(self, task_env, images: bool) -> None:
         """The evaluation builds its env from the run's task.env: the demos must come from that env."""
         if isinstance(task_env, DictConfig):
             task_env = OmegaConf.to_container(task_env, resolve=True)
@@ -143,13 +143,13 @@ class VLADataModule(L.LightningDataModule):
             recorded = store.file_env_kwargs(path)
             if not recorded:  # imported data that kept no env settings: nothing to compare
                 continue
-            differences = env_setting_differences(store.file_task(path), recorded, dict(task_env))
+            differences = env_setting_differences(store.file_task(path), recorded, dict(task_env), images=images)
             if differences:
                 listed = "; ".join(f"task.env.{k}: data {a!r}, run {b!r}" for k, (a, b) in differences.items())
                 fix = " ".join(f"task.env.{k}={json.dumps(a).replace(' ', '')}" for k, (a, _) in differences.items())
                 raise ValueError(f"data: {path} was recorded in another env than the run's task config, which the "
                                  f"evaluation builds ({listed}); train with the data's settings ({fix}), or "
-                                 f"regenerate the data")
+                                 f"regenerate the data (data.task_env=null skips this check)")
 
     def setup(self, stage: str | None = None) -> None:
         if self.normalizers is not None:

@@ -233,8 +233,8 @@ class Policy:
     def _predict_rows(self, instruction: str, noise: torch.Tensor | None) -> np.ndarray:
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
-        stalled = self._stall is not None and self._stall.stalled
-        self._replans, self._unstuck = self._replans + 1, self._unstuck + stalled
+        stalled = self._stall is not None and self._stall.stalled and self._noise_scale is not None
+        self._replans, self._unstuck = self._replans + 1, self._unstuck + stalled  # counted where it changes the draw
         if self._noise_scale is not None and not stalled:  # `noise` is a standard normal draw; the temperatures scale it
             if noise is None:
                 noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, device=self.device)

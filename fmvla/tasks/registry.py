@@ -42,13 +42,16 @@ def make_env(task: str, **env_kwargs):
     return env_class(task)(**env_kwargs)
 
 
-# env settings that change what is rendered or how long an episode may run, not the task the demos show
-PRESENTATION_ENV_KEYS = frozenset({"render", "cameras", "camera_height", "camera_width", "render_geoms", "horizon_s"})
+# env settings that the evaluation sets itself (what is rendered, how long an episode may run) or that pick
+# which targets a reset draws (the evaluation names each trial's target): a dataset may differ in them
+EVALUATION_OWN_ENV_KEYS = frozenset({"render", "cameras", "camera_height", "camera_width", "horizon_s", "targets"})
 
 
-def env_setting_differences(task: str, recorded: dict, configured: dict) -> dict[str, tuple]:
+def env_setting_differences(task: str, recorded: dict, configured: dict, *, images: bool = False) -> dict[str, tuple]:
     """{key: (recorded, configured)} for the task's env settings on which a dataset (`recorded`) and a run's
-    task config (`configured`) disagree; a key one side lacks counts as the env class's default."""
+    task config (`configured`) disagree; a key one side lacks counts as the env class's default, and a
+    mapping on both sides is compared key by key (dotted keys, as Hydra overrides name them). `images`: the
+    policy sees rendered frames, so how the geoms are painted (`render_geoms`) counts too."""
     import inspect
     import json
 
@@ -62,11 +65,18 @@ def env_setting_differences(task: str, recorded: dict, configured: dict) -> dict
     def plain(value):  # tuples from defaults and lists from JSON / YAML compare equal
         return json.loads(json.dumps(value))
 
+    def compare(a, b, key, out):
+        if isinstance(a, dict) and isinstance(b, dict):
+            for sub in sorted(set(a) | set(b)):
+                compare(a.get(sub), b.get(sub), f"{key}.{sub}", out)
+        elif a != b:
+            out[key] = (a, b)
+
+    skip = EVALUATION_OWN_ENV_KEYS | (set() if images else {"render_geoms"})
     differences = {}
-    for key in sorted((set(recorded) | set(configured)) - PRESENTATION_ENV_KEYS):
-        have = [plain(side[key] if key in side else defaults.get(key)) for side in (recorded, configured)]
-        if have[0] != have[1]:
-            differences[key] = tuple(have)
+    for key in sorted((set(recorded) | set(configured)) - skip):
+        compare(*(plain(side[key] if key in side else defaults.get(key)) for side in (recorded, configured)),
+                key, differences)
     return differences
 
 

@@ -11,13 +11,24 @@ from fmvla.policy.stall import STILL_RADIUS_M, StallWatch, check_unstick
 def test_still_steps_count_from_an_anchor_and_restart_when_either_hand_leaves_it():
     watch = StallWatch(stall_steps=3)
     hands = np.zeros((2, 3))
-    drift = 0.4 * STILL_RADIUS_M  # a slow drift: each step inside the radius, the sum of two outside it
     watch.observe(hands)
     seen = []
-    for k in range(1, 4):
-        watch.observe(hands + [[0.0, 0.0, 0.0], [0.0, 0.0, drift * min(k, 2)]])
+    for z in (0.4, 0.8, 0.8, 0.8):  # the left hand drifts to 0.8 x the radius from the anchor and stays
+        watch.observe(hands + [[0.0, 0.0, 0.0], [0.0, 0.0, z * STILL_RADIUS_M]])
         seen.append((watch.still_steps, watch.stalled))
-    assert seen == [(1, False), (2, False), (3, True)]  # 0.8 x the radius from the anchor: still
+    assert seen == [(1, False), (2, False), (3, True), (4, True)]
+    # a slow drift is not a stall: each step 0.6 x the radius from the last, the second 1.2 x from the anchor
+    watch.reset()
+    for k in range(3):
+        watch.observe(hands + [[0.0, 0.0, 0.0], [0.0, 0.0, 0.6 * k * STILL_RADIUS_M]])
+    assert watch.still_steps == 0
+    watch.observe(hands + [[0.0, 0.0, 0.0], [0.0, 0.0, 1.2 * STILL_RADIUS_M]])  # 0 from the new anchor
+    assert watch.still_steps == 1
+    watch.reset()
+    watch.observe(hands)
+    for _ in range(3):
+        watch.observe(hands)
+    assert watch.stalled
     watch.observe(hands + [[0.0, 1.1 * STILL_RADIUS_M, 0.0], [0.0, 0.0, 0.0]])  # the right hand leaves it
     assert (watch.still_steps, watch.stalled) == (0, False)
     watch.reset()
