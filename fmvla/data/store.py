@@ -310,10 +310,14 @@ def file_env_kwargs(path) -> dict:
     with h5py.File(path, "r") as f:
         if "data" not in f or "env_kwargs" not in f["data"].attrs:
             raise DatasetError(f"{path}: no data/ group with an 'env_kwargs' attribute (not an fmvla dataset)")
-        try:
-            return dict(json.loads(f["data"].attrs["env_kwargs"]))
-        except (TypeError, ValueError) as e:
-            raise DatasetError(f"{path}: data attr 'env_kwargs' is not valid JSON ({e})") from e
+        return _env_kwargs(path, f["data"].attrs["env_kwargs"])
+
+
+def _env_kwargs(path, raw) -> dict:
+    try:
+        return dict(json.loads(raw))
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{path}: data attr 'env_kwargs' is not valid JSON ({e})") from e
 
 
 def split_demos(names: list[str], valid_fraction: float = 0.1, split_seed: int = 0) -> tuple[list, list]:
@@ -562,10 +566,7 @@ def _root_attrs(path: Path, data: h5py.Group) -> dict:
         if key not in data.attrs:
             raise DatasetError(f"{path}: group 'data' is missing attr '{key}'")
     attrs = {k: data.attrs[k] for k in data.attrs}
-    try:
-        json.loads(attrs["env_kwargs"])
-    except (TypeError, ValueError) as e:
-        raise DatasetError(f"{path}: data attr 'env_kwargs' is not valid JSON ({e})") from e
+    _env_kwargs(path, attrs["env_kwargs"])  # refused here if it is not valid JSON
     return attrs
 
 

@@ -113,7 +113,7 @@ class VLADataModule(L.LightningDataModule):
                                      f"settings the evaluation uses); pass task={held}, or data of task {task}")
         self.memory = dataclass_from_dict(MemoryConfig, memory, "memory")
         if task_env is not None and task is not None:  # task_env is that one task's
-            self._check_env_settings(task_env, images=obs == "rgb")
+            self._check_env_settings(task, task_env, images=obs == "rgb")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
                                     lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_rotation=str(lowdim_rotation),
@@ -135,7 +135,7 @@ class VLADataModule(L.LightningDataModule):
         self.normalizers: dict[str, QuantileNormalizer] | None = None
         self.train_set = self.valid_set = None
 
-    def _check_env_settings(self, task_env, images: bool) -> None:
+    def _check_env_settings(self, task: str, task_env, images: bool) -> None:
         """The evaluation builds its env from the run's task.env: the demos must come from that env."""
         if isinstance(task_env, DictConfig):
             task_env = OmegaConf.to_container(task_env, resolve=True)
@@ -143,7 +143,7 @@ class VLADataModule(L.LightningDataModule):
             recorded = store.file_env_kwargs(path)
             if not recorded:  # imported data that kept no env settings: nothing to compare
                 continue
-            differences = env_setting_differences(store.file_task(path), recorded, dict(task_env), images=images)
+            differences = env_setting_differences(task, recorded, dict(task_env), images=images)  # every file holds `task`
             if differences:
                 listed = "; ".join(f"task.env.{k}: data {a!r}, run {b!r}" for k, (a, b) in differences.items())
                 fix = " ".join(f"task.env.{k}={json.dumps(a).replace(' ', '')}" for k, (a, _) in differences.items())
