@@ -14,6 +14,12 @@
                `trials={0: n, 1: n}` from seed 1000000: the parity of the seed; --targets to name them) and log
                every close of the right gripper: the hand's offset from the nearest cup's knob grasp site,
                whether the pads then hold that cup, and whether it is lifted before the gripper reopens.
+  tracking     cups only: whether the reach follows the cup. Per seed, the expert drives to the start of
+               --phase (`start`: the policy acts from the first step), then the policy acts until the right
+               gripper first closes within 8 cm (x-y) of the --cup's knob; the cup's x / y and the close's
+               offset from the knob's grasp site, then per axis the slope of offset against the cup's
+               position over the seeds: 0 the hand goes where the cup is, -1 it goes to one place wherever
+               the cup is (the demos: 0).
   takeover     drive the env with the expert to the start of one of its phases, then let the policy act:
                per replan the hand's offset from the target, the gripper opening and how many steps ahead
                the predicted chunk first closes; splits "cannot get there" from "closes in the wrong place".
@@ -24,6 +30,8 @@
   python experiments/grasp_diagnostics.py closes --ckpt <best.ckpt> --seeds 1000000,1000001 --max-episode-s 75 \
       --execute-steps 3 --temperature 0 --gripper-temperature 1
   python experiments/grasp_diagnostics.py takeover --ckpt <best.ckpt> --phase descend --seeds 1000000,1000001
+  python experiments/grasp_diagnostics.py tracking --ckpt <best.ckpt> --phase to_back --cup back --targets 1 \
+      --seeds 1000001,1000003,1000005,1000009,1000011 --execute-steps 3 --temperature 0 --gripper-temperature 1
 """
 
 from __future__ import annotations
@@ -60,8 +68,7 @@ def _first_target(task: str) -> int:
 
 def rollout(policy, env, seed: int, execute_steps: int) -> dict:
     obs = env.reset(seed=seed, target=_first_target(policy.task))
-    policy.reset()
-    torch.manual_seed(seed)  # the flow-matching noise: a rollout is random, and repeatable with this
+    policy.reset(seed)  # the flow's noise as eval.py draws it for this trial seed: the rollout replays the trial
     log, done = [], False
     while not done:
         chunk = policy.act(obs)
@@ -83,8 +90,7 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
 def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]:
     """Every close of the right gripper in one cups episode: where it happened and what it led to."""
     obs = env.reset(seed=seed, target=target)
-    policy.reset()
-    torch.manual_seed(seed)
+    policy.reset(seed)  # eval.py's noise for this trial seed
     grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifts at the close, lifted]
     nearest = [(np.inf, None, None)] * 2  # per cup: (distance, t, offset) of the hand's closest approach
     while not done:
@@ -161,10 +167,10 @@ def flip(policy, env, seed: int, phase: str) -> float:
     return 100 * float(max(moved))
 
 
-def _drive_expert_to(policy, env, seed: int, phase: str):
-    obs = env.reset(seed=seed, target=_first_target(policy.task))
+def _drive_expert_to(policy, env, seed: int, phase: str, target: int | None = None):
+    obs = env.reset(seed=seed, target=_first_target(policy.task) if target is None else target)
     expert = make_expert(policy.task, env, expert_rng(seed))
-    policy.reset()
+    policy.reset(seed)
     while expert.phase_name != phase:
         if env.timestep > env.horizon:
             raise SystemExit(f"seed {seed}: the expert never reached phase {phase!r}")
@@ -173,9 +179,35 @@ def _drive_expert_to(policy, env, seed: int, phase: str):
     return obs
 
 
+def tracking(policy, env, seed: int, target: int, phase: str, cup: int, execute_steps: int,
+             max_s: float = 20.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """The cup's position at the policy's first close near its knob, and the close's offset from the knob's grasp
+    site (m; None: no close within `max_s` of the takeover)."""
+    obs = _drive_expert_to(policy, env, seed, phase, target)
+    start, done = env.episode_time, False
+    while not done and env.episode_time < start + max_s:
+        chunk = policy.act(obs)
+        for k, row in enumerate(chunk[:execute_steps]):
+            action = policy.env_action(row, obs)
+            offset = hand_pos(env, "right") - (env.cup_pos(cup) + (0.0, 0.0, KNOB_GRIP))
+            if action[RIGHT_GRIPPER] > 0 and np.hypot(*offset[:2]) < 0.08:
+                return env.cup_pos(cup).copy(), offset
+            obs, _, done, _ = env.step(action)
+            if done:
+                break
+            if k < execute_steps - 1:
+                policy.observe(obs)
+    return env.cup_pos(cup).copy(), None
+
+
+def tracking_slopes(cup_positions, offsets) -> list[float]:
+    """Per axis (x, y), the least-squares slope of the close's offset against the cup's position."""
+    cups, off = np.asarray(cup_positions), np.asarray(offsets)
+    return [float(np.polyfit(cups[:, a], off[:, a], 1)[0]) for a in (0, 1)]
+
+
 def takeover(policy, env, seed: int, phase: str, execute_steps: int, max_steps: int = 200) -> list[str]:
     obs = _drive_expert_to(policy, env, seed, phase)
-    torch.manual_seed(seed)
     lines = [f"seed {seed}: policy takes over at {env.episode_time:.2f} s ({phase})"]
     done, steps = False, 0
     while not done and steps < max_steps:
@@ -197,7 +229,7 @@ def takeover(policy, env, seed: int, phase: str, execute_steps: int, max_steps: 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("mode", choices=["rollout", "sensitivity", "flip", "takeover", "closes"])
+    ap.add_argument("mode", choices=["rollout", "sensitivity", "flip", "takeover", "closes", "tracking"])
     ap.add_argument("--ckpt", required=True, help="a Stage-2 checkpoint of wipe or cups")
     ap.add_argument("--seeds", default="1000000,1000001,1000002,1000003,1000004")
     ap.add_argument("--execute-steps", type=int, default=10)
@@ -207,7 +239,9 @@ def main(argv=None) -> None:
                     help="execute each step's mean over the chunks predicted for it (fmvla.policy.ensemble)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="scale of the flow's starting noise (eval.py's sample_temperature; 0: deterministic)")
-    ap.add_argument("--targets", default=None, help="closes: one target per seed (default: the seed's parity)")
+    ap.add_argument("--targets", default=None, help="closes, tracking: one target per seed, or one for all "
+                    "(default: the seed's parity)")
+    ap.add_argument("--cup", choices=list(CUP_NAMES), default="front", help="tracking: the cup whose knob to reach")
     ap.add_argument("--gripper-temperature", type=float, default=None,
                     help="the gripper dimension's own noise scale (eval.py's gripper_temperature)")
     args = ap.parse_args(argv)
@@ -226,14 +260,30 @@ def main(argv=None) -> None:
             dist = np.hypot(r["log"][:, 1], r["log"][:, 2])
             print(f"seed {seed}: {r['outcome']} ({r['detail']}); closest x-y approach {100 * dist.min():.1f} cm; "
                   f"first close {r['first_close']}")
-    elif args.mode == "closes":
+    elif args.mode in ("closes", "tracking"):
         if policy.task != "cups":
-            raise SystemExit(f"{args.ckpt}: closes is for cups, this checkpoint is {policy.task!r}")
+            raise SystemExit(f"{args.ckpt}: {args.mode} is for cups, this checkpoint is {policy.task!r}")
         targets = [int(t) for t in args.targets.split(",")] if args.targets else [(s - 1000000) % 2 for s in seeds]
+        targets = targets * len(seeds) if len(targets) == 1 else targets
         if len(targets) != len(seeds):
             raise SystemExit(f"--targets: {len(targets)} targets for {len(seeds)} seeds")
+        if args.mode == "closes":
+            for seed, target in zip(seeds, targets):
+                print("\n".join(closes(policy, env, seed, target, args.execute_steps)), flush=True)
+            return
+        cup, found = CUP_NAMES.index(args.cup), []
         for seed, target in zip(seeds, targets):
-            print("\n".join(closes(policy, env, seed, target, args.execute_steps)), flush=True)
+            position, offset = tracking(policy, env, seed, target, args.phase, cup, args.execute_steps)
+            where = "no close" if offset is None else f"close offset cm ({100 * offset[0]:+5.1f}, {100 * offset[1]:+5.1f})"
+            print(f"seed {seed} target {target}: {args.cup} cup at cm ({100 * position[0]:+5.1f}, "
+                  f"{100 * position[1]:+5.1f}), {where}", flush=True)
+            if offset is not None:
+                found.append((position, offset))
+        if len(found) < 3:
+            raise SystemExit(f"{len(found)} closes near the {args.cup} knob: too few for a slope")
+        sx, sy = tracking_slopes(*zip(*found))
+        print(f"{len(found)} closes; slope of the offset against the cup's position: x {sx:+.2f}, y {sy:+.2f} "
+              "(0: the reach follows the cup, -1: it ignores it)")
     elif args.mode == "takeover":
         for seed in seeds:
             print("\n".join(takeover(policy, env, seed, args.phase, args.execute_steps)))

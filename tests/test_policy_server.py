@@ -4,6 +4,7 @@ policy on the same observations, per-connection episodes, bad requests answered 
 
 from __future__ import annotations
 
+import json
 import urllib.request
 
 import numpy as np
@@ -160,6 +161,53 @@ def test_each_connection_is_its_own_episode(server, buttons_env_kwargs):
         b.infer({"instruction": obs[0]["instruction"], "steps": [step]})  # b has no episode of its own yet
 
 
+def test_an_episode_seed_fixes_its_chunks_whatever_ran_before_in_process_and_over_the_server(server,
+                                                                                          buttons_env_kwargs):
+    obs = _episode_obs(buttons_env_kwargs, 12)
+    local = load_policy(server["ckpt"])
+
+    def chunks(policy, seed, global_seed):
+        policy.reset(seed)
+        torch.manual_seed(global_seed)  # the global generator's state differs from run to run
+        out = []
+        for t, o in enumerate(obs):
+            if t % 6:
+                policy.observe(o)
+            else:
+                out.append(policy.act(o))
+        return np.stack(out)
+
+    first = chunks(local, 3, global_seed=0)
+    np.testing.assert_array_equal(chunks(local, 3, global_seed=1), first)
+    assert not np.allclose(chunks(local, 4, global_seed=0), first)  # another episode, other noise
+    assert not np.allclose(first[0], first[1])  # each re-plan of an episode has its own draw
+    np.testing.assert_allclose(chunks(RemotePolicy(server["url"]), 3, global_seed=2), first, rtol=0, atol=1e-6)
+    # without an episode seed the global generator decides, as before
+    assert not np.allclose(chunks(local, None, global_seed=0), chunks(local, None, global_seed=1))
+    for bad in (-1, 1.5, True, "3"):
+        with pytest.raises(ValueError, match="episode seed"):
+            local.reset(bad)
+
+
+def test_an_evaluation_trial_replays_alone_as_it_ran_after_others(server, buttons_env_kwargs):
+    from fmvla.eval.runner import _episode
+
+    policy = load_policy(server["ckpt"])
+    recorded, act = [], policy.act
+    policy.act = lambda o: recorded.append(act(o)) or recorded[-1]  # records what the evaluation executes
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[], horizon_s=0.5))
+    job = {"index": 1, "seed": 1000001, "target": 2, "video": False}
+    _episode(policy, env, {**job, "index": 0, "seed": 1000000}, 3, 30, None)  # a trial before it, in this worker
+    recorded.clear()
+    _episode(policy, env, job, 3, 30, None)
+    after_another = np.stack(recorded)
+    recorded.clear()
+    torch.manual_seed(123)
+    _episode(policy, env, job, 3, 30, None)
+    env.close()
+    np.testing.assert_array_equal(np.stack(recorded), after_another)
+
+
 def test_an_evaluation_through_the_server_matches_the_in_process_one(server, tmp_path):
     from fmvla.eval.runner import evaluate
 
@@ -167,6 +215,12 @@ def test_an_evaluation_through_the_server_matches_the_in_process_one(server, tmp
     remote = evaluate(server["ckpt"], out_dir=tmp_path / "remote", policy_server=server["url"], **kwargs)
     assert remote["trials"] == 1
     assert not any(r.startswith(("policy_error", "env_error", "worker")) for r in remote["failure_reasons"])
+    evaluate(server["ckpt"], out_dir=tmp_path / "local", **kwargs)
+    # the trial's noise comes from its seed on both paths, so the episodes are the same
+    records = [json.loads((tmp_path / arm / "trials.jsonl").read_text()) for arm in ("remote", "local")]
+    for record in records:
+        del record["wall_s"]
+    assert records[0] == records[1]
 
 
 def test_the_round_trip_benchmark_times_both_paths(trained_fm_vla, capsys):

@@ -3,6 +3,7 @@ _target_: fmvla.lit.vla_datamodule.VLADataModule
 memory: ${memory}
 obs: ${obs.kind}
 lowdim_hand_relative: ${oc.select:obs.hand_relative,false}  # obs=lowdim only (conf/obs/lowdim.yaml)
+lowdim_near_mm: ${oc.select:obs.hand_relative_near_mm,null}  # obs.hand_relative only (conf/obs/lowdim.yaml)
 lowdim_rotation: ${oc.select:obs.rotation,quat}  # obs=lowdim only (conf/obs/lowdim.yaml)
 rot6d_scale: ${oc.select:obs.rot6d_scale,unit}  # obs.rotation=rot6d only (conf/obs/lowdim.yaml)
 cameras: ${obs.cameras}

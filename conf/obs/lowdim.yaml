@@ -4,6 +4,11 @@ image_dropout: 0.0
 # append each object's position relative to each hand (what the wrist cameras show): a reach then only has
 # to drive these to zero; see experiments/README.md ("Wipe and cups") for what it changed
 hand_relative: false
+# null | a distance in mm: with hand_relative, also append tanh(offset / this) of each offset. The offsets'
+# normalising range covers carried objects (tens of cm), so the cm a grasp needs are a sliver of it; these
+# are fine near the object and saturate far from it (experiments/README.md, session 42: a cups policy whose
+# reach ignored the cup's y). Not yet measured on a recipe.
+hand_relative_near_mm: null
 # how orientations enter the observation: quat (the env's quaternions) | rot6d (two rotation-matrix columns).
 # The hands' quaternions flip sign many times an episode (q and -q are one rotation; robosuite keeps w >= 0
 # and a gripper pointing down has w near 0): rot6d has no such jumps,

@@ -92,6 +92,7 @@ class WindowConfig:
     fields: Sequence[str] = ("force_history", "state_window")  # FM-VLA; see the module docstring
     obs: str = "rgb"  # "rgb" (cams) or "lowdim" (obs/object_state + obs/eef_pose: lowdim_observation)
     lowdim_hand_relative: bool = False  # obs=lowdim: append each object's offset from each hand
+    lowdim_near_mm: float | None = None  # hand_relative: also append tanh(offset / this), fine near the object
     lowdim_rotation: str = "quat"  # obs=lowdim: orientations as the env gives them, or "rot6d" (lowdim_observation)
     rot6d_scale: str = "unit"  # rot6d: its entries' normalising range, their bound [-1, 1] or "fitted" (_fit)
     cams: Sequence[str] = ("head", "right_wrist", "left_wrist")
@@ -140,6 +141,15 @@ class WindowConfig:
             raise ValueError(f"WindowConfig.dual_hold_mm must be a finite distance >= 0 mm, got {self.dual_hold_mm}")
         if self.lowdim_hand_relative and self.obs != "lowdim":
             raise ValueError(f"WindowConfig.lowdim_hand_relative is an obs=lowdim feature, but obs={self.obs!r}")
+        if self.lowdim_near_mm is not None:
+            near = self.lowdim_near_mm
+            near = float(near) if isinstance(near, (int, float)) and not isinstance(near, bool) else float("nan")
+            if not (np.isfinite(near) and near > 0):
+                raise ValueError(f"WindowConfig.lowdim_near_mm={self.lowdim_near_mm!r}: expected null or a distance > 0 mm")
+            if not self.lowdim_hand_relative:
+                raise ValueError("WindowConfig.lowdim_near_mm scales the hand-relative offsets: it needs "
+                                 "lowdim_hand_relative=true (obs.hand_relative=true)")
+            self.lowdim_near_mm = near
         if not self.arms or set(self.arms) - set(ARMS):
             raise ValueError(f"WindowConfig.arms must be a non-empty subset of {ARMS}, got {self.arms}")
         for name in ("action_horizon", "state_taps", "wrench_taps", "visual_history_frames"):
@@ -318,14 +328,18 @@ def _poses_6d(poses: np.ndarray, order: str) -> np.ndarray:
     return out.reshape(*poses.shape[:-1], -1)
 
 
-def lowdim_observation(obs, hand_relative: bool = False, rotation: str = "quat") -> np.ndarray:
+def lowdim_observation(obs, hand_relative: bool = False, rotation: str = "quat",
+                       near_mm: float | None = None) -> np.ndarray:
     """obs=lowdim's observation vector: the visible object state and both end-effector poses, (..., D).
 
     The hand poses stand in for what the wrist cameras show (where the object is relative to each hand);
     without them a policy must learn the arm's forward kinematics from joint angles first. With
     `rotation="rot6d"` every orientation is given as `rotation_6d` (D grows by 2 per pose); with
-    `hand_relative` each object's offset from each hand is appended (`hand_relative_positions`). `obs` is
-    an env observation or a demo's `obs` group (arrays with a leading time axis)."""
+    `hand_relative` each object's offset from each hand is appended (`hand_relative_positions`); with
+    `near_mm` as well, tanh(offset / near_mm) of each: offsets are normalised over every frame, where a
+    carried object spans tens of cm, so the few cm a grasp needs are a small part of that range; these stay
+    of order one within ~near_mm of the object and saturate far from it. `obs` is an env observation or a
+    demo's `obs` group (arrays with a leading time axis)."""
     if rotation not in LOWDIM_ROTATIONS:
         raise ValueError(f"lowdim rotation must be one of {LOWDIM_ROTATIONS}, got {rotation!r}")
     objects, hands = (np.asarray(obs[k], dtype=np.float64) for k in LOWDIM_KEYS)
@@ -335,6 +349,10 @@ def lowdim_observation(obs, hand_relative: bool = False, rotation: str = "quat")
         parts = [_poses_6d(objects, "wxyz"), _poses_6d(hands, "xyzw")]
     if hand_relative:
         parts.append(hand_relative_positions(objects, hands))
+        if near_mm is not None:
+            parts.append(np.tanh(parts[-1] / (float(near_mm) / 1000.0)))
+    elif near_mm is not None:
+        raise ValueError("lowdim_observation: near_mm scales the hand-relative offsets, so it needs hand_relative")
     return np.concatenate(parts, axis=-1)
 
 
@@ -349,7 +367,7 @@ def _object_state(f: h5py.File, path: str, demo: str, cfg: WindowConfig) -> np.n
         store.check_finite(Path(path), demo, f"obs/{k}", x)  # the store's message: key + sample index
         arrays[k] = x.reshape(len(x), -1)  # one flat vector per step
     try:
-        return lowdim_observation(arrays, cfg.lowdim_hand_relative, cfg.lowdim_rotation)
+        return lowdim_observation(arrays, cfg.lowdim_hand_relative, cfg.lowdim_rotation, cfg.lowdim_near_mm)
     except ValueError as e:
         raise store.DatasetError(f"{path}: {demo}: {e}") from None
 
@@ -459,8 +477,8 @@ def _fit(demos: list[_Demo], keys: Sequence[str], cfg: WindowConfig) -> dict[str
 
 def rot6d_channels(width: int, cfg: WindowConfig) -> np.ndarray:
     """Indices of the 6D-rotation values in a rot6d lowdim vector of `width`: [pos(3), rot(6)] per object,
-    then per hand, then (hand_relative) 6 offsets per object."""
-    per_object = 9 + (6 if cfg.lowdim_hand_relative else 0)
+    then per hand, then (hand_relative) 6 offsets per object, then (lowdim_near_mm) their 6 near-field values."""
+    per_object = 9 + (6 if cfg.lowdim_hand_relative else 0) + (6 if cfg.lowdim_near_mm is not None else 0)
     objects, rest = divmod(width - 18, per_object)
     if rest or objects < 0:
         raise ValueError(f"a rot6d lowdim vector of {width} values does not split into objects and two hands")

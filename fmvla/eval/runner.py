@@ -190,7 +190,7 @@ def _video_frame(env, obs: dict) -> np.ndarray:
 def _episode(policy, env, job: dict, execute_steps: int, horizon: int, frames: list | None) -> None:
     """Act with chunked execution until the env ends the episode; every step's obs reaches the policy once."""
     obs = env.reset(seed=job["seed"], target=job["target"])
-    _policy_call(policy.reset)
+    _policy_call(policy.reset, job["seed"])  # the flow's noise from the trial's seed: a trial replays alone
     if frames is not None:
         frames.append(_video_frame(env, obs))
     done = False
@@ -477,7 +477,8 @@ def aggregate(records: list[dict], *, task: str, row: str, memory: str, checkpoi
             "compiled_policy": bool(compiled_policy),  # the trials' wall times depend on it
             "temporal_ensemble": temporal_ensemble, "hold_latch_mm": hold_latch_mm,
             "sample_temperature": float(sample_temperature), "gripper_temperature": gripper_temperature,
-            "gripper_hold_s": gripper_hold_s, "unstick_s": unstick_s}
+            "gripper_hold_s": gripper_hold_s, "unstick_s": unstick_s,
+            "noise_per_trial_seed": True}  # the flow noise of each trial seeded from its seed (fmvla.policy.noise_seed)
 
 
 # ----------------------------------------------------------------------------- files

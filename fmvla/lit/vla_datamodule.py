@@ -99,7 +99,8 @@ class VLADataModule(L.LightningDataModule):
                  horizon: int = 30, data_dir: str = "data", tasks=("buttons",), files=None,
                  batch_size: int = 32, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  val_items: int = 256, num_workers: int = 0, seed: int = 0, prepad_max_frames: int = 1000,
-                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, lowdim_rotation: str = "quat",
+                 prepad_sigma: float = 0.05, lowdim_hand_relative: bool = False, lowdim_near_mm=None,
+                 lowdim_rotation: str = "quat",
                  rot6d_scale: str = "unit", task: str | None = None,
                  action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
                  near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0), task_env=None):
@@ -116,7 +117,8 @@ class VLADataModule(L.LightningDataModule):
             self._check_env_settings(task, task_env, images=obs == "rgb")
         self.window = window_config(self.memory, obs=obs, cameras=cameras, horizon=int(horizon),
                                     prepad_max_frames=int(prepad_max_frames), prepad_sigma=float(prepad_sigma),
-                                    lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_rotation=str(lowdim_rotation),
+                                    lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_near_mm=lowdim_near_mm,
+                                    lowdim_rotation=str(lowdim_rotation),
                                     rot6d_scale=str(rot6d_scale), action_repr=str(action_repr),
                                     dual_hold_mm=float(dual_hold_mm))
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)

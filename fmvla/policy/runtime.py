@@ -42,6 +42,7 @@ from fmvla.policy.checkpoint import CHECKPOINT_KEY, build_policy
 from fmvla.policy.ensemble import TemporalEnsemble, check_decay
 from fmvla.policy.gripper_hold import GripperHold, check_gripper_hold
 from fmvla.policy.model import VLAPolicy
+from fmvla.policy.noise_seed import replan_noise_seed
 from fmvla.policy.stall import StallWatch, check_unstick
 from fmvla.shapes import ACTION_GRIPPER_DIMS
 
@@ -99,7 +100,12 @@ class Policy:
         return dict(self.run_config.get("task") or {})
 
     # ----------------------------------------------------------------- buffers
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode. `seed`: the flow's noise for its re-plans comes from generators seeded from it
+        (fmvla.policy.noise_seed), so its chunks depend on this seed alone; None: torch's global generator."""
+        if seed is not None:
+            replan_noise_seed(seed, 0)  # refuses a bad seed here, not at the first re-plan
+        self._episode_seed = seed
         m = self.cfg.memory
         self._states: list[np.ndarray] = []
         self._frames: list[np.ndarray] = []  # images (V, h, w, 3) uint8 or object_state per step (pi-MEM history)
@@ -140,7 +146,7 @@ class Policy:
         else:
             # checkpoints from before the options have no keys: absolute poses only, quaternions
             lowdim = lowdim_observation(obs, self.window.get("lowdim_hand_relative", False),
-                                        self.window.get("lowdim_rotation", "quat"))
+                                        self.window.get("lowdim_rotation", "quat"), self.window.get("lowdim_near_mm"))
             if lowdim.shape[-1] != self.cfg.lowdim_dim:
                 raise ValueError(f"obs['object_state'] + obs['eef_pose'] give {lowdim.shape[-1]} values, the policy was "
                                  f"trained on {self.cfg.lowdim_dim} (another task, or an env option that changes "
@@ -234,6 +240,9 @@ class Policy:
         if not self._states:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         stalled = self._stall is not None and self._stall.stalled and self._noise_scale is not None
+        if noise is None and self._episode_seed is not None:
+            gen = torch.Generator().manual_seed(replan_noise_seed(self._episode_seed, self._replans))
+            noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, generator=gen).to(self.device)
         self._replans, self._unstuck = self._replans + 1, self._unstuck + stalled  # counted where it changes the draw
         if self._noise_scale is not None and not stalled:  # `noise` is a standard normal draw; the temperatures scale it
             if noise is None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from fmvla.data.action_repr import hand_positions, to_env_action
+from fmvla.policy.noise_seed import replan_noise_seed
 
 # observation entries that are not sent: the simulator's bookkeeping (never read by a policy)
 _LOCAL_ONLY = ("time", "wrench_index")
@@ -28,7 +29,12 @@ class RemotePolicy:
     def task(self) -> str | None:
         return self.meta.get("task")
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode. `seed`: its requests carry the noise seeds the in-process `Policy.reset(seed)`
+        draws from (fmvla.policy.noise_seed), so both give the same chunks; None: the constructor's scheme."""
+        if seed is not None:
+            replan_noise_seed(seed, 0)  # refuses a bad seed here
+        self._episode_seed = seed
         self._pending: list[dict] = []
         self._reset = True
         self._chunk_start = None
@@ -40,7 +46,9 @@ class RemotePolicy:
     def act(self, obs: dict) -> np.ndarray:
         self.observe(obs)
         request = {"instruction": str(obs["instruction"]), "reset": self._reset, "steps": self._pending}
-        if self.seed is not None:
+        if self._episode_seed is not None:
+            request["seed"] = replan_noise_seed(self._episode_seed, self._calls)
+        elif self.seed is not None:
             request["seed"] = self.seed + self._calls
         reply = self.client.infer(request)
         self._pending, self._reset = [], False

@@ -127,6 +127,37 @@ def test_hand_relative_lowdim_items_carry_the_offsets_and_rgb_refuses_the_option
         WindowConfig(obs="rgb", lowdim_hand_relative=True)
 
 
+def test_near_field_offsets_are_fine_near_the_object_and_saturate_far_from_it(tiny_dataset, episode):
+    objects = np.array([0.1, 0.2, 0.3, 1, 0, 0, 0])
+    eef = np.array([0.11, 0.17, 0.3, 1, 0, 0, 0, -1, 0, 0.5, 0, 0, 1, 0], dtype=float)  # right hand 1 / 3 cm off
+    obs = {"object_state": objects, "eef_pose": eef}
+    rel = hand_relative_positions(objects, eef)
+    x = lowdim_observation(obs, hand_relative=True, near_mm=30.0)
+    np.testing.assert_array_equal(x[:-6], lowdim_observation(obs, hand_relative=True))
+    np.testing.assert_allclose(x[-6:], np.tanh(rel / 0.03))
+    np.testing.assert_allclose(x[-6:-3], [np.tanh(-1 / 3), np.tanh(1.0), 0.0])  # 1 cm and 3 cm: order one
+    assert (np.abs(x[-3:-1]) > 0.999).all()  # the left hand, a metre away: saturated
+    with pytest.raises(ValueError, match="needs hand_relative"):
+        lowdim_observation(obs, near_mm=30.0)
+    # a dataset item and the policy's runtime both build it from the window config
+    cfg = WindowConfig(obs="lowdim", lowdim_hand_relative=True, lowdim_near_mm=30)
+    norms = fit_vla_normalizers([tiny_dataset[0]], cfg)
+    ds = VLAWindowDataset([tiny_dataset[0]], "train", cfg, norms, train=False, seed=0)
+    raw = lowdim_observation({k: episode.obs[k][40] for k in ("object_state", "eef_pose")}, True, near_mm=30.0)
+    np.testing.assert_allclose(ds[40]["object_state"].numpy(), norms["object_state"].normalize(raw), atol=1e-6)
+    n = episode.obs["object_state"].shape[1] // 7
+    assert raw.shape == (7 * n + 14 + 12 * n,)
+    rot6d = WindowConfig(obs="lowdim", lowdim_hand_relative=True, lowdim_near_mm=30, lowdim_rotation="rot6d")
+    np.testing.assert_array_equal(rot6d_channels(9 * n + 18 + 12 * n, rot6d),
+                                  rot6d_channels(9 * n + 18, WindowConfig(obs="lowdim", lowdim_rotation="rot6d")))
+    for bad, message in ((0, "expected null or a distance > 0 mm"), ("far", "expected null or a distance"),
+                         (float("nan"), "expected null or a distance")):
+        with pytest.raises(ValueError, match=message):
+            WindowConfig(obs="lowdim", lowdim_hand_relative=True, lowdim_near_mm=bad)
+    with pytest.raises(ValueError, match="needs lowdim_hand_relative=true"):
+        WindowConfig(obs="lowdim", lowdim_near_mm=30)
+
+
 def test_rotation_6d_is_two_rotation_matrix_columns_whatever_the_quaternion_sign():
     import mujoco
     from robosuite.utils import transform_utils as T

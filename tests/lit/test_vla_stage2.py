@@ -537,20 +537,20 @@ def test_fourier_features_of_the_lowdim_values_and_bad_band_counts():
             PolicyConfig(obs="lowdim", lowdim_fourier_bands=bad)
 
 
-def test_hand_relative_rot6d_lowdim_trains_and_the_online_policy_builds_the_same_features(tiny_dataset,
+def test_hand_relative_rot6d_near_field_lowdim_trains_and_the_online_policy_builds_the_same_features(tiny_dataset,
                                                                                           tiny_vae_checkpoints, tmp_path):
     from fmvla.policy.runtime import load_policy
 
     cfg = stage2_config("pi05", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "obs.hand_relative=true",
-                        "obs.rotation=rot6d", "obs.rot6d_scale=fitted", "model.policy.lowdim_fourier_bands=3",
-                        "trainer.max_steps=2", "data.steps_per_epoch=2")
+                        "obs.hand_relative_near_mm=25", "obs.rotation=rot6d", "obs.rot6d_scale=fitted",
+                        "model.policy.lowdim_fourier_bands=3", "trainer.max_steps=2", "data.steps_per_epoch=2")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert policy.window["lowdim_hand_relative"] is True and policy.window["lowdim_rotation"] == "rot6d"
-    assert policy.window["rot6d_scale"] == "fitted"
+    assert policy.window["rot6d_scale"] == "fitted" and policy.window["lowdim_near_mm"] == 25.0
     with h5py.File(tiny_dataset[0], "r") as f:
         objects = f["data/demo_0/obs/object_state"].shape[1] // 7
-    # [pos, 6D rotation] per object and hand, + each object's offset from both hands
-    assert policy.cfg.lowdim_dim == 9 * objects + 18 + 6 * objects
+    # [pos, 6D rotation] per object and hand, + each object's offset from both hands, + their near-field values
+    assert policy.cfg.lowdim_dim == 9 * objects + 18 + 12 * objects
     # the token reads each value and its sines and cosines at 3 octaves
     assert policy.cfg.lowdim_fourier_bands == 3 and policy.model.lowdim_proj.in_features == 7 * policy.cfg.lowdim_dim
     item_at = _training_items(policy, tiny_dataset[0])
