@@ -21,7 +21,7 @@ from fmvla.eval.outcomes import compare, load_evaluation
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = {"task", "row", "memory", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint",
           "num_memory_tokens", "execute_steps", "mean_episode_s", "compiled_policy", "temporal_ensemble", "hold_latch_mm",
-          "sample_temperature", "gripper_temperature", "gripper_hold_s", "unstick_s",
+          "sample_temperature", "gripper_temperature", "gripper_hold_s", "unstick_s", "noise_per_trial_seed",
           "failure_details", "events_reached"}
 TRIAL_KEYS = {"seed", "target", "success", "reason", "detail", "events", "duration_s", "longest_still_s", "steps",
               "wall_s", "video"}
