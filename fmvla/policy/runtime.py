@@ -223,6 +223,11 @@ class Policy:
     def action_repr(self) -> str:
         return self.window.get("action_repr", "delta")  # checkpoints from before the option: delta
 
+    def noise_from_seed(self, seed: int) -> torch.Tensor:
+        """The standard normal (1, H, target_dim) draw a chunk starts from, from a generator seeded with `seed`."""
+        gen = torch.Generator().manual_seed(int(seed))
+        return torch.randn(1, self.cfg.horizon, self.model.target_dim, generator=gen).to(self.device)
+
     @torch.no_grad()
     def predict(self, instruction: str, noise: torch.Tensor | None = None) -> np.ndarray:
         """The next chunk from the buffered history, (H, 14), denormalised: env actions (clipped to the action
@@ -241,8 +246,7 @@ class Policy:
             raise RuntimeError("predict() before any observe(): call act(obs) or observe(obs) first")
         stalled = self._stall is not None and self._stall.stalled and self._noise_scale is not None
         if noise is None and self._episode_seed is not None:
-            gen = torch.Generator().manual_seed(replan_noise_seed(self._episode_seed, self._replans))
-            noise = torch.randn(1, self.cfg.horizon, self.model.target_dim, generator=gen).to(self.device)
+            noise = self.noise_from_seed(replan_noise_seed(self._episode_seed, self._replans))
         self._replans, self._unstuck = self._replans + 1, self._unstuck + stalled  # counted where it changes the draw
         if self._noise_scale is not None and not stalled:  # `noise` is a standard normal draw; the temperatures scale it
             if noise is None:

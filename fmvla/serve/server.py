@@ -36,7 +36,6 @@ import time
 from http import HTTPStatus
 
 import numpy as np
-import torch
 
 from fmvla.data.action_repr import is_goal_repr
 from fmvla.policy.runtime import Policy, load_policy
@@ -119,10 +118,7 @@ def handle_request(policy: Policy, request) -> dict:
         raise RequestError("request: the first request of a connection must say reset=true (a new episode)")
     for step in steps:
         policy.observe(step)
-    noise = None
-    if seed is not None:
-        gen = torch.Generator().manual_seed(int(seed))
-        noise = torch.randn(1, policy.cfg.horizon, policy.model.target_dim, generator=gen).to(policy.device)
+    noise = None if seed is None else policy.noise_from_seed(seed)
     infer_start = time.perf_counter()
     actions = policy.predict(instruction, noise=noise)
     done = time.perf_counter()
