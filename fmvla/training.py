@@ -105,6 +105,15 @@ def _as_float(value) -> float | None:
     return out if math.isfinite(out) else None
 
 
+def check_preset_task(cfg: DictConfig) -> None:
+    """A task's recipe preset (conf/preset/sim_<task>.yaml sets `preset_task`) is refused with another task:
+    its settings were measured on that task only."""
+    preset_task, task = cfg.get("preset_task"), (cfg.get("task") or {}).get("name")
+    if preset_task is not None and preset_task != task:
+        raise ValueError(f"preset_task={preset_task!r}: +preset=sim_{preset_task} is the {preset_task} task's recipe, "
+                         f"but task={task!r}; use +preset=sim_{task} or +preset=sim")
+
+
 def run_training(cfg: DictConfig) -> dict:
     """Fit `cfg.model` on `cfg.data`; returns {metrics, best_checkpoint, last_checkpoint, output_dir}."""
     L.seed_everything(int(cfg.seed), workers=True)
@@ -118,6 +127,7 @@ def run_training(cfg: DictConfig) -> dict:
     for node in (cfg.data, cfg.model, cfg.trainer, *(cfg.get("logger") or {}).values(),
                  *(cfg.get("callbacks") or {}).values()):
         check_value_types(node)  # every bad value named before anything is built or loaded
+    check_preset_task(cfg)
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
 

@@ -70,3 +70,28 @@ def test_the_wrapper_turns_known_errors_and_ctrl_c_into_one_line(capsys, monkeyp
         assert err.startswith(line) and err.count("\n") == 1
     with pytest.raises(RuntimeError):  # an unexpected error keeps its traceback
         report_known_errors(fail)(RuntimeError("bug"))
+
+
+@pytest.mark.parametrize("task", ["buttons", "wipe", "cups"])
+def test_a_task_recipe_preset_composes_for_its_task_and_is_refused_for_another(tmp_path, task):
+    from fmvla.training import check_preset_task
+
+    cfg = compose_train_config(["+experiment=diagnostic/event_oracle", f"task={task}", f"+preset=sim_{task}"],
+                               output_dir=tmp_path)
+    assert cfg.preset_task == task and cfg.obs.kind == "lowdim" and cfg.torch_threads == 1
+    for node in ("data", "model", "trainer", "evaluation"):
+        check_value_types(cfg[node])
+    check_preset_task(cfg)  # its own task passes
+    other = "cups" if task != "cups" else "wipe"
+    wrong = compose_train_config(["+experiment=diagnostic/event_oracle", f"task={other}", f"+preset=sim_{task}"],
+                                 output_dir=tmp_path)
+    with pytest.raises(ValueError, match=f"preset_task='{task}'.*task='{other}'.*sim_{other}"):
+        check_preset_task(wrong)
+
+
+def test_a_mismatched_recipe_preset_stops_train_py_before_any_data_is_read(tmp_path):
+    run = subprocess.run([sys.executable, str(REPO_ROOT / "train.py"), "+experiment=diagnostic/event_oracle",
+                          "task=buttons", "+preset=sim_cups", f"paths.data_dir={tmp_path / 'nodata'}",
+                          f"hydra.run.dir={tmp_path / 'run'}", "logger=none"], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 2 and "preset_task='cups'" in run.stderr and "Traceback" not in run.stderr, run.stderr

@@ -1,0 +1,45 @@
+# @package _global_
+# The sim preset plus the cups column's best CPU recipe so far (experiments/README.md, sessions 25-42: rot6d,
+# hand-relative offsets, goal chunks of 16 steps relative to the chunk's start, a half-deep policy, a 1000-step
+# weight EMA, a 60-min budget on one thread; evaluated with positions from the flow's noise mean, grippers sampled).
+#   python train.py +experiment=diagnostic/event_oracle task=cups +preset=sim_cups 'data.files=[data/cups_dart_reach.hdf5]'
+# Its data: the reach-noise DART demos (the `python generate.py task=cups ... out=data/cups_dart_reach.hdf5` line in
+# experiments/README.md, "Cups on reach-focused DART demos"). Only with task=cups (refused otherwise).
+defaults:
+  - sim
+  - override /obs: lowdim
+
+preset_task: cups  # run_training refuses another task
+
+obs:
+  rotation: rot6d
+  hand_relative: true
+
+backbone:
+  tokenizer: words
+  lm: {depth: 2}
+  expert: {depth: 2}
+
+model:
+  compile_training: true
+  policy:
+    horizon: 16
+    state_tokens: continuous
+
+data:
+  action_repr: chunk_relative
+
+callbacks:
+  weight_ema:
+    decay: 0.999
+
+trainer:
+  max_steps: 100000  # the clock stops it first
+  max_time: "00:01:00:00"
+
+evaluation:
+  trials: {0: 18, 1: 18}
+  execute_steps: 3
+  workers: 1
+  sample_temperature: 0.0
+  gripper_temperature: 1.0
