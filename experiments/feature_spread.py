@@ -44,13 +44,16 @@ def first_frames(path: str, cfg: WindowConfig) -> tuple[np.ndarray, int]:
             obs = {k: f["data"][name][f"obs/{k}"][:1].reshape(1, -1) for k in LOWDIM_KEYS}
             num_objects = obs["object_state"].shape[1] // OBJECT_BLOCK
             rows.append(lowdim_observation(obs, cfg.lowdim_hand_relative, cfg.lowdim_rotation, cfg.lowdim_near_mm)[0])
+    if not rows:
+        raise ValueError(f"{path}: no demos in its 'data' group")
     return np.stack(rows), num_objects
 
 
 def spread_table(path: str, cfg: WindowConfig) -> list[tuple[str, float, float, float, float]]:
-    """(feature, q01, q99, layout std in metres, layout std / half-range) for every position feature."""
-    norm = fit_vla_normalizers([path], cfg)["object_state"]
+    """(feature, q01, q99, layout std in metres, layout std / half-range) for every position feature. The range is
+    the one Stage 2 fits (its training split); the layouts are every demo's first step."""
     first, num_objects = first_frames(path, cfg)
+    norm = fit_vla_normalizers([path], cfg)["object_state"]
     names = feature_names(num_objects, cfg)
     if len(names) != first.shape[1]:
         raise ValueError(f"{path}: {first.shape[1]} lowdim values do not match the layout's {len(names)} names")
@@ -70,7 +73,7 @@ def main(argv=None) -> None:
     cfg = WindowConfig(fields=(), obs="lowdim", lowdim_rotation=args.rotation, lowdim_hand_relative=args.hand_relative,
                        lowdim_near_mm=args.near_mm)
     print(f"{args.file}: position features, first-frame spread over demos against the normalised range")
-    print(f"{'feature':28s} {'q01 (m)':>8s} {'q99 (m)':>8s} {'layout std (cm)':>16s} {'std / half-range':>17s}")
+    print(f"{'feature':28s} {'q01':>8s} {'q99':>8s} {'layout std':>16s} {'std / half-range':>17s}   (m, cm; near(...): unitless)")
     for name, lo, hi, std, rel in spread_table(args.file, cfg):
         unit = 1.0 if name.startswith("near(") else 100.0  # the near-field values are unitless
         print(f"{name:28s} {lo:+8.3f} {hi:+8.3f} {std * unit:16.2f} {rel:17.3f}")

@@ -78,7 +78,9 @@ def test_a_task_recipe_preset_composes_for_its_task_and_is_refused_for_another(t
 
     cfg = compose_train_config(["+experiment=diagnostic/event_oracle", f"task={task}", f"+preset=sim_{task}"],
                                output_dir=tmp_path)
-    assert cfg.preset_task == task and cfg.obs.kind == "lowdim" and cfg.torch_threads == 1
+    assert cfg.preset_task == task and cfg.obs.kind == "lowdim" and cfg.torch_threads == 1  # the sim preset's
+    assert cfg.trainer.max_steps == 100000 and cfg.trainer.max_time == "00:01:00:00"  # the preset's over sim's
+    assert cfg.callbacks.weight_ema.decay == (0.995 if task == "buttons" else 0.999)
     for node in ("data", "model", "trainer", "evaluation"):
         check_value_types(cfg[node])
     check_preset_task(cfg)  # its own task passes

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from fmvla.data.vla_dataset import WindowConfig
+from fmvla.data.vla_dataset import WindowConfig, lowdim_observation
 from fmvla.paths import REPO_ROOT
 
 sys.path.insert(0, str(REPO_ROOT / "experiments"))
@@ -39,8 +39,30 @@ def test_rows_name_every_position_and_read_the_first_frames(tiny_dataset, rotati
         assert q01 <= q99 and std >= 0 and rel >= 0
 
 
-def test_a_file_without_demos_is_named(tmp_path):
+@pytest.mark.parametrize("make", [lambda f: None, lambda f: f.create_group("data")])
+def test_a_file_without_demos_is_named(tmp_path, make):
     path = tmp_path / "empty.hdf5"
-    h5py.File(path, "w").close()
+    with h5py.File(path, "w") as f:
+        make(f)
     with pytest.raises(ValueError, match="empty.hdf5"):
-        feature_spread.first_frames(str(path), WindowConfig(fields=(), obs="lowdim"))
+        feature_spread.spread_table(str(path), WindowConfig(fields=(), obs="lowdim"))
+
+
+@pytest.mark.parametrize("rotation", ["quat", "rot6d"])
+def test_names_follow_lowdim_observations_layout(rotation):
+    """Three objects and two hands with distinct positions: each named value is the quantity its name says."""
+    rng = np.random.default_rng(0)
+    objects = np.concatenate([np.r_[rng.normal(size=3), 1.0, 0, 0, 0] for _ in range(3)])[None]  # [pos, wxyz] x 3
+    hands = np.r_[rng.normal(size=3), 0, 0, 0, 1.0, rng.normal(size=3), 0, 0, 0, 1.0][None]  # [pos, xyzw] x 2
+    cfg = WindowConfig(fields=(), obs="lowdim", lowdim_rotation=rotation, lowdim_hand_relative=True, lowdim_near_mm=30.0)
+    values = lowdim_observation({"object_state": objects, "eef_pose": hands}, True, rotation, 30.0)[0]
+    named = dict(zip(feature_spread.feature_names(3, cfg), values, strict=True))
+    obj = {o: objects[0, 7 * o:7 * o + 3] for o in range(3)}
+    hand = {"right": hands[0, 0:3], "left": hands[0, 7:10]}
+    for o in range(3):
+        for h in ("right", "left"):
+            for a, axis in enumerate("xyz"):
+                assert named[f"object{o}.{axis}"] == pytest.approx(obj[o][a])
+                assert named[f"{h}_hand.{axis}"] == pytest.approx(hand[h][a])
+                assert named[f"object{o}-{h}.{axis}"] == pytest.approx(obj[o][a] - hand[h][a])
+                assert named[f"near(object{o}-{h}).{axis}"] == pytest.approx(np.tanh((obj[o][a] - hand[h][a]) / 0.03))

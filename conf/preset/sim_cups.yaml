@@ -2,7 +2,8 @@
 # The sim preset plus the cups column's best CPU recipe so far (experiments/README.md, sessions 25-43: rot6d,
 # hand-relative offsets and their near-field values, goal chunks of 16 steps relative to the chunk's start, a
 # half-deep policy, a 1000-step weight EMA, a 60-min budget on one thread; evaluated with positions from the flow's
-# noise mean, grippers sampled).
+# noise mean, grippers sampled). The near-field values were measured on the 6 cm knob (task.env.knob_length=0.06);
+# on the task's own square knob they are being measured (experiments/README.md, session 43).
 #   python train.py +experiment=diagnostic/event_oracle task=cups +preset=sim_cups 'data.files=[data/cups_dart_reach.hdf5]'
 # Its data: the reach-noise DART demos (the `python generate.py task=cups ... out=data/cups_dart_reach.hdf5` line in
 # experiments/README.md, "Cups on reach-focused DART demos"). Only with task=cups (refused otherwise).
