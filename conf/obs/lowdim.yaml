@@ -7,7 +7,7 @@ hand_relative: false
 # null | a distance in mm: with hand_relative, also append tanh(offset / this) of each offset. The offsets'
 # normalising range covers carried objects (tens of cm), so the cm a grasp needs are a sliver of it; these
 # are fine near the object and saturate far from it (experiments/README.md, session 42: a cups policy whose
-# reach ignored the cup's y; session 43: with 30 mm it follows the cup, cups oracle 55/72 against 32/72 on the 6 cm knob).
+# reach ignored the cup's y; session 43: with 30 mm it follows the cup, cups oracle 45/72 against 24/72; +preset=sim_cups sets it).
 hand_relative_near_mm: null
 # how orientations enter the observation: quat (the env's quaternions) | rot6d (two rotation-matrix columns).
 # The hands' quaternions flip sign many times an episode (q and -q are one rotation; robosuite keeps w >= 0

@@ -2,8 +2,8 @@
 # The sim preset plus the cups column's best CPU recipe so far (experiments/README.md, sessions 25-43: rot6d,
 # hand-relative offsets and their near-field values, goal chunks of 16 steps relative to the chunk's start, a
 # half-deep policy, a 1000-step weight EMA, a 60-min budget on one thread; evaluated with positions from the flow's
-# noise mean, grippers sampled). The near-field values were measured on the 6 cm knob (task.env.knob_length=0.06);
-# on the task's own square knob they are being measured (experiments/README.md, session 43).
+# noise mean, grippers sampled). With it the cups oracle succeeds 45/72 on the task's square knob (55/72 with
+# task.env.knob_length=0.06; experiments/README.md, session 43).
 #   python train.py +experiment=diagnostic/event_oracle task=cups +preset=sim_cups 'data.files=[data/cups_dart_reach.hdf5]'
 # Its data: the reach-noise DART demos (the `python generate.py task=cups ... out=data/cups_dart_reach.hdf5` line in
 # experiments/README.md, "Cups on reach-focused DART demos"). Only with task=cups (refused otherwise).
@@ -16,7 +16,7 @@ preset_task: cups  # run_training refuses another task
 obs:
   rotation: rot6d
   hand_relative: true
-  hand_relative_near_mm: 30  # the 6 cm knob: 55/72 against 32/72 without (session 43)
+  hand_relative_near_mm: 30  # square knob 45/72 against 24/72 without; 6 cm knob 55/72 against 32/72 (session 43)
 
 backbone:
   tokenizer: words
