@@ -8,8 +8,7 @@
 # Its data: the reach-noise DART demos (the `python generate.py task=cups ... out=data/cups_dart_reach.hdf5` line in
 # experiments/README.md, "Cups on reach-focused DART demos"). Only with task=cups (refused otherwise).
 defaults:
-  - sim
-  - override /obs: lowdim
+  - sim_goal_chunks
 
 preset_task: cups  # run_training refuses another task
 
@@ -19,30 +18,11 @@ obs:
   hand_relative_near_mm: 30  # square knob 45/72 against 24/72 without; 6 cm knob 55/72 against 32/72 (session 43)
 
 backbone:
-  tokenizer: words
   lm: {depth: 2}
   expert: {depth: 2}
-
-model:
-  compile_training: true
-  policy:
-    horizon: 16
-    state_tokens: continuous
 
 data:
   action_repr: chunk_relative
 
-callbacks:
-  weight_ema:
-    decay: 0.999
-
-trainer:
-  max_steps: 100000  # the clock stops it first
-  max_time: "00:01:00:00"
-
 evaluation:
   trials: {0: 18, 1: 18}
-  execute_steps: 3
-  workers: 1
-  sample_temperature: 0.0
-  gripper_temperature: 1.0

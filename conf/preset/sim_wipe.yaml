@@ -7,34 +7,12 @@
 # Its data: the reach-noise DART demos (the `python generate.py task=wipe ... out=data/wipe_dart_reach.hdf5` line in
 # experiments/README.md, "Wipe and cups on DART demos"). Only with task=wipe (refused otherwise).
 defaults:
-  - sim
-  - override /obs: lowdim
+  - sim_goal_chunks
 
 preset_task: wipe  # run_training refuses another task
-
-backbone:
-  tokenizer: words
-
-model:
-  compile_training: true
-  policy:
-    horizon: 16
-    state_tokens: continuous
 
 data:
   action_repr: chunk_absolute
 
-callbacks:
-  weight_ema:
-    decay: 0.999
-
-trainer:
-  max_steps: 100000  # the clock stops it first
-  max_time: "00:01:00:00"
-
 evaluation:
   trials: {1: 12, 2: 12, 3: 12}
-  execute_steps: 3
-  workers: 1
-  sample_temperature: 0.0
-  gripper_temperature: 1.0
