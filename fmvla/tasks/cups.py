@@ -216,7 +216,24 @@ class CupsEnv(BimanualWrenchEnv):
     def failure_detail(self):
         # "dropped" covers a knocked-over cup and a lost block alike; which one tells a reach that is off
         # from a grasp that slips
-        return f"{self.dropped} fell" if self.dropped is not None else None
+        if self.dropped is not None:
+            return f"{self.dropped} fell"
+        if self.outcome is not None and self.outcome[0]:
+            return None  # a success has nothing to add
+        reason = self.outcome[1] if self.outcome else None
+        if reason in ("re-inspection", "block_not_grasped", "cup_not_returned"):
+            return None  # the reason says it
+        # A timeout (or a protective stop) by the stage it stopped at: "back cup never lifted" after the front one
+        # was put back is the point where the task needs its memory, "no cup lifted" a manipulation failure.
+        if not any(self.cup_lifts):
+            return "no cup lifted"
+        if not self.cup_lifts[self.target]:
+            return f"{CUP_NAMES[self.target]} cup never lifted"
+        if not self.grasp_times:
+            return "block never grasped"
+        if any(self._pending):
+            return "a cup not put back"
+        return "not still at the end"
 
     def visible_object_state(self):
         """[pos(3), quat wxyz(4)] of the front cup and the back cup, then (observe_uncovered_block) of the

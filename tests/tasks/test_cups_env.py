@@ -106,6 +106,7 @@ def test_bad_options_name_the_field(cups_kwargs, bad, error):
 def test_expert_finds_the_block_and_succeeds(cups_env, cups_kwargs, target, seed):
     ep = run_expert(cups_env, cups_kwargs, seed, target)
     assert ep.success, ep.failure_reason
+    assert cups_env.failure_detail() is None
     assert cups_env.cup_lifts == ([1, 0] if target == 0 else [1, 1])  # front first; each cup once
     assert ep.events["grasp"][-1] == 1 and ep.events["return"][-1] == target + 1
     assert ep.event_times["grasp"][0] < ep.event_times["return"][-1]  # block held before the last cup goes back
@@ -148,6 +149,7 @@ def test_a_grasp_2cm_off_the_knob_drops_the_cup_unless_the_knob_is_longer(cups_e
 def test_lifting_a_cup_twice_is_a_reinspection_and_ends_at_once(cups_env, cups_kwargs):
     ep = run_expert(cups_env, cups_kwargs, 103, 1, reinspect_front=True)
     assert not ep.success and ep.failure_reason == "re-inspection"
+    assert cups_env.failure_detail() is None  # the reason says it
     assert cups_env.cup_lifts == [2, 0] and len(ep.event_times["lift"]) == 2
     assert ep.info["duration_s"] < ep.event_times["lift"][-1] + 0.1
 
@@ -242,3 +244,40 @@ def test_noise_phases_may_name_either_cups_branch_and_listing_them_draws_nothing
     ActionNoiseConfig(std=0.3, phases=("to_hover", "descend_front", "to_back", "descend_back")).check_phases(possible)
     with pytest.raises(ValueError, match="descend_bakc"):
         ActionNoiseConfig(std=0.3, phases=("descend_bakc",)).check_phases(possible)
+
+
+def _hold_from_phase_until_done(env, seed, target, phase):
+    """The expert drives to the start of `phase`; from there its hands hold their targets until the env ends."""
+    env.reset(seed=seed, target=target)
+    expert = make_expert("cups", env, expert_rng(seed))
+    done = False
+    while not done and expert.phase_name != phase:
+        _, _, done, _ = env.step(expert.act())
+    assert not done, f"the episode ended before the expert's {phase!r}"
+    info = {}
+    while not done:
+        _, _, done, info = env.step(expert.hold_action())
+    return info
+
+
+def test_a_timeout_names_the_stage_it_stopped_at(cups_kwargs):
+    # the trial record's detail: where a timed-out policy stopped, e.g. above the front cup it already put back
+    env = make_env("cups", **{**cups_kwargs[0], "horizon_s": 2.0})
+    try:
+        env.reset(seed=6)
+        done, info = False, {}
+        while not done:
+            _, _, done, info = env.step(np.zeros(ACTION_DIM))
+        assert info["failure_reason"] == "timeout" and env.failure_detail() == "no cup lifted"
+    finally:
+        env.close()
+    env = make_env("cups", **{**cups_kwargs[0], "horizon_s": 40.0})
+    try:
+        info = _hold_from_phase_until_done(env, 7, 1, "to_back")  # the front cup lifted and put back
+        assert info["failure_reason"] == "timeout" and info["events"]["return"] == 1
+        assert env.failure_detail() == "back cup never lifted"
+        info = _hold_from_phase_until_done(env, 8, 0, "left_to_block")  # the front cup held aside
+        assert info["failure_reason"] == "timeout" and info["events"]["lift"] == 1
+        assert env.failure_detail() == "block never grasped"
+    finally:
+        env.close()
