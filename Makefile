@@ -43,7 +43,7 @@ $(LEROBOT_STAMP): pyproject.toml requirements-lerobot.txt
 
 lerobot-env: $(LEROBOT_STAMP) ## create .venv-lerobot: LeRobot's dataset code for `fmvla export-lerobot` / `import-lerobot` (its pins clash with ours)
 
-test: install lerobot-env ## run the whole test suite on TEST_WORKERS processes (real MuJoCo physics, real files, a real server; 371 tests; see experiments/README.md for its measured time)
+test: install lerobot-env ## run the whole test suite on TEST_WORKERS processes (real MuJoCo physics, real files, a real server; see experiments/README.md for its measured time)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-fast: install lerobot-env ## the tests not marked slow
