@@ -39,3 +39,6 @@ evaluation:  # after training, roll the best checkpoint out with the paper's pro
   temporal_ensemble: null  # null, or m: each step executes the mean over the chunks predicted for it (eval.yaml)
   sample_temperature: 1.0  # scale of the flow's starting noise (eval.yaml)
   gripper_temperature: null  # that scale on the gripper channels alone (eval.yaml)
+  hold_latch_mm: null  # goal-chunk policies: a near-still chunk starts at the last commanded goal (eval.yaml)
+  gripper_hold_s: null  # a gripper keeps an executed open/close change this long (eval.yaml)
+  unstick_s: null  # once both hands have held still this long, re-plans sample at temperature 1 (eval.yaml)

@@ -22,7 +22,9 @@ def evaluation_settings(cfg: DictConfig) -> dict:
             "device": str(ev.get("device", "cpu")), "compile": ev.get("compile", "auto"),
             "temporal_ensemble": ev.get("temporal_ensemble"),
             "sample_temperature": ev.get("sample_temperature", 1.0),
-            "gripper_temperature": ev.get("gripper_temperature")}
+            "gripper_temperature": ev.get("gripper_temperature"),
+            "hold_latch_mm": ev.get("hold_latch_mm"), "gripper_hold_s": ev.get("gripper_hold_s"),
+            "unstick_s": ev.get("unstick_s")}
 
 
 def evaluate_run(cfg: DictConfig, result: dict) -> dict | None:

@@ -233,8 +233,14 @@ def test_evaluate_run_follows_the_evaluation_block(tmp_path, monkeypatch):
     assert kw["trials"] == {2: 3} and kw["videos"] == 0 and kw["execute_steps"] == 10
     assert kw["temporal_ensemble"] is None and kw["sample_temperature"] == 1.0  # off unless asked for
     assert kw["gripper_temperature"] is None
+    assert kw["hold_latch_mm"] is None and kw["gripper_hold_s"] is None and kw["unstick_s"] is None
+    cups = compose_train_config(["+experiment=paper/pi05", "task=cups", "+preset=sim_cups", "evaluation.videos=0",
+                                 "evaluation.gripper_hold_s=0.4", "logger=csv"], tmp_path)
+    evaluate_run(cups, result)  # the cups preset's evaluation samples out of a stall; the rest pass through
+    assert calls[1][1]["unstick_s"] == 3.5 and calls[1][1]["gripper_hold_s"] == 0.4
+    assert calls[1][1]["trials"] == {0: 18, 1: 18} and calls[1][1]["execute_steps"] == 3
     cfg.evaluation.enabled = False
-    assert evaluate_run(cfg, result) is None and len(calls) == 1
+    assert evaluate_run(cfg, result) is None and len(calls) == 2
 
 
 def test_a_stage2_run_logs_its_evaluation_and_parameter_counts_to_wandb_offline(tiny_dataset, tmp_path):
