@@ -5,7 +5,9 @@ train    One AdamW step (forward + backward + step) per Table-1 row at the sim p
          64 px, 3 views), whose reference is `none` with obs rgb. VAE rows use a random-init paper-architecture
          Force-/State-VAE at the CPU-preset sizes of conf/experiment/vae_stage1_cpu.yaml with a unit normaliser.
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
-         noise pre-pad. Median over rounds in which the rows take turns (a shared machine's load hits all);
+         noise pre-pad; with --drawn-histories, per-item lengths as training draws them (the right-padded batch of
+         a U{0..1000} pre-pad + the history at a uniform step of a 36-s episode, the cups and wipe demos' median;
+         mean ~1040, the batch's longest ~1800). Median over rounds in which the rows take turns (a shared machine's load hits all);
          a row whose steps used --budget-s sits out the rest once it has 3 (the packed GRU: ~40 s a step).
          --compile also times each row with the joint transformer through torch.compile (model.compile_training),
          in the same rounds, and prints the speed-up; --rows picks memories (none on lowdim is always timed).
@@ -112,14 +114,25 @@ class Sizes:
 
     batch: int = 16  # the sim preset's Stage-2 batch
     history_frames: int = 1100
+    drawn_histories: bool = False  # per-item valid lengths drawn as training's, right-padded (else all valid)
     reencode_frames: int = int(60 * HISTORY_RATE)  # the naive variant's 60 s history
+    prepad_max: int = 1000  # --drawn-histories: training's noise pre-pad, U{0..prepad_max} frames
+    episode_frames: int = int(36 * HISTORY_RATE)  # --drawn-histories: a 36-s demo's whole history
     vae_net: dict = field(default_factory=lambda: dict(CPU_VAE_NET))
     memory: dict = field(default_factory=dict)
 
     @classmethod
     def quick(cls) -> Sizes:
-        return cls(batch=2, history_frames=64, reencode_frames=90, vae_net=dict(TINY_VAE_NET),
-                   memory=dict(TINY_MEMORY))
+        return cls(batch=2, history_frames=64, reencode_frames=90, prepad_max=30, episode_frames=40,
+                   vae_net=dict(TINY_VAE_NET), memory=dict(TINY_MEMORY))
+
+    def history_lengths(self, seed: int = 0) -> torch.Tensor | None:
+        """--drawn-histories: each item's valid frames (None: all `history_frames` valid)."""
+        if not self.drawn_histories:
+            return None
+        g = torch.Generator().manual_seed(seed)
+        return (torch.randint(0, self.prepad_max + 1, (self.batch,), generator=g)
+                + torch.randint(1, self.episode_frames + 1, (self.batch,), generator=g))
 
 
 @dataclass
@@ -272,8 +285,9 @@ def build_base(cfg: PolicyConfig, backbone: BackboneConfig, device, dtype) -> VL
 
 # ---------------------------------------------------------------------------------------------- inputs
 def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int, device, dtype,
-               frames: int | None = None, seed: int = 0) -> dict:
-    """A synthetic batch with every key any variant reads (images (B, [F,] V, 3, H, W) for obs rgb)."""
+               frames: int | None = None, seed: int = 0, lengths: torch.Tensor | None = None) -> dict:
+    """A synthetic batch with every key any variant reads (images (B, [F,] V, 3, H, W) for obs rgb); `lengths`
+    (B,): each item's valid history frames, right-padded to the longest (None: `history` frames, all valid)."""
     g = torch.Generator().manual_seed(seed)
     H, size = cfg.horizon, backbone.vision.image_size
 
@@ -297,8 +311,13 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
     if cfg.memory.long_history in LONG_HISTORY_FIELDS:
         key = LONG_HISTORY_FIELDS[cfg.memory.long_history]
         channels = WRENCH_DIM if cfg.memory.long_history == "force" else STATE_DIM
-        batch[key] = rand(B, history, channels)
-        batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
+        if lengths is None:
+            batch[key] = rand(B, history, channels)
+            batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
+        else:
+            longest = int(lengths.max())
+            batch[key] = rand(B, longest, channels)
+            batch[f"{key}_mask"] = (torch.arange(longest)[None] < lengths[:, None]).to(device)
     return batch
 
 
@@ -380,7 +399,8 @@ def train_step_fn(memory: str, obs: str, setup: Setup, compiled: bool = False):
     params = [p for p in model.parameters() if p.requires_grad]  # the frozen VAE has none
     opt = adamw_with_warmup(params, lr=3e-4, weight_decay=1e-10, warmup_steps=0, fused=True)["optimizer"]  # as a sim run's
     frames = cfg.memory.visual_frames if cfg.memory.visual_frames > 1 else None
-    batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames)
+    batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames,
+                       lengths=sizes.history_lengths())
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -669,6 +689,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="tiny histories/encoders, batch 2, 2 rounds; sim only")
     p.add_argument("--rows", nargs="+", default=None, metavar="MEMORY",
                    help="train part: only these memories (conf/memory names; none on lowdim is always timed)")
+    p.add_argument("--drawn-histories", action="store_true",
+                   help="train part: per-item history lengths as training draws them, right-padded (default: "
+                        "every item 1100 valid frames)")
     p.add_argument("--compile", action="store_true",
                    help="train part: also time each row compiled (model.compile_training), in the same rounds")
     return p.parse_args(argv)
@@ -684,6 +707,7 @@ def main(argv=None) -> dict:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device visible to torch")
     sizes = Sizes.quick() if args.quick else Sizes()
+    sizes.drawn_histories = args.drawn_histories
     setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
@@ -705,7 +729,10 @@ def main(argv=None) -> dict:
         out["train"] = run_train(setup, repeats("train"), warmup("train"), args.rows, args.compile)
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
-              f"{sizes.history_frames}-frame histories, median of up to {repeats('train')} rounds (a row sits out "
+              + (f"histories drawn as training's (valid frames mean {float(sizes.history_lengths().float().mean()):.0f}, "
+                 f"longest {int(sizes.history_lengths().max())}), " if sizes.drawn_histories
+                 else f"{sizes.history_frames}-frame histories, ")
+              + f"median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
               f"({time.perf_counter() - start:.0f} s)")
         print(format_train(out["train"]))

@@ -170,3 +170,21 @@ def test_prefix_bench_times_every_horizon_and_batch_with_the_suffix_they_imply(r
     model = bench.policy("words+continuous", bench.OBJECT_STATE["wipe"], 8)
     loss, _ = model.loss(bench.batch("wipe", 2, 8))
     assert torch.isfinite(loss)
+
+
+def test_drawn_histories_right_pad_each_item_to_its_drawn_length(restore_threads, capsys):
+    bench = load_bench()
+    sizes = bench.Sizes.quick()
+    sizes.drawn_histories = True
+    lengths = sizes.history_lengths()
+    assert lengths.shape == (sizes.batch,) and 1 <= int(lengths.min()) <= int(lengths.max()) <= 30 + 40
+    cfg = bench.policy_config("gru", "lowdim", sizes)
+    batch = bench.make_batch(sizes.batch, cfg, bench.backbone_preset("sim"), sizes.history_frames, "cpu",
+                             torch.float32, lengths=lengths)
+    assert batch["force_history"].shape[1] == int(lengths.max())
+    assert batch["force_history_mask"].sum(1).tolist() == lengths.tolist()
+    assert batch["force_history_mask"][:, 0].all()  # valid frames first, padding after
+    bench.main(["--quick", "--part", "train", "--rows", "gru", "--drawn-histories"])
+    text = capsys.readouterr().out
+    assert f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}" in text
+    assert [r[0] for r in _table_rows(text, "| memory |")] == ["none", "gru"]

@@ -32,12 +32,21 @@ class GRUHistoryEncoder(nn.Module):
         self.out_dim = hidden
 
     def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
-        # Run over the right-padded batch and take each item's output at its last valid frame: for
-        # right padding that IS its final hidden state (padding comes after it), and on CPU the
-        # unpacked backward is ~20x faster than through pack_padded_sequence.
-        out, _ = self.gru(frames)
-        last = (mask.sum(dim=1) - 1).clamp_min(0)
-        return out[torch.arange(out.shape[0], device=out.device), last][:, None]
+        # Each item's summary is its hidden state at its last valid frame (right padding comes after it).
+        # The items run longest first, in segments between their distinct lengths; an item leaves the batch
+        # once its frames end, so the recurrence costs the sum of the lengths, not batch x longest (the
+        # same function and gradients; on CPU pack_padded_sequence's backward is ~20x slower).
+        lengths = mask.sum(dim=1).clamp_min(1)  # an empty history reads its first (padding) frame
+        order = torch.argsort(lengths, descending=True, stable=True)
+        x, ends = frames[order], lengths[order].tolist()
+        finished, hidden, start, active = [], None, 0, len(ends)
+        for end in sorted(set(ends)):
+            _, hidden = self.gru(x[:active, start:end], hidden)
+            still = sum(n > end for n in ends)
+            finished.append(hidden[0, still:active])  # the items whose frames end here
+            hidden, start, active = hidden[:, :still].contiguous(), end, still
+        summary = torch.cat(finished[::-1])  # longest first, as `order`
+        return summary[torch.argsort(order)][:, None]
 
     def streaming(self) -> StreamingGRU:
         return StreamingGRU(self)

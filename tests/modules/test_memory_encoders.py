@@ -30,6 +30,28 @@ def test_gru_summary_is_the_final_hidden_state_of_each_items_valid_frames():
     torch.testing.assert_close(enc(x2, mask), enc(x, mask), atol=0, rtol=0)
 
 
+def test_gru_summary_and_its_gradients_equal_one_pass_over_the_padded_batch():
+    """The length-sorted segments give what one GRU pass over the whole padded batch gives at each item's last
+    valid frame, gradients included: tied lengths, a one-frame and an empty history (which reads frame 0)."""
+    torch.manual_seed(0)
+    enc = GRUHistoryEncoder(6, 16).double()
+    x, mask = _padded([9, 25, 9, 1, 0, 18], seed=1)
+    x = x.double().requires_grad_(True)
+    out, _ = enc.gru(x)
+    last = (mask.sum(1) - 1).clamp_min(0)
+    reference = out[torch.arange(len(last)), last][:, None]
+    weights = torch.randn_like(reference)
+    ref_grads = torch.autograd.grad((reference * weights).sum(), [x, *enc.parameters()])
+    summary = enc(x, mask)
+    torch.testing.assert_close(summary, reference, atol=1e-12, rtol=0)
+    grads = torch.autograd.grad((summary * weights).sum(), [x, *enc.parameters()])
+    for got, want in zip(grads, ref_grads):
+        torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    nonempty = mask.any(dim=1)
+    assert grads[0][nonempty][~mask[nonempty]].abs().max() == 0  # padding after valid frames gets no gradient
+    assert grads[0][4, 0].abs().sum() > 0  # the empty history's summary is its first frame's
+
+
 def test_streaming_gru_equals_the_encoder_on_the_whole_history_after_every_chunk():
     torch.manual_seed(0)
     enc = GRUHistoryEncoder(6, 16).eval()
