@@ -13,7 +13,9 @@
   closes       cups only: roll a whole episode out (the evaluation's target for the seed under
                `trials={0: n, 1: n}` from seed 1000000: the parity of the seed; --targets to name them) and log
                every close of the right gripper: the hand's offset from the nearest cup's knob grasp site,
-               whether the pads then hold that cup, and whether it is lifted before the gripper reopens.
+               whether the pads then hold that cup, and whether it is lifted before the gripper reopens; then
+               the left hand: its closest approach to the block's grasp site once the block's cup was first
+               lifted, and every close of the left gripper (offset from that site, whether the pads held it).
   tracking     cups only: whether the reach follows the cup. Per seed, the expert drives to the start of
                --phase (`start`: the policy acts from the first step), then the policy acts until the right
                gripper first closes within 8 cm (x-y) of the --cup's knob; the cup's x / y and the close's
@@ -28,7 +30,7 @@
   python experiments/grasp_diagnostics.py sensitivity --ckpt <best.ckpt> --phase descend
   python experiments/grasp_diagnostics.py flip --ckpt <best.ckpt> --phase descend_front
   python experiments/grasp_diagnostics.py closes --ckpt <best.ckpt> --seeds 1000000,1000001 --max-episode-s 75 \
-      --execute-steps 3 --temperature 0 --gripper-temperature 1
+      --execute-steps 3 --temperature 0 --gripper-temperature 1 [--unstick-s 3.5]
   python experiments/grasp_diagnostics.py takeover --ckpt <best.ckpt> --phase descend --seeds 1000000,1000001
   python experiments/grasp_diagnostics.py tracking --ckpt <best.ckpt> --phase to_back --cup back --targets 1 \
       --seeds 1000001,1000003,1000005,1000009,1000011 --execute-steps 3 --temperature 0 --gripper-temperature 1
@@ -48,13 +50,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from fmvla.data.action_repr import POS_DIMS  # noqa: E402
 from fmvla.eval.runner import eval_env_kwargs, task_protocol  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
+from fmvla.tasks.base import TABLE_TOP_Z  # noqa: E402
 from fmvla.tasks.cups import CUP_NAMES  # noqa: E402
-from fmvla.tasks.cups_expert import KNOB_GRIP  # noqa: E402
+from fmvla.tasks.cups_expert import BLOCK_GRIP, KNOB_GRIP  # noqa: E402
 from fmvla.tasks.expert_base import hand_pos  # noqa: E402
 from fmvla.tasks.registry import make_env, make_expert  # noqa: E402
 from fmvla.tasks.rollout import expert_rng  # noqa: E402
 
 RIGHT_GRIPPER = 6  # action index of the right gripper command (+1 closes)
+LEFT_GRIPPER = 13  # and of the left one
 RIGHT_OPENING = 14  # joint_state index of the right gripper opening (1 = open)
 
 
@@ -88,11 +92,13 @@ def rollout(policy, env, seed: int, execute_steps: int) -> dict:
 
 
 def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]:
-    """Every close of the right gripper in one cups episode: where it happened and what it led to."""
+    """Every close of either gripper in one cups episode: where it happened and what it led to."""
     obs = env.reset(seed=seed, target=target)
     policy.reset(seed)  # eval.py's noise for this trial seed
     grips, closed, done = [], False, False  # grips: [t, cup, offset cm, held, lifts at the close, lifted]
     nearest = [(np.inf, None, None)] * 2  # per cup: (distance, t, offset) of the hand's closest approach
+    left_grips, left_closed = [], False  # left_grips: [t, offset cm from the block's grasp site, held]
+    nearest_block = (np.inf, None, None)  # the left hand's closest approach once the block's cup was lifted
     while not done:
         chunk = policy.act(obs)
         for k, row in enumerate(chunk[:execute_steps]):
@@ -101,15 +107,24 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
             offsets = [hand_pos(env, "right") - site for site in sites]
             nearest = [min(n, (float(np.linalg.norm(o)), env.episode_time, 100 * o), key=lambda v: v[0])
                        for n, o in zip(nearest, offsets)]
+            block = env.block_pos()
+            to_block = hand_pos(env, "left") - np.array([block[0], block[1], TABLE_TOP_Z + BLOCK_GRIP])
+            if env.cup_lifts[target]:
+                nearest_block = min(nearest_block, (float(np.linalg.norm(to_block)), env.episode_time, 100 * to_block),
+                                    key=lambda v: v[0])
             if action[RIGHT_GRIPPER] > 0 and not closed:
                 cup = int(np.argmin([np.hypot(*o[:2]) for o in offsets]))
                 grips.append([env.episode_time, cup, 100 * offsets[cup], False, env.cup_lifts[cup], False])
             if closed and action[RIGHT_GRIPPER] <= 0:  # reopens: did that close lift its cup?
                 grips[-1][5] = env.cup_lifts[grips[-1][1]] > grips[-1][4]
-            closed = action[RIGHT_GRIPPER] > 0
+            if action[LEFT_GRIPPER] > 0 and not left_closed:
+                left_grips.append([env.episode_time, 100 * to_block, False])
+            closed, left_closed = action[RIGHT_GRIPPER] > 0, action[LEFT_GRIPPER] > 0
             obs, _, done, _ = env.step(action)
             if grips and closed:
                 grips[-1][3] |= env.holds(0, env._cup_geoms[grips[-1][1]])
+            if left_grips and left_closed:
+                left_grips[-1][2] |= env.holds(1, env._block_geoms)
             if done:
                 break
             if k < execute_steps - 1:
@@ -124,6 +139,13 @@ def closes(policy, env, seed: int, target: int, execute_steps: int) -> list[str]
     for t, cup, offset, held, _, lifted in grips:
         lines.append(f"  {t:5.1f} s {CUP_NAMES[cup]:5s} offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, "
                      f"{offset[2]:+5.1f}) held {'yes' if held else 'no '} lifted {'yes' if lifted else 'no'}")
+    _, t, offset = nearest_block
+    lines.append("  left hand: the block's cup never lifted" if t is None else
+                 f"  left hand closest to the block at {t:5.1f} s: offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, "
+                 f"{offset[2]:+5.1f}), {len(left_grips)} closes")
+    for t, offset, held in left_grips:
+        lines.append(f"  {t:5.1f} s left  offset cm ({offset[0]:+5.1f}, {offset[1]:+5.1f}, {offset[2]:+5.1f}) "
+                     f"held {'yes' if held else 'no'}")
     return lines
 
 
@@ -244,11 +266,13 @@ def main(argv=None) -> None:
     ap.add_argument("--cup", choices=list(CUP_NAMES), default="front", help="tracking: the cup whose knob to reach")
     ap.add_argument("--gripper-temperature", type=float, default=None,
                     help="the gripper dimension's own noise scale (eval.py's gripper_temperature)")
+    ap.add_argument("--unstick-s", type=float, default=None,
+                    help="re-plans sample at temperature 1 once both hands held still this long (eval.py's unstick_s)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     policy = load_policy(args.ckpt, temporal_ensemble=args.temporal_ensemble, sample_temperature=args.temperature,
-                         gripper_temperature=args.gripper_temperature)
+                         gripper_temperature=args.gripper_temperature, unstick_s=args.unstick_s)
     if policy.task not in ("wipe", "cups"):
         raise SystemExit(f"{args.ckpt}: task {policy.task!r}; these diagnostics are for the grasping tasks")
     # the env the policy was trained and is evaluated on (cups: the uncovered block in its observation)
