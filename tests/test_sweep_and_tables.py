@@ -4,6 +4,7 @@ the launcher/trainer configs, a submitit-local and a joblib sweep, and 2-process
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import shutil
@@ -238,6 +239,32 @@ def test_one_table_from_jobs_of_several_sweeps(tmp_path):
     assert not (tmp_path / "sweep_a" / "table1.md").exists()
     with pytest.raises(ValueError, match="output folder"):
         table.write_tables(dirs)
+
+
+def test_evaluations_named_by_their_metrics_file_and_the_oracle_diagnostic_row(tmp_path):
+    # eval.py out_dir=<run>/<name> evaluations (not <run>/eval) pooled by naming their metrics.json; the
+    # true-progress oracle gets its own labelled row after the paper's
+    run = tmp_path / "pi05_cups"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text("row: pi05\ntask: {name: cups}\n")
+    (run / "eval36_unstick").mkdir()
+    m = {"trials": 36, "successes": 15, "success_rate": 15 / 36}  # row and task from the run's config
+    (run / "eval36_unstick" / "metrics.json").write_text(json.dumps(m))
+    _metrics(tmp_path / "sweep" / "oracle", "event_oracle", "cups", 27, trials=36)
+    out = tmp_path / "table"
+    args = [str(run / "eval36_unstick" / "metrics.json"), str(tmp_path / "sweep")]
+    assert table.main([*args, "--out", str(out)]) == 0
+    md = (out / "table1.md").read_text()
+    assert "| π0.5 (no history) | 41.7 (15/36) | – | – |" in md
+    assert md.index("*Diagnostic (not in the paper)*") < md.index("| True-progress oracle (diagnostic) | **75.0 (27/36)** |")
+    rows = list(csv.DictReader(io.StringIO((out / "table1.csv").read_text())))
+    oracle = next(r for r in rows if r["row"] == "event_oracle")
+    assert (oracle["cups_successes"], oracle["cups_trials"], oracle["buttons_trials"]) == ("27", "36", "")
+    assert next(r for r in rows if r["row"] == "pi05")["cups_job"] == str(run)  # the job folder above the file
+    with pytest.raises(ValueError, match="output folder"):  # no folder of its own to write into
+        table.write_tables(run / "eval36_unstick" / "metrics.json")
+    with pytest.raises(SystemExit):
+        table.main([str(run / ".hydra" / "config.yaml"), "--out", str(out)])  # neither a folder nor a .json
 
 
 def test_a_column_of_ties_bolds_nothing(tmp_path):

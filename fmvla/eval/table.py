@@ -3,7 +3,8 @@
     python -m fmvla.eval.table SWEEP_DIR [SWEEP_DIR ...] [--out DIR] [--latency bench.json]
 
 Several folders (sweeps or single job folders) are pooled into one table, e.g. rows trained in different
-sweeps; --out is then required. Every folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
+sweeps; --out is then required. A metrics.json file named in their place is one job as it stands (e.g. an
+`eval.py out_dir=<run>/<name>` evaluation; its job folder, for the config, is the one above it). Every folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
 {"task", "row", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint"} and,
 for VAE memories, "num_memory_tokens" (K). What is read, in order:
   row   metrics "row", else the job's `.hydra/config.yaml` `row` (the Table-1 row id, conf/experiment/paper/);
@@ -66,6 +67,9 @@ ROWS = [
     Row("fm_vla", "FM-VLA (VAE, ours)", "FM-VLA (VAE, ours)", ARCHITECTURE),
 ]
 ROW_BY_ID = {r.id: r for r in ROWS}
+# rows the paper lacks that fmvla defines (conf/experiment/diagnostic/); other unknown rows show as their ids
+DIAGNOSTIC_ROWS = {"event_oracle": Row("event_oracle", "True-progress oracle (diagnostic)",
+                                       "True-progress oracle (diagnostic)", "Diagnostic (not in the paper)")}
 PAPER_K = 8  # the VAE's K in Table 1
 VAE_ROWS = {"fm_vla", "force_only"}  # rows whose K the token ablation varies
 ABLATION_ROW, ABLATION_TASK, ABLATION_KS = "fm_vla", "wipe", (4, 8, 16, 32)
@@ -134,11 +138,12 @@ def _as_dirs(sweep_dirs) -> list[Path]:
 
 
 def scan(sweep_dirs) -> list[JobResult]:
-    """Every job folder under `sweep_dirs` (one folder or several) with an eval/metrics.json; a job reached
-    through two of the folders counts once; unreadable ones warn and are skipped."""
+    """Every job folder under `sweep_dirs` (one folder or several) with an eval/metrics.json, and each metrics
+    file named in their place; a job reached twice counts once; unreadable ones warn and are skipped."""
     paths = {}  # resolved -> as found, first wins
     for d in _as_dirs(sweep_dirs):
-        for path in sorted(d.rglob("eval/metrics.json")):  # "**" also matches d itself: a job folder works
+        found = [d] if d.is_file() else sorted(d.rglob("eval/metrics.json"))  # "**" matches d too: a job folder works
+        for path in found:
             paths.setdefault(path.resolve(), path)
     results = []
     for path in paths.values():
@@ -179,8 +184,8 @@ def table1_cells(results) -> dict[tuple[str, str], JobResult]:
 
 def _table_rows(cells) -> list[Row]:
     # every paper row (missing ones show dashes), then rows the paper lacks (custom variants), by id
-    extra = sorted({row for row, _ in cells} - set(ROW_BY_ID))
-    return ROWS + [Row(e, e, _tex_escape(e), "Other variants") for e in extra]
+    extra = sorted({row for row, _ in cells} - set(ROW_BY_ID), key=lambda e: (e not in DIAGNOSTIC_ROWS, e))
+    return ROWS + [DIAGNOSTIC_ROWS.get(e) or Row(e, e, _tex_escape(e), "Other variants") for e in extra]
 
 
 def _average(cells, row: str) -> tuple[float | None, int]:
@@ -510,8 +515,8 @@ def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
 
     Returns {"jobs": n, "markdown": str | None, "files": [paths]}; writes nothing when no job was evaluated."""
     dirs = _as_dirs(sweep_dirs)
-    if out is None and len(dirs) != 1:
-        raise ValueError(f"tables from {len(dirs)} folders need an output folder (--out / out=...)")
+    if out is None and (len(dirs) != 1 or dirs[0].is_file()):
+        raise ValueError(f"tables from {len(dirs)} folders or from metrics files need an output folder (--out / out=...)")
     results = scan(dirs)
     if not results:
         return {"jobs": 0, "markdown": None, "files": []}
@@ -564,13 +569,14 @@ class WriteTablesOnMultirunEnd(Callback):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m fmvla.eval.table", description=__doc__.split("\n\n")[0])
     p.add_argument("sweep_dirs", type=Path, nargs="+", metavar="SWEEP_DIR",
-                   help="folders scanned recursively for <job>/eval/metrics.json (a job folder itself works too)")
+                   help="folders scanned recursively for <job>/eval/metrics.json (a job folder itself works too), "
+                        "or one evaluation's metrics.json (e.g. eval.py's out_dir/metrics.json)")
     p.add_argument("--out", type=Path, default=None, help="where the tables go (default: SWEEP_DIR, when one)")
     p.add_argument("--latency", type=Path, default=None, help="a latency benchmark JSON to format as Table 3")
     args = p.parse_args(argv)
     for d in args.sweep_dirs:
-        if not d.is_dir():
-            p.error(f"{d} is not a folder")
+        if not (d.is_dir() or (d.is_file() and d.suffix == ".json")):
+            p.error(f"{d} is neither a folder nor a metrics .json file")
     try:
         report = write_tables(args.sweep_dirs, args.out)
     except ValueError as e:  # several folders and no --out
