@@ -4,7 +4,8 @@
 
 Several folders (sweeps or single job folders) are pooled into one table, e.g. rows trained in different
 sweeps; --out is then required. A metrics.json file named in their place is one job as it stands (e.g. an
-`eval.py out_dir=<run>/<name>` evaluation; its job folder, for the config, is the one above it). Every folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
+`eval.py out_dir=<run>/<name>` evaluation; its job folder, for the config, is the one above it). Every
+folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
 {"task", "row", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint"} and,
 for VAE memories, "num_memory_tokens" (K). What is read, in order:
   row   metrics "row", else the job's `.hydra/config.yaml` `row` (the Table-1 row id, conf/experiment/paper/);
