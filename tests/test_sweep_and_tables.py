@@ -255,8 +255,12 @@ def test_evaluations_named_by_their_metrics_file_and_the_oracle_diagnostic_row(t
     args = [str(run / "eval36_unstick" / "metrics.json"), str(tmp_path / "sweep")]
     assert table.main([*args, "--out", str(out)]) == 0
     md = (out / "table1.md").read_text()
-    assert "| π0.5 (no history) | 41.7 (15/36) | – | – |" in md
-    assert md.index("*Diagnostic (not in the paper)*") < md.index("| True-progress oracle (diagnostic) | **75.0 (27/36)** |")
+    _metrics(tmp_path / "sweep" / "ta_vla", "ta_vla", "cups", 10, trials=36)
+    assert table.main([*args, "--out", str(out)]) == 0
+    md = (out / "table1.md").read_text()
+    assert "| π0.5 (no history) | **41.7 (15/36)** | – | – |" in md  # the best method; the oracle is not one
+    assert "| TA-VLA | 27.8 (10/36) |" in md
+    assert md.index("*Diagnostic (not in the paper)*") < md.index("| True-progress oracle (diagnostic) | 75.0 (27/36) |")
     rows = list(csv.DictReader(io.StringIO((out / "table1.csv").read_text())))
     oracle = next(r for r in rows if r["row"] == "event_oracle")
     assert (oracle["cups_successes"], oracle["cups_trials"], oracle["buttons_trials"]) == ("27", "36", "")

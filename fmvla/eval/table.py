@@ -209,12 +209,15 @@ def table1_data(cells) -> list[dict]:
     rows = [{"row": row, "cells": {t: cells.get((row.id, t)) for t, _ in TASKS}} for row in _table_rows(cells)]
     for d in rows:
         d["average"], d["average_tasks"] = _average(cells, d["row"].id)
-    best = {t: _best([d["cells"][t].rate if d["cells"][t] else None for d in rows]) for t, _ in TASKS}
-    best["average"] = _best([d["average"] for d in rows])
-    for d in rows:  # bold every row tied at the column's best (as the paper does), compared at display precision
+    methods = [d for d in rows if d["row"].id not in DIAGNOSTIC_ROWS]  # an upper bound is not a contender
+    best = {t: _best([d["cells"][t].rate if d["cells"][t] else None for d in methods]) for t, _ in TASKS}
+    best["average"] = _best([d["average"] for d in methods])
+    for d in methods:  # bold every row tied at the column's best (as the paper does), compared at display precision
         rates = {t: (d["cells"][t].rate if d["cells"][t] else None) for t, _ in TASKS} | {"average": d["average"]}
         d["best"] = {c for c, v in rates.items() if v is not None and best[c] is not None
                      and _round(v) == _round(best[c])}
+    for d in rows:
+        d.setdefault("best", set())
     return rows
 
 
