@@ -7,7 +7,8 @@ train    One AdamW step (forward + backward + step) per Table-1 row at the sim p
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
          noise pre-pad; with --drawn-histories, per-item lengths as training draws them (the right-padded batch of
          a U{0..1000} pre-pad + the history at a uniform step of a 36-s episode, the cups and wipe demos' median;
-         mean ~1040, the batch's longest ~1800). Median over rounds in which the rows take turns (a shared machine's load hits all);
+         mean ~1040, the batch's longest ~1800). Median over rounds in which the rows take turns (a shared
+         machine's load hits all);
          a row whose steps used --budget-s sits out the rest once it has 3 (the packed GRU: ~40 s a step).
          --compile also times each row with the joint transformer through torch.compile (model.compile_training),
          in the same rounds, and prints the speed-up; --rows picks memories (none on lowdim is always timed).
@@ -311,13 +312,10 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
     if cfg.memory.long_history in LONG_HISTORY_FIELDS:
         key = LONG_HISTORY_FIELDS[cfg.memory.long_history]
         channels = WRENCH_DIM if cfg.memory.long_history == "force" else STATE_DIM
-        if lengths is None:
-            batch[key] = rand(B, history, channels)
-            batch[f"{key}_mask"] = torch.ones(B, history, dtype=torch.bool, device=device)
-        else:
-            longest = int(lengths.max())
-            batch[key] = rand(B, longest, channels)
-            batch[f"{key}_mask"] = (torch.arange(longest)[None] < lengths[:, None]).to(device)
+        lengths = torch.full((B,), history) if lengths is None else lengths
+        longest = int(lengths.max())
+        batch[key] = rand(B, longest, channels)
+        batch[f"{key}_mask"] = (torch.arange(longest)[None] < lengths[:, None]).to(device)
     return batch
 
 
@@ -727,10 +725,11 @@ def main(argv=None) -> dict:
     if args.part in ("train", "all"):
         start = time.perf_counter()
         out["train"] = run_train(setup, repeats("train"), warmup("train"), args.rows, args.compile)
+        lengths = sizes.history_lengths()
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
-              + (f"histories drawn as training's (valid frames mean {float(sizes.history_lengths().float().mean()):.0f}, "
-                 f"longest {int(sizes.history_lengths().max())}), " if sizes.drawn_histories
+              + (f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}, "
+                 f"longest {int(lengths.max())}), " if lengths is not None
                  else f"{sizes.history_frames}-frame histories, ")
               + f"median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
