@@ -148,6 +148,7 @@ def run_training(cfg: DictConfig) -> dict:
         "best_checkpoint": (ckpt_cb.best_model_path or None) if ckpt_cb else None,
         "last_checkpoint": (ckpt_cb.last_model_path or None) if ckpt_cb else None,
         "global_step": int(trainer.global_step),
+        "train_seconds": _train_seconds(trainer),
     }
     _fill_from_spawned_run(result, out_dir)
     result["evaluation"] = evaluate_run(cfg, result)  # Stage 2: roll the best checkpoint out (evaluation.enabled)
@@ -157,6 +158,15 @@ def run_training(cfg: DictConfig) -> dict:
                                          trained_steps=result["global_step"], force=bool(cfg.get("publish_force", False))))
     (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _train_seconds(trainer) -> float | None:
+    """Seconds spent fitting, resumed runs included (Lightning's Timer keeps its elapsed time in the
+    checkpoint); None without a `max_time` (no Timer)."""
+    from lightning.pytorch.callbacks import Timer
+
+    timers = [c for c in trainer.callbacks if isinstance(c, Timer)]
+    return round(float(timers[0].time_elapsed("train")), 1) if timers else None
 
 
 def _fill_from_spawned_run(result: dict, out_dir: Path) -> None:
