@@ -9,7 +9,8 @@
   state_window      one token of short-window joint-state taps after the memory tokens
   force_window      TA-VLA: one token of recent wrench taps BEFORE the noisy actions, and a
                     future-force chunk appended to the flow target
-  visual_frames     pi-MEM: frames per camera (1 = current only); stride in seconds
+  visual_frames     pi-MEM: frames per camera (1 = current only), or with obs=lowdim past low-dim observations
+                    as extra prefix tokens; stride in seconds
   latent_noise      std of Gaussian noise on the memory encoder's output in training steps only (0: the
                     paper's; the VAE's latents are KL-regularised towards N(0, 1), so the unit is theirs)
   row               the Table-1 row id its evaluations report as
@@ -120,8 +121,6 @@ class PolicyConfig:
             raise ValueError(f"lowdim_fourier_bands: {self.lowdim_fourier_bands!r} must be an integer in [0, 12]")
         if self.action_dim > self.action_pad_dim:
             raise ValueError(f"action_dim {self.action_dim} > action_pad_dim {self.action_pad_dim}")
-        if self.memory.visual_frames > 1 and self.obs != "rgb":
-            raise ValueError("pi-MEM (memory.visual_frames > 1) needs obs=rgb")
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "policy") -> PolicyConfig:

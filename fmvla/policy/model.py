@@ -14,7 +14,7 @@ inference one expert pass per call puts their keys/values in the prefix's KV cac
 attend to them there.
 
 Batch keys (fmvla.data.vla_dataset.vla_collate): state (B,16), instruction [str], images (B,V,3,H,W) or
-the pi-MEM history (B,F,V,3,H,W) | object_state (B,D), actions (B,H,A) + action_pad_mask (B,H) for
+the pi-MEM history (B,F,V,3,H,W) | object_state (B,D) or its pi-MEM history (B,F,D), actions (B,H,A) + action_pad_mask (B,H) for
 training, force_history(+_mask), state_history(+_mask), state_window (B,taps,16), wrench_window (B,taps,6),
 future_wrench (B,H,6).
 """
@@ -32,7 +32,7 @@ from fmvla.modules.flow_matching import euler_sample, interpolate, masked_mse, s
 from fmvla.modules.memory_encoders import zero_linear
 from fmvla.modules.pi05.config import BackboneConfig
 from fmvla.modules.pi05.gemma import JointTransformer, KVCache
-from fmvla.modules.pi05.siglip import VisionTower
+from fmvla.modules.pi05.siglip import VisionTower, temporal_embedding
 from fmvla.modules.pi05.tokenizer import ByteTokenizer
 from fmvla.policy.config import PolicyConfig
 from fmvla.policy.memories import memory_kind
@@ -174,11 +174,18 @@ class VLAPolicy(nn.Module):
                 tokens.append(tok)
                 masks.append(keep[:, None].expand(-1, tok.shape[1]))
         else:
-            lowdim = batch["object_state"].to(self.lowdim_proj.weight.dtype)
+            lowdim = batch["object_state"].to(self.lowdim_proj.weight.dtype)  # (B, D) or pi-MEM (B, F, D)
             if self.lowdim_features is not None:
                 lowdim = self.lowdim_features(lowdim)
-            tokens.append(self.lowdim_proj(lowdim)[:, None])
-            masks.append(torch.ones(B, 1, dtype=torch.bool, device=device))
+            tok = self.lowdim_proj(lowdim)
+            if tok.ndim == 3:
+                # pi-MEM on low-dim observations: one token per past frame (oldest first) with the vision
+                # tower's fixed temporal embedding, zero at the current frame: with F = 1 this is pi0.5's token
+                tok = tok + temporal_embedding(tok.shape[1], tok.shape[-1], device, tok.dtype)
+            else:
+                tok = tok[:, None]
+            tokens.append(tok)
+            masks.append(torch.ones(B, tok.shape[1], dtype=torch.bool, device=device))
         ids, text_mask = self.tokenizer.encode(self._prompts(batch), self.cfg.max_text_tokens)
         # padded only to the batch's longest prompt: pad tokens are masked and take no position, so the
         # outputs do not change, and a short instruction does not pay attention over max_text_tokens

@@ -998,3 +998,49 @@ def test_prompts_are_padded_to_the_batch_longest_and_padding_does_not_change_the
     together = model.sample_actions(batch, noise=noise)[0]  # the short prompt padded to the long one
     on_its_own = model.sample_actions(alone, noise=noise[:1])[0]
     torch.testing.assert_close(together, on_its_own, atol=1e-5, rtol=1e-5)
+
+
+def test_lowdim_pi_mem_with_one_frame_equals_none_and_past_observations_matter_with_five():
+    """pi-MEM on low-dim observations (the CPU presets): the F past observations are F prefix tokens with the
+    fixed temporal embedding, zero at now, so one frame is pi0.5's policy exactly and the past changes actions."""
+    base = _policy({})
+    one = _policy({"name": "pi_mem", "visual_frames": 1})
+    five = _policy({"name": "pi_mem", "visual_frames": 5})
+    assert not _copy_shared(base, one) and not _copy_shared(base, five)  # no new parameters at all
+    _open_gates(base), _open_gates(one), _open_gates(five)
+    batch = _batch()
+    noise = torch.randn(2, 30, 32, generator=torch.Generator().manual_seed(5))
+    hist = dict(batch, object_state=batch["object_state"][:, None])  # (B, F=1, D)
+    torch.testing.assert_close(one.sample_actions(hist, noise=noise), base.sample_actions(batch, noise=noise),
+                               atol=0, rtol=0)
+    past = torch.randn(2, 4, 7, generator=torch.Generator().manual_seed(9))
+    five_a = dict(batch, object_state=torch.cat([past, batch["object_state"][:, None]], 1))
+    five_b = dict(batch, object_state=torch.cat([-past, batch["object_state"][:, None]], 1))
+    assert not torch.allclose(five.sample_actions(five_a, noise=noise), five.sample_actions(five_b, noise=noise))
+    # the same past frames in another order are another history: the temporal embedding tells them apart
+    five_c = dict(batch, object_state=torch.cat([past.flip(1), batch["object_state"][:, None]], 1))
+    assert not torch.allclose(five.sample_actions(five_a, noise=noise), five.sample_actions(five_c, noise=noise))
+
+
+def test_lowdim_pi_mem_trains_and_the_loaded_policy_acts_on_its_observation_history(tiny_dataset, buttons_env_kwargs,
+                                                                                     tmp_path):
+    from fmvla.policy.runtime import load_policy
+    from fmvla.tasks.registry import make_env
+
+    cfg = compose_train_config(["+experiment=paper/pi_mem", "task=buttons", "obs=lowdim", *SMALL,
+                                f"data.files=[{tiny_dataset[0]}]", "trainer.max_steps=2", "data.steps_per_epoch=2"],
+                               tmp_path)
+    result = run_training(cfg)
+    assert np.isfinite(result["metrics"]["valid/loss"])
+    policy = load_policy(result["last_checkpoint"])
+    assert policy.cfg.obs == "lowdim" and policy.cfg.memory.visual_frames == 5
+    env = make_env("buttons", **dict(buttons_env_kwargs, cameras=[]))
+    obs = env.reset(seed=3)
+    chunk = policy.act(obs)
+    for k in range(40):  # 2 s: the observation history now holds past frames at the 1.5-s stride
+        obs, *_ = env.step(policy.env_action(chunk[k % 10], obs))
+        policy.observe(obs)
+        if k % 10 == 9:
+            chunk = policy.predict(str(obs["instruction"]))
+    assert chunk.shape == (30, 14) and np.isfinite(chunk).all()
+    env.close()
