@@ -1,8 +1,9 @@
 """Cost of the memory variants: training-step time of every Table-1 row and inference latency (Table 3).
 
 train    One AdamW step (forward + backward + step) per Table-1 row at the sim preset, batch 16, random
-         weights, relative to `none` with the same observations: obs lowdim for every row but pi_mem (rgb,
-         64 px, 3 views), whose reference is `none` with obs rgb. VAE rows use a random-init paper-architecture
+         weights, relative to `none` with the same observations: obs lowdim for every row (pi_mem: its 5 past
+         observations as prefix tokens, as the CPU presets train it), and pi_mem on rgb (64 px, 3 views) against
+         `none` with obs rgb. VAE rows use a random-init paper-architecture
          Force-/State-VAE at the CPU-preset sizes of conf/experiment/vae_stage1_cpu.yaml with a unit normaliser.
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame
          noise pre-pad; with --drawn-histories, per-item lengths as training draws them (the right-padded batch of
@@ -93,9 +94,9 @@ def memories() -> dict[str, dict]:
 
 
 def train_rows() -> list[tuple[str, str]]:
-    """(memory, obs) pairs the training benchmark times: every row on lowdim, pi0.5 and pi-MEM on rgb."""
-    lowdim = sorted(((m, "lowdim") for m, f in memories().items() if f["visual_frames"] == 1),
-                    key=lambda row: row[0] != "none")  # pi0.5 first: the others' base
+    """(memory, obs) pairs the training benchmark times: every row on lowdim (pi-MEM's past observations as
+    tokens, as the CPU presets train it), pi0.5 and pi-MEM on rgb."""
+    lowdim = sorted(((m, "lowdim") for m in memories()), key=lambda row: row[0] != "none")  # pi0.5 first: the base
     return lowdim + [("none", "rgb")] + [(m, "rgb") for m, f in memories().items() if f["visual_frames"] > 1]
 
 
@@ -308,7 +309,7 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
         shape = (B, views, 3, size, size) if frames is None else (B, frames, views, 3, size, size)
         batch["images"] = (torch.rand(*shape, generator=g) * 2 - 1).to(device)
     else:
-        batch["object_state"] = rand(B, cfg.lowdim_dim)
+        batch["object_state"] = rand(B, cfg.lowdim_dim) if frames is None else rand(B, frames, cfg.lowdim_dim)
     if cfg.memory.long_history in LONG_HISTORY_FIELDS:
         key = LONG_HISTORY_FIELDS[cfg.memory.long_history]
         channels = WRENCH_DIM if cfg.memory.long_history == "force" else STATE_DIM

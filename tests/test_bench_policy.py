@@ -51,6 +51,7 @@ def test_quick_run_times_every_row_and_variant(restore_threads, tmp_path, capsys
 
     train = _table_rows(text, "| memory |")
     assert [(r[0], r[2]) for r in train] == bench.train_rows()
+    assert ("pi_mem", "lowdim") in bench.train_rows() and ("pi_mem", "rgb") in bench.train_rows()
     assert {r[1] for r in train} == {"pi05", "ta_vla", "pi_mem", "force_only", "state_only", "fm_gru", "fm_qformer", "fm_vla"}
     assert all(int(r[3]) >= 1 and float(r[4]) > 0 for r in train)
     assert all(abs(float(r[6]) - 1000 * 2 / float(r[4])) < 0.1 * float(r[6]) for r in train)  # samples/s, batch 2
