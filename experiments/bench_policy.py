@@ -1,8 +1,8 @@
 """Cost of the memory variants: training-step time of every Table-1 row and inference latency (Table 3).
 
 train    One AdamW step (forward + backward + step) per Table-1 row at the sim preset, batch 16, random
-         weights, relative to `none` with the same observations: obs lowdim for every row (pi_mem: its 5 past
-         observations as prefix tokens, as the CPU presets train it), and pi_mem on rgb (64 px, 3 views) against
+         weights, relative to `none` with the same observations: obs lowdim for every row (pi_mem: its 5 observations,
+         now and 4 past, as prefix tokens, as the CPU presets train it), and pi_mem on rgb (64 px, 3 views) against
          `none` with obs rgb. VAE rows use a random-init paper-architecture
          Force-/State-VAE at the CPU-preset sizes of conf/experiment/vae_stage1_cpu.yaml with a unit normaliser.
          Histories are a fixed 1100 valid frames: 20 s of 30 Hz wrench (600) + the mean of the 0..1000-frame

@@ -180,7 +180,11 @@ def _fill_from_spawned_run(result: dict, out_dir: Path) -> None:
     result["last_checkpoint"] = str(last)
     best = out_dir / "checkpoints" / "best.ckpt"
     result["best_checkpoint"] = result["best_checkpoint"] or (str(best) if best.is_file() else None)
-    result["global_step"] = int(torch.load(last, map_location="cpu", weights_only=False).get("global_step", 0))
+    ckpt = torch.load(last, map_location="cpu", weights_only=False)
+    result["global_step"] = int(ckpt.get("global_step", 0))
+    timers = [v for k, v in (ckpt.get("callbacks") or {}).items() if str(k).startswith("Timer")]
+    if timers and result.get("train_seconds") is not None:  # this process's Timer never ran: the children's did
+        result["train_seconds"] = round(float(timers[0].get("time_elapsed", {}).get("train", 0.0)), 1)
 
 
 def _trained_steps(path: Path) -> int | None:

@@ -408,8 +408,8 @@ def test_two_process_cpu_ddp_spawn_trains_and_checkpoints(sweep):
     """trainer=ddp_spawn with 2 gloo ranks on CPU: the tiny Stage-1 job trains 2 steps and checkpoints."""
     run_dir = sweep["tmp"] / "ddp_run"
     proc = _run([str(REPO_ROOT / "train.py"), "+experiment=tiny_sweep", "trainer=ddp_spawn", "trainer.devices=2",
-                 "trainer.accelerator=cpu", f"hydra.searchpath=[file://{sweep['tmp'] / 'extra'}]",
-                 f"hydra.run.dir={run_dir}"], cwd=sweep["tmp"])
+                 "trainer.accelerator=cpu", "trainer.max_time=00:00:10:00",
+                 f"hydra.searchpath=[file://{sweep['tmp'] / 'extra'}]", f"hydra.run.dir={run_dir}"], cwd=sweep["tmp"])
     assert proc.returncode == 0, proc.out[-4000:]
     import torch
 
@@ -420,6 +420,7 @@ def test_two_process_cpu_ddp_spawn_trains_and_checkpoints(sweep):
     # (the main process's own trainer never sees the children's steps under ddp_spawn)
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["global_step"] == 2 == result["global_step"]
+    assert 0 < result["train_seconds"] < 600  # the children's clock, from the checkpoint (the parent's never ran)
     assert result["last_checkpoint"] == str(run_dir / "checkpoints" / "last.ckpt")
     assert "distributed_backend=gloo" in proc.out and "All distributed processes registered" in proc.out
 

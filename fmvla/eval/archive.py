@@ -12,7 +12,8 @@ of a cell is a few kilobytes. Each RUN_DIR is copied to <into>/<its name>/ as:
     archived.json                               where it came from, when, and the training's steps and seconds
 
 so `python -m fmvla.eval.table experiments/cells --out DIR` and `python -m fmvla.eval.outcomes` read the
-archived cells exactly as they read the run folders. Nothing is overwritten: an existing cell is an error.
+archived cells exactly as they read the run folders. Nothing is overwritten: an existing cell is an error; a
+cell is staged under a hidden name and renamed when complete.
 """
 
 from __future__ import annotations
@@ -44,6 +45,10 @@ def _read_json(path: Path) -> dict:
     return data
 
 
+def cell_path(run_dir: Path, into: Path) -> Path:
+    return Path(into) / Path(run_dir).resolve().name
+
+
 def archive_run(run_dir: Path, into: Path, eval_name: str = "eval") -> Path:
     """Copy `run_dir`'s result files into `into/<run_dir's name>/`; returns that folder."""
     run_dir = Path(run_dir)
@@ -52,15 +57,19 @@ def archive_run(run_dir: Path, into: Path, eval_name: str = "eval") -> Path:
     if missing:
         raise ArchiveError(f"{run_dir}: not an evaluated run folder, missing {', '.join(missing)}")
     metrics = _read_json(eval_dir / METRICS_FILE)
-    if "trials" not in metrics or "successes" not in metrics:
-        raise ArchiveError(f"{eval_dir / METRICS_FILE}: expected 'trials' and 'successes'")
-    dest = Path(into) / run_dir.name
+    try:
+        successes, trials = int(metrics["successes"]), int(metrics["trials"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ArchiveError(f"{eval_dir / METRICS_FILE}: expected integer 'trials' and 'successes' ({e!r})") from e
+    dest = cell_path(run_dir, into)
     if dest.exists():
         raise ArchiveError(f"{dest} exists: a cell is archived once (remove it to replace it)")
 
     training = _read_json(run_dir / TRAINING_SUMMARY) if (run_dir / TRAINING_SUMMARY).is_file() else {}
-    staging = dest.with_name(dest.name + ".partial")
+    # staged under a hidden name: fmvla.eval.table skips hidden folders, so a crash leaves no half cell it reads
+    staging = dest.with_name(f".{dest.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
     for rel in CONFIG_FILES:
         if (run_dir / rel).is_file():
             (staging / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -74,7 +83,7 @@ def archive_run(run_dir: Path, into: Path, eval_name: str = "eval") -> Path:
         "source": str(run_dir.resolve()), "evaluation": eval_name,
         "archived_at": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "task": metrics.get("task"), "row": metrics.get("row"),
-        "successes": int(metrics["successes"]), "trials": int(metrics["trials"]),
+        "successes": successes, "trials": trials,
         "global_step": training.get("global_step"), "train_seconds": training.get("train_seconds"),
     }
     (staging / "archived.json").write_text(json.dumps(provenance, indent=2) + "\n")
@@ -89,12 +98,17 @@ def main(argv=None) -> int:
     p.add_argument("--eval", dest="eval_name", default="eval",
                    help="the evaluation folder inside each run (default: eval, the after-training one)")
     args = p.parse_args(argv)
+    names = [cell_path(d, args.into).name for d in args.run_dirs]
+    clashes = sorted({n for n in names if names.count(n) > 1})
+    if clashes:  # e.g. the job folders 0, 1, ... of two multiruns: archive them into different folders
+        print(f"error: several run folders share the cell name(s) {clashes}", file=sys.stderr)
+        return 2
     try:
         for run_dir in args.run_dirs:
             dest = archive_run(run_dir, args.into, args.eval_name)
             prov = _read_json(dest / "archived.json")
             print(f"{dest}: {prov['row']} on {prov['task']}, {prov['successes']}/{prov['trials']}")
-    except ArchiveError as e:
+    except (ArchiveError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -5,7 +5,7 @@
 Several folders (sweeps or single job folders) are pooled into one table, e.g. rows trained in different
 sweeps; --out is then required. A metrics.json file named in their place is one job as it stands (e.g. an
 `eval.py out_dir=<run>/<name>` evaluation; its job folder, for the config, is the one above it). Every
-folder under each SWEEP_DIR (at any depth) holding `eval/metrics.json` is one evaluated job:
+folder under each SWEEP_DIR (at any depth, hidden folders skipped) holding `eval/metrics.json` is one evaluated job:
 {"task", "row", "trials", "successes", "success_rate", "by_target", "failure_reasons", "checkpoint"} and,
 for VAE memories, "num_memory_tokens" (K). What is read, in order:
   row   metrics "row", else the job's `.hydra/config.yaml` `row` (the Table-1 row id, conf/experiment/paper/);
@@ -143,7 +143,9 @@ def scan(sweep_dirs) -> list[JobResult]:
     file named in their place; a job reached twice counts once; unreadable ones warn and are skipped."""
     paths = {}  # resolved -> as found, first wins
     for d in _as_dirs(sweep_dirs):
-        found = [d] if d.is_file() else sorted(d.rglob("eval/metrics.json"))  # "**" matches d too: a job folder works
+        found = [d] if d.is_file() else sorted(  # "**" matches d too: a job folder works
+            p for p in d.rglob("eval/metrics.json")
+            if not any(part.startswith(".") for part in p.relative_to(d).parts))  # e.g. a cell being archived
         for path in found:
             paths.setdefault(path.resolve(), path)
     results = []

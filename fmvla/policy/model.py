@@ -177,6 +177,11 @@ class VLAPolicy(nn.Module):
             lowdim = batch["object_state"].to(self.lowdim_proj.weight.dtype)  # (B, D) or pi-MEM (B, F, D)
             if self.lowdim_features is not None:
                 lowdim = self.lowdim_features(lowdim)
+            frames = self.cfg.memory.visual_frames
+            expected = (B, frames, self.cfg.lowdim_dim) if frames > 1 else (B, self.cfg.lowdim_dim)
+            if tuple(batch["object_state"].shape) != expected:
+                raise ValueError(f"object_state: expected shape {expected} (memory.visual_frames={frames}), got "
+                                 f"{tuple(batch['object_state'].shape)}")
             tok = self.lowdim_proj(lowdim)
             if tok.ndim == 3:
                 # pi-MEM on low-dim observations: one token per past frame (oldest first) with the vision

@@ -58,6 +58,24 @@ def test_a_run_is_archived_as_a_cell_the_tables_read(evaluated_run, tmp_path):
 
     with pytest.raises(ArchiveError, match="exists: a cell is archived once"):
         archive_run(run, tmp_path / "cells" / "buttons")
+    # a cell left half-staged by a crash is hidden from the tables
+    staged = tmp_path / "cells" / "buttons" / ".other.partial" / "eval"
+    staged.mkdir(parents=True)
+    (staged / "metrics.json").write_text((cell / "eval" / "metrics.json").read_text())
+    assert table.write_tables(tmp_path / "cells", tmp_path / "tables")["jobs"] == 1
+
+
+def test_a_run_without_hydra_files_is_archived_with_what_it_has(evaluated_run, tmp_path):
+    run, _ = evaluated_run
+    bare = tmp_path / "bare_run"
+    (bare / "eval").mkdir(parents=True)
+    for name in ("metrics.json",):
+        (bare / name).write_text((run / name).read_text())
+    for name in ("metrics.json", "trials.jsonl"):
+        (bare / "eval" / name).write_text((run / "eval" / name).read_text())
+    cell = archive_run(bare, tmp_path / "cells")
+    assert sorted(str(p.relative_to(cell)) for p in cell.rglob("*") if p.is_file()) == [
+        "archived.json", "eval/metrics.json", "eval/trials.jsonl", "metrics.json"]
 
 
 def test_what_is_not_an_evaluated_run_is_named(evaluated_run, tmp_path):
@@ -74,3 +92,9 @@ def test_what_is_not_an_evaluated_run_is_named(evaluated_run, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "fmvla.eval.archive", str(broken), "--into", str(tmp_path / "c")],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "error: " in proc.stderr and "metrics.json" in proc.stderr
+    (broken / "eval" / "metrics.json").write_text('{"trials": 2, "successes": "two"}')
+    with pytest.raises(ArchiveError, match="expected integer 'trials' and 'successes'"):
+        archive_run(broken, tmp_path / "cells")
+    proc = subprocess.run([sys.executable, "-m", "fmvla.eval.archive", str(run), str(broken), "--into",
+                           str(tmp_path / "c"), "--eval", "eval"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "error: " in proc.stderr

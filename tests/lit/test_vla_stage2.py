@@ -1000,26 +1000,32 @@ def test_prompts_are_padded_to_the_batch_longest_and_padding_does_not_change_the
     torch.testing.assert_close(together, on_its_own, atol=1e-5, rtol=1e-5)
 
 
-def test_lowdim_pi_mem_with_one_frame_equals_none_and_past_observations_matter_with_five():
-    """pi-MEM on low-dim observations (the CPU presets): the F past observations are F prefix tokens with the
-    fixed temporal embedding, zero at now, so one frame is pi0.5's policy exactly and the past changes actions."""
+def test_lowdim_pi_mem_tokens_are_the_observations_with_a_temporal_embedding_zero_at_now():
+    """pi-MEM on low-dim observations (the CPU presets): the F frames are F prefix tokens, lowdim_proj of each
+    plus the fixed temporal embedding, which is zero at the current frame (whose token is pi0.5's); the past
+    changes the actions, and an input of the wrong shape is refused by name."""
+    from fmvla.modules.pi05.siglip import temporal_embedding
+
     base = _policy({})
-    one = _policy({"name": "pi_mem", "visual_frames": 1})
     five = _policy({"name": "pi_mem", "visual_frames": 5})
-    assert not _copy_shared(base, one) and not _copy_shared(base, five)  # no new parameters at all
-    _open_gates(base), _open_gates(one), _open_gates(five)
+    assert not _copy_shared(base, five)  # no new parameters at all
+    _open_gates(base), _open_gates(five)
     batch = _batch()
-    noise = torch.randn(2, 30, 32, generator=torch.Generator().manual_seed(5))
-    hist = dict(batch, object_state=batch["object_state"][:, None])  # (B, F=1, D)
-    torch.testing.assert_close(one.sample_actions(hist, noise=noise), base.sample_actions(batch, noise=noise),
-                               atol=0, rtol=0)
     past = torch.randn(2, 4, 7, generator=torch.Generator().manual_seed(9))
-    five_a = dict(batch, object_state=torch.cat([past, batch["object_state"][:, None]], 1))
-    five_b = dict(batch, object_state=torch.cat([-past, batch["object_state"][:, None]], 1))
-    assert not torch.allclose(five.sample_actions(five_a, noise=noise), five.sample_actions(five_b, noise=noise))
-    # the same past frames in another order are another history: the temporal embedding tells them apart
-    five_c = dict(batch, object_state=torch.cat([past.flip(1), batch["object_state"][:, None]], 1))
-    assert not torch.allclose(five.sample_actions(five_a, noise=noise), five.sample_actions(five_c, noise=noise))
+    hist = dict(batch, object_state=torch.cat([past, batch["object_state"][:, None]], 1))  # (B, F=5, D)
+    with torch.no_grad():
+        tokens, mask = five.embed_prefix(hist, train=False)
+        base_tokens, _ = base.embed_prefix(batch, train=False)
+        expected = five.lowdim_proj(hist["object_state"]) + temporal_embedding(5, tokens.shape[-1])
+    torch.testing.assert_close(tokens[:, :5], expected)
+    torch.testing.assert_close(tokens[:, 4], base_tokens[:, 0])  # now: pi0.5's token (to float rounding)
+    assert tokens.shape[1] == base_tokens.shape[1] + 4 and mask[:, :5].all()
+    assert not torch.allclose(expected[:, 0], five.lowdim_proj(past[:, 0]))  # the past frames are marked
+    noise = torch.randn(2, 30, 32, generator=torch.Generator().manual_seed(5))
+    other = dict(batch, object_state=torch.cat([-past, batch["object_state"][:, None]], 1))
+    assert not torch.allclose(five.sample_actions(hist, noise=noise), five.sample_actions(other, noise=noise))
+    with pytest.raises(ValueError, match=r"object_state: expected shape \(2, 5, 7\)"):
+        five.embed_prefix(batch, train=False)  # one frame given to a five-frame policy
 
 
 def test_lowdim_pi_mem_trains_and_the_loaded_policy_acts_on_its_observation_history(tiny_dataset, buttons_env_kwargs,
