@@ -5,8 +5,10 @@ It probes a State-VAE (joint-state stream) the same way: how much of the count t
 On held-out episodes (the files' mask/valid: never seen in Stage-1 training), cut every episode every
 `--stride-s` seconds, encode the history up to the cut with the checkpoint's frozen encoder, and fit a
 multinomial logistic-regression probe that predicts the number of memory events so far (clicks for
-buttons, rounds for wipe, cup lifts for cups). Accuracy is 2-fold cross-validated over EPISODES (no
-episode is in both the probe's train and test half). Baselines, same probe and folds:
+buttons, rounds for wipe, cup lifts for cups). Accuracy is 5-fold cross-validated over EPISODES (no
+episode is in both the probe's train and test part), averaged over 10 random splits of the episodes: with ~35
+held-out episodes one split moves the length baseline by up to 12 points (experiments/README.md, session 46),
+so the VAE is compared with it per split (a paired difference). `--folds 2 --repeats 1`: the probe before. Baselines, same probe and folds:
   length   the history length alone (frames, and its log): what a length-leaking encoder could use
   vae+len  the Force-VAE latent plus the length: does the latent add anything beyond elapsed time?
   random   a randomly initialised encoder of the same architecture and normaliser
@@ -124,7 +126,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, classes: int, l2: float = 1e-2, i
     return lambda z: ((torch.tensor((z - mean) / std) @ w + b).argmax(1)).numpy()
 
 
-def cross_validated_predictions(x, y, episodes, folds: int = 2, seed: int = 0) -> np.ndarray:
+def cross_validated_predictions(x, y, episodes, folds: int = 5, seed: int = 0) -> np.ndarray:
     """Each cut's predicted count from the probe fitted on the other folds' episodes."""
     unique = np.unique(episodes)
     rng = np.random.default_rng(seed)
@@ -134,7 +136,8 @@ def cross_validated_predictions(x, y, episodes, folds: int = 2, seed: int = 0) -
     predicted = np.zeros_like(y)
     for k in range(folds):
         train, test = fold != k, fold == k
-        predicted[test] = fit_logistic(x[train], y[train], classes)(x[test])
+        if test.any():
+            predicted[test] = fit_logistic(x[train], y[train], classes)(x[test])
     return predicted
 
 
@@ -153,7 +156,7 @@ def random_encoder_like(enc: FrozenHistoryEncoder, seed: int) -> FrozenHistoryEn
     return FrozenHistoryEncoder(ForceVAE(enc.vae.cfg), enc.pipeline, "random")
 
 
-def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
+def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, repeats: int = 10) -> dict:
     enc = load_history_encoder(ckpt)
     files = files or enc.pipeline["files"]
     prefixes, labels, episodes, tasks = probe_samples(enc, files, split, stride_s)
@@ -161,30 +164,52 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0) -> dict:
                                                                                 prefixes),
              "length": length_features(prefixes)}
     feats["force_vae+length"] = np.concatenate([feats["force_vae"], feats["length"]], axis=1)
-    results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "tasks": {}}
+    results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "folds": folds, "repeats": repeats,
+               "tasks": {}}
     drawn = contact_scores(enc, files, split)
     for task in sorted(set(tasks)):
         sel = tasks == task
         y, ep = labels[sel], episodes[sel]
         row = {"samples": int(sel.sum()), "episodes": int(len(np.unique(ep))),
                "majority": float(np.bincount(y).max() / len(y)), "contacts_drawn": drawn.get(task, float("nan"))}
-        row["per_count"] = {}
+        row["per_count"], row["per_repeat"] = {}, {}
         for name, x in feats.items():
-            predicted = cross_validated_predictions(x[sel], y, ep, seed=seed)
-            row[name] = float((predicted == y).mean())
-            row["per_count"][name] = accuracy_per_count(predicted, y)
+            # the same episode splits for every feature set (seed + r), so the differences below are paired
+            predicted = [cross_validated_predictions(x[sel], y, ep, folds, seed + r) for r in range(repeats)]
+            row["per_repeat"][name] = [float((p == y).mean()) for p in predicted]
+            row[name] = float(np.mean(row["per_repeat"][name]))
+            row["per_count"][name] = accuracy_per_count(np.concatenate(predicted), np.tile(y, repeats))
+        row["vs_length"] = {name: paired_difference(row["per_repeat"][name], row["per_repeat"]["length"])
+                            for name in ("force_vae", "force_vae+length", "random_encoder")}
+        # what training added: an untrained encoder of the same architecture also beats the length on some tasks
+        row["vs_random"] = paired_difference(row["per_repeat"]["force_vae"], row["per_repeat"]["random_encoder"])
         results["tasks"][task] = row
     return results
 
 
+def paired_difference(a, b) -> dict:
+    """accuracy a - b over the same splits: mean, standard deviation and the splits where a is ahead."""
+    d = np.asarray(a) - np.asarray(b)
+    return {"mean": float(d.mean()), "sd": float(d.std(ddof=1)) if len(d) > 1 else 0.0,
+            "ahead": int((d > 0).sum()), "repeats": len(d)}
+
+
 def format_table(results: dict) -> str:
-    lines = ["| task | episodes | cuts | Force-VAE probe | history length | Force-VAE + length | random encoder "
-             "| majority | contacts drawn |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [f"{results.get('folds', 2)}-fold probe over episodes, mean of {results.get('repeats', 1)} splits; "
+             "Force-VAE - length (- random encoder): paired differences over the same splits (mean +- sd, "
+             "splits ahead)", "",
+             "| task | episodes | cuts | Force-VAE probe | history length | Force-VAE + length | random encoder "
+             "| majority | contacts drawn | Force-VAE - length | Force-VAE - random |", "| --- |" + " --- |" * 10]
+
+    def diff(d):
+        return f"{100 * d['mean']:+.1f} +- {100 * d['sd']:.1f} ({d['ahead']}/{d['repeats']})"
+
     for task, r in results["tasks"].items():
         lines.append(f"| {task} | {r['episodes']} | {r['samples']} | {100 * r['force_vae']:.1f}% | "
                      f"{100 * r['length']:.1f}% | {100 * r['force_vae+length']:.1f}% | "
                      f"{100 * r['random_encoder']:.1f}% | {100 * r['majority']:.1f}% | "
-                     f"{100 * r['contacts_drawn']:.1f}% |")
+                     f"{100 * r['contacts_drawn']:.1f}% | {diff(r['vs_length']['force_vae'])} | "
+                     f"{diff(r['vs_random'])} |")
     for task, r in results["tasks"].items():
         counts = sorted(r["per_count"]["force_vae"])
         lines += ["", f"{task}: right per true count so far (cuts of each count)", "",
@@ -202,10 +227,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--split", default="valid", help="mask/<split> episodes to probe (default: held out)")
     ap.add_argument("--stride-s", type=float, default=0.5, help="seconds between cut points")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--folds", type=int, default=5, help="folds over episodes (sessions before 46: 2)")
+    ap.add_argument("--repeats", type=int, default=10,
+                    help="episode splits averaged, seeds seed .. seed + repeats - 1 (sessions before 46: 1)")
     ap.add_argument("--out", help="also write the results JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
-    results = run(args.ckpt, args.files, args.split, args.stride_s, args.seed)
+    results = run(args.ckpt, args.files, args.split, args.stride_s, args.seed, args.folds, args.repeats)
     print(format_table(results))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
