@@ -152,7 +152,11 @@ def test_tables_from_the_real_sweep_job_folders(sweep):
     for p in ["older", "k16", "k8"]:
         shutil.rmtree(sweep["dir"] / p)
     assert "| FM-VLA (VAE, ours) | – | – | 72.2 [" in (tables / "table1_significance.md").read_text()
-    for name in ["table1.md", "table1.csv", "table1.tex", "table1_significance.md"] + [
+    # each cell's training budget, from the job's own metrics.json (the real job trained 2 steps in well under a
+    # minute); the cells without a training summary show dashes
+    budget = (tables / "table1_budget.md").read_text()
+    assert "| FM-VLA (VAE, ours) | – | – | 2 | 0.0 | – | – |" in budget, budget
+    for name in ["table1.md", "table1.csv", "table1.tex", "table1_significance.md", "table1_budget.md"] + [
             f"token_ablation.{e}" for e in ("png", "md", "csv")]:
         (sweep["dir"] / name).unlink()
 

@@ -16,7 +16,8 @@ for VAE memories, "num_memory_tokens" (K). What is read, in order:
 Table 1 takes each (row, task) from one job: the newest eval/metrics.json, with a warning when several
 exist. VAE rows (fm_vla, force_only) with a K other than the paper's 8 are token-ablation jobs and stay
 out of Table 1; the ablation plots fm_vla on wipe against K. Written into --out (default SWEEP_DIR):
-table1.{md,csv,tex}, table1_significance.md (95% intervals, Fisher p vs pi0.5), token_ablation.{png,md,csv}
+table1.{md,csv,tex}, table1_significance.md (95% intervals, Fisher p vs pi0.5), table1_budget.md (each
+cell's training steps and minutes, from the job's metrics.json), token_ablation.{png,md,csv}
 (when K-tagged jobs exist), latency.{md,tex} (--latency).
 
 `WriteTablesOnMultirunEnd` (registered in conf/hydra/default.yaml) does the same at the end of every multirun.
@@ -85,6 +86,8 @@ class JobResult:
     successes: int
     k: int | None
     mtime: float
+    steps: int | None = None  # the training's global_step and seconds (the job's metrics.json), when recorded
+    train_seconds: float | None = None
 
     @property
     def rate(self) -> float | None:
@@ -129,9 +132,22 @@ def load_job(metrics_path: Path) -> JobResult:
         k = _optional_int(_select(cfg, "vae_k"))
     # runs from before memories named their rows reported a memory name in its place
     row = None if row is None else memory_rows().get(str(row), str(row))
+    steps, seconds = _training_budget(job_dir)
     return JobResult(job_dir=job_dir, row=row, task=None if task is None else str(task),
                      trials=int(m["trials"]), successes=int(m["successes"]), k=k,
-                     mtime=metrics_path.stat().st_mtime)
+                     mtime=metrics_path.stat().st_mtime, steps=steps, train_seconds=seconds)
+
+
+def _training_budget(job_dir: Path) -> tuple[int | None, float | None]:
+    """(global_step, train_seconds) from the job's training summary (fmvla.training), (None, None) without one."""
+    try:
+        summary = json.loads((job_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None, None
+    if not isinstance(summary, dict):
+        return None, None
+    seconds = summary.get("train_seconds")
+    return _optional_int(summary.get("global_step")), float(seconds) if isinstance(seconds, (int, float)) else None
 
 
 def _as_dirs(sweep_dirs) -> list[Path]:
@@ -306,6 +322,24 @@ def _csv_rate(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
 
 
+
+
+def table1_budget_markdown(data) -> str:
+    """Each Table-1 cell's training budget: steps and minutes (table1_budget.md), where the job recorded them."""
+    lines = ["| Method | " + " | ".join(f"{label}: steps | min" for _, label in TASKS) + " |",
+             "|---|" + "---:|---:|" * len(TASKS)]
+    for d in data:
+        if not any(d["cells"].values()):
+            continue
+        texts = []
+        for t, _ in TASKS:
+            r = d["cells"][t]
+            texts.append(DASH if r is None or r.steps is None else str(r.steps))
+            texts.append(DASH if r is None or r.train_seconds is None else f"{r.train_seconds / 60:.1f}")
+        lines.append(f"| {d['row'].label} | " + " | ".join(texts) + " |")
+    lines += ["", "steps: the training's global_step; min: its fitting time (Lightning's Timer, resumed legs "
+              "included), not counting the evaluation."]
+    return "\n".join(lines) + "\n"
 
 
 def table1_significance_markdown(data) -> str:
@@ -532,7 +566,8 @@ def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
     md = table1_markdown(data)
     files = []
     for name, text in (("table1.md", md), ("table1.csv", table1_csv(data)), ("table1.tex", table1_latex(data)),
-                       ("table1_significance.md", table1_significance_markdown(data))):
+                       ("table1_significance.md", table1_significance_markdown(data)),
+                       ("table1_budget.md", table1_budget_markdown(data))):
         _write(out / name, text)
         files.append(out / name)
     if token_ablation(dirs, out, results=results):

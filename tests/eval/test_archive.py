@@ -55,6 +55,8 @@ def test_a_run_is_archived_as_a_cell_the_tables_read(evaluated_run, tmp_path):
     assert report["jobs"] == 1
     rate = 100 * metrics["successes"] / 2
     assert f"| π0.5 (no history) | – | {rate:.1f} ({metrics['successes']}/2) |" in report["markdown"]
+    minutes = f"{result['train_seconds'] / 60:.1f}"
+    assert f"| π0.5 (no history) | – | – | 2 | {minutes} | – | – |" in (tmp_path / "tables" / "table1_budget.md").read_text()
 
     with pytest.raises(ArchiveError, match="exists: a cell is archived once"):
         archive_run(run, tmp_path / "cells" / "buttons")
