@@ -1,0 +1,59 @@
+#!/bin/bash
+# One Table-1 cell of the sim column recipes, from nothing to a committed result:
+#   the task's dataset (generated if missing) -> Stage 2 at the task's preset (60 min on one thread, then the
+#   preset's 36-trial evaluation) -> the cell archived into experiments/cells/<task>/<row>_seed<seed>.
+#
+#   experiments/run_cell.sh TASK ROW [SEED]        e.g. experiments/run_cell.sh cups pi05 0
+#
+# ROW: a Table-1 row (pi05 ta_vla pi_mem force_only state_only fm_gru fm_qformer fm_vla) or event_oracle (the
+# true-progress diagnostic). force_only / fm_vla need FORCE_VAE=<Force-VAE checkpoint>, state_only STATE_VAE=<...>
+# (the three-task VAEs; experiments/README.md, "Stage 1 on CPU"). Resumable: rerun the same line after a stop
+# (the dataset continues from its parts, training from last.ckpt with its clock). Environment: PY (default
+# .venv/bin/python), one torch thread; run at most two side by side on 2 cores.
+set -euo pipefail
+TASK=${1:?usage: experiments/run_cell.sh TASK ROW [SEED]}
+ROW=${2:?usage: experiments/run_cell.sh TASK ROW [SEED]}
+SEED=${3:-0}
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} WANDB_MODE=${WANDB_MODE:-offline}
+
+# each column's dataset and its generation (the sets the presets' recipes were measured on)
+case "$TASK" in
+  buttons)
+    DATA=data/buttons.hdf5
+    GEN=(task=buttons num_demos=350) ;;
+  wipe)
+    DATA=data/wipe_dart_reach.hdf5
+    GEN=(task=wipe num_demos=150 'task.expert.grasp_height=[0.0,0.012]'
+         'task.expert.action_noise={std: 0.15, corr_s: 0.5, duty: 0.5, burst_s: 1.0, phases: [start, to_sponge, descend, lift, to_bowl]}') ;;
+  cups)
+    DATA=data/cups_dart_reach.hdf5
+    GEN=(task=cups num_demos=150
+         'task.expert.action_noise={std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, phases: [start, to_hover, dwell_0, descend_front, dwell_1, to_back, pause_back, descend_back]}') ;;
+  *) echo "run_cell.sh: unknown task '$TASK' (buttons, wipe, cups)" >&2; exit 2 ;;
+esac
+
+case "$ROW" in
+  event_oracle) EXPERIMENT=diagnostic/event_oracle ;;
+  pi05|ta_vla|pi_mem|force_only|state_only|fm_gru|fm_qformer|fm_vla) EXPERIMENT=paper/$ROW ;;
+  *) echo "run_cell.sh: unknown row '$ROW'" >&2; exit 2 ;;
+esac
+MEMORY_ARGS=()
+case "$ROW" in
+  force_only|fm_vla) MEMORY_ARGS=("memory.vae_checkpoint=${FORCE_VAE:?$ROW needs FORCE_VAE=<Force-VAE checkpoint>}") ;;
+  state_only) MEMORY_ARGS=("memory.vae_checkpoint=${STATE_VAE:?state_only needs STATE_VAE=<State-VAE checkpoint>}") ;;
+esac
+
+CELL=experiments/cells/$TASK/${ROW}_seed$SEED
+RUN=outputs/cells/$TASK/${ROW}_seed$SEED
+if [ -e "$CELL" ]; then echo "$CELL exists: this cell is done"; exit 0; fi
+
+[ -f "$DATA" ] || "$PY" generate.py workers=1 progress=false "out=$DATA" "${GEN[@]}"
+RESUME=()
+[ -f "$RUN/checkpoints/last.ckpt" ] && RESUME=("ckpt_path=$RUN/checkpoints/last.ckpt")
+if [ ! -f "$RUN/eval/metrics.json" ]; then
+  "$PY" train.py "+experiment=$EXPERIMENT" "task=$TASK" "+preset=sim_$TASK" "seed=$SEED" "data.files=[$DATA]" \
+      torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
+fi
+"$PY" -m fmvla.eval.archive "$RUN" --into "experiments/cells/$TASK"
