@@ -322,50 +322,46 @@ def _csv_rate(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
 
 
+def _pairs_per_task_markdown(data, heading: str, texts_for, footer: list[str]) -> str:
+    """A Markdown table of two columns per task (`heading` names them) for every row with a cell:
+    `texts_for(d, task)` gives the pair of a table row `d` (table1_data) on a task."""
+    lines = ["| Method | " + " | ".join(f"{label}: {heading}" for _, label in TASKS) + " |",
+             "|---|" + "---:|---:|" * len(TASKS)]
+    for d in data:
+        if any(d["cells"].values()):
+            lines.append(f"| {d['row'].label} | " + " | ".join(x for t, _ in TASKS for x in texts_for(d, t)) + " |")
+    return "\n".join(lines + ["", *footer]) + "\n"
 
 
 def table1_budget_markdown(data) -> str:
     """Each Table-1 cell's training budget: steps and minutes (table1_budget.md), where the job recorded them."""
-    lines = ["| Method | " + " | ".join(f"{label}: steps | min" for _, label in TASKS) + " |",
-             "|---|" + "---:|---:|" * len(TASKS)]
-    for d in data:
-        if not any(d["cells"].values()):
-            continue
-        texts = []
-        for t, _ in TASKS:
-            r = d["cells"][t]
-            texts.append(DASH if r is None or r.steps is None else str(r.steps))
-            texts.append(DASH if r is None or r.train_seconds is None else f"{r.train_seconds / 60:.1f}")
-        lines.append(f"| {d['row'].label} | " + " | ".join(texts) + " |")
-    lines += ["", "steps: the training's global_step; min: its fitting time (Lightning's Timer, resumed legs "
-              "included), not counting the evaluation."]
-    return "\n".join(lines) + "\n"
+    def texts(d, t):
+        r = d["cells"][t]
+        return (DASH if r is None or r.steps is None else str(r.steps),
+                DASH if r is None or r.train_seconds is None else f"{r.train_seconds / 60:.1f}")
+
+    return _pairs_per_task_markdown(data, "steps | min", texts, [
+        "steps: the training's global_step; min: its fitting time (Lightning's Timer, resumed legs included), "
+        "not counting the evaluation."])
 
 
 def table1_significance_markdown(data) -> str:
     """Each Table-1 cell with its 95% Wilson interval and, for rows other than pi0.5, Fisher's exact
     one-sided p that the row beats pi0.5 on that task (table1_significance.md)."""
     base = next((d for d in data if d["row"].id == BASELINE_ROW), None)
-    lines = ["| Method | " + " | ".join(f"{label}: rate [95% CI] | p vs π0.5" for _, label in TASKS) + " |",
-             "|---|" + "---:|---:|" * len(TASKS)]
-    for d in data:
-        if not any(d["cells"].values()):
-            continue
-        texts = []
-        for t, _ in TASKS:
-            r = d["cells"][t]
-            if r is None or r.trials <= 0:
-                texts += [DASH, DASH]
-                continue
-            low, high = wilson_interval(r.successes, r.trials)
-            texts.append(f"{r.rate:.1f} [{100 * low:.1f}, {100 * high:.1f}]")
-            b = base["cells"][t] if base is not None and d is not base else None
-            texts.append(DASH if b is None or b.trials <= 0
-                         else f"{fisher_one_sided(r.successes, r.trials, b.successes, b.trials):.3g}")
-        lines.append(f"| {d['row'].label} | " + " | ".join(texts) + " |")
-    lines += ["", "p: Fisher's exact test, one-sided (the row's successes at least as high as observed if its rate "
-              "were pi0.5's); with 18 trials a 2/18 -> 7/18 gap gives p ~ 0.06."]
-    return "\n".join(lines) + "\n"
+
+    def texts(d, t):
+        r = d["cells"][t]
+        if r is None or r.trials <= 0:
+            return DASH, DASH
+        low, high = wilson_interval(r.successes, r.trials)
+        b = base["cells"][t] if base is not None and d is not base else None
+        return (f"{r.rate:.1f} [{100 * low:.1f}, {100 * high:.1f}]",
+                DASH if b is None or b.trials <= 0 else f"{fisher_one_sided(r.successes, r.trials, b.successes, b.trials):.3g}")
+
+    return _pairs_per_task_markdown(data, "rate [95% CI] | p vs π0.5", texts, [
+        "p: Fisher's exact test, one-sided (the row's successes at least as high as observed if its rate "
+        "were pi0.5's); with 18 trials a 2/18 -> 7/18 gap gives p ~ 0.06."])
 
 
 # ---------------------------------------------------------------------------------------------- token ablation
