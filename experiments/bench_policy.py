@@ -418,7 +418,9 @@ def selected_rows(memories_wanted: list[str] | None) -> list[tuple[str, str]]:
     unknown = sorted(set(memories_wanted) - {m for m, _ in rows})
     if unknown:
         raise SystemExit(f"--rows: unknown memories {unknown}; choose from {sorted({m for m, _ in rows})}")
-    return [(m, obs) for m, obs in rows if m in memories_wanted or (m == "none" and obs == "lowdim")]
+    wanted = [(m, obs) for m, obs in rows if m in memories_wanted]
+    bases = {("none", obs) for _, obs in wanted} | {("none", "lowdim")}  # each obs's reference for the ratios
+    return [row for row in rows if row in wanted or row in bases]
 
 
 def run_train(setup: Setup, repeats: int, warmup: int, rows_wanted: list[str] | None = None,

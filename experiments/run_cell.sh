@@ -28,9 +28,10 @@ case "$TASK" in
     GEN=(task=wipe num_demos=150 'task.expert.grasp_height=[0.0,0.012]'
          'task.expert.action_noise={std: 0.15, corr_s: 0.5, duty: 0.5, burst_s: 1.0, phases: [start, to_sponge, descend, lift, to_bowl]}') ;;
   cups)
-    DATA=data/cups_dart_reach.hdf5
-    GEN=(task=cups num_demos=150
-         'task.expert.action_noise={std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, phases: [start, to_hover, dwell_0, descend_front, dwell_1, to_back, pause_back, descend_back]}') ;;
+    # the reach set with the left hand's reach to the block perturbed too (session 46: the oracle 30/36)
+    DATA=data/cups_dart_reach_left.hdf5
+    GEN=(task=cups num_demos=150 '~task.expert.action_noise'
+         '+task.expert.action_noise=[{std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, phases: [start, to_hover, dwell_0, descend_front, dwell_1, to_back, pause_back, descend_back]}, {std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, arms: [left], phases: [left_to_block, left_descend]}]') ;;
   *) echo "run_cell.sh: unknown task '$TASK' (buttons, wipe, cups)" >&2; exit 2 ;;
 esac
 

@@ -147,6 +147,9 @@ def test_rows_selection_and_the_compiled_table_pair_each_row_with_its_eager_step
     bench = load_bench()
     assert bench.selected_rows(["fm_vae"]) == [("none", "lowdim"), ("fm_vae", "lowdim")]  # none: the reference
     assert bench.selected_rows(None) == bench.train_rows()
+    # pi-MEM runs on both observations: each has its own pi0.5 reference
+    assert bench.selected_rows(["pi_mem"]) == [("none", "lowdim"), ("pi_mem", "lowdim"), ("none", "rgb"),
+                                               ("pi_mem", "rgb")]
     with pytest.raises(SystemExit, match="unknown memories.*fm_vea"):
         bench.selected_rows(["fm_vea"])
     rows = [bench.TrainRow("none", "lowdim", 100.0, 3, batch=16, ratio=1.0),
