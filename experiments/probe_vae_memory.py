@@ -8,7 +8,8 @@ multinomial logistic-regression probe that predicts the number of memory events 
 buttons, rounds for wipe, cup lifts for cups). Accuracy is 5-fold cross-validated over EPISODES (no
 episode is in both the probe's train and test part), averaged over 10 random splits of the episodes: with ~35
 held-out episodes one split moves the length baseline by up to 12 points (experiments/README.md, session 46),
-so the VAE is compared with it per split (a paired difference). `--folds 2 --repeats 1`: the probe before. Baselines, same probe and folds:
+so the VAE is compared with it per split (a paired difference). `--folds 2 --repeats 1`: the probe before.
+Baselines, same probe and folds:
   length   the history length alone (frames, and its log): what a length-leaking encoder could use
   vae+len  the Force-VAE latent plus the length: does the latent add anything beyond elapsed time?
   random   a randomly initialised encoder of the same architecture and normaliser

@@ -356,8 +356,8 @@ def table1_significance_markdown(data) -> str:
             return DASH, DASH
         low, high = wilson_interval(r.successes, r.trials)
         b = base["cells"][t] if base is not None and d is not base else None
-        return (f"{r.rate:.1f} [{100 * low:.1f}, {100 * high:.1f}]",
-                DASH if b is None or b.trials <= 0 else f"{fisher_one_sided(r.successes, r.trials, b.successes, b.trials):.3g}")
+        p = None if b is None or b.trials <= 0 else fisher_one_sided(r.successes, r.trials, b.successes, b.trials)
+        return f"{r.rate:.1f} [{100 * low:.1f}, {100 * high:.1f}]", DASH if p is None else f"{p:.3g}"
 
     return _pairs_per_task_markdown(data, "rate [95% CI] | p vs π0.5", texts, [
         "p: Fisher's exact test, one-sided (the row's successes at least as high as observed if its rate "

@@ -14,9 +14,9 @@ inference one expert pass per call puts their keys/values in the prefix's KV cac
 attend to them there.
 
 Batch keys (fmvla.data.vla_dataset.vla_collate): state (B,16), instruction [str], images (B,V,3,H,W) or
-the pi-MEM history (B,F,V,3,H,W) | object_state (B,D) or its pi-MEM history (B,F,D), actions (B,H,A) + action_pad_mask (B,H) for
-training, force_history(+_mask), state_history(+_mask), state_window (B,taps,16), wrench_window (B,taps,6),
-future_wrench (B,H,6).
+the pi-MEM history (B,F,V,3,H,W) | object_state (B,D) or its pi-MEM history (B,F,D), actions (B,H,A) +
+action_pad_mask (B,H) for training, force_history(+_mask), state_history(+_mask), state_window (B,taps,16),
+wrench_window (B,taps,6), future_wrench (B,H,6).
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ class VLAPolicy(nn.Module):
                 raise ValueError(f"object_state: expected shape {expected} (memory.visual_frames={frames}), got "
                                  f"{tuple(batch['object_state'].shape)}")
             tok = self.lowdim_proj(lowdim)
-            if tok.ndim == 3:
+            if frames > 1:
                 # pi-MEM on low-dim observations: one token per past frame (oldest first) with the vision
                 # tower's fixed temporal embedding, zero at the current frame: with F = 1 this is pi0.5's token
                 tok = tok + temporal_embedding(tok.shape[1], tok.shape[-1], device, tok.dtype)
