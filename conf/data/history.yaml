@@ -15,5 +15,6 @@ whole_prob: 0.2  # fraction of items that are whole episodes (the rest cut at a 
 prepad_max: 1000  # frames of N(0, sigma) noise pre-pad, uniform length (paper: 1000); training only
 prepad_sigma: 0.05
 normalize_per_task: false  # true: each task its own q01/q99 as well (the paper pools one); the checkpoint keeps both
+soft_clip: null  # c > 0: frames bounded as c * tanh(y / c), so rare impact spikes stop ruling the MSE; null: off (the paper)
 length_grouping: 0  # N >= 2: batches of similar-length items, sorted within pools of N batches (less padding); 0: off
 seed: ${seed}

@@ -67,11 +67,11 @@ def load_histories(paths, *, stream: str = "wrench", arm: str = "right", rate: f
     return out
 
 
-def fit_normalizer(histories: list[History]) -> QuantileNormalizer:
-    return QuantileNormalizer.fit(np.concatenate([h.frames for h in histories], axis=0))
+def fit_normalizer(histories: list[History], soft_clip: float | None = None) -> QuantileNormalizer:
+    return QuantileNormalizer.fit(np.concatenate([h.frames for h in histories], axis=0), soft_clip=soft_clip)
 
 
-def fit_task_normalizers(histories: list[History]) -> dict[str, QuantileNormalizer]:
+def fit_task_normalizers(histories: list[History], soft_clip: float | None = None) -> dict[str, QuantileNormalizer]:
     """One normaliser per task, each fitted on that task's frames only.
 
     One pooled q01/q99 lets the task with the widest forces set every task's scale: with buttons, wipe
@@ -79,7 +79,7 @@ def fit_task_normalizers(histories: list[History]) -> dict[str, QuantileNormaliz
     by_task: dict[str, list[History]] = {}
     for h in histories:
         by_task.setdefault(h.task, []).append(h)
-    return {task: fit_normalizer(hs) for task, hs in sorted(by_task.items())}
+    return {task: fit_normalizer(hs, soft_clip) for task, hs in sorted(by_task.items())}
 
 
 def normalizer_for(task: str | None, pooled: QuantileNormalizer, by_task: dict[str, QuantileNormalizer] | None,

@@ -70,17 +70,28 @@ def ema(x: np.ndarray, alpha: float = 0.3) -> np.ndarray:
 @dataclass
 class QuantileNormalizer:
     """Maps q01 -> -1 and q99 -> +1 per channel, linearly and unclipped: contact peaks beyond the 99th
-    percentile are exactly the events the memory must keep, so they may exceed 1."""
+    percentile are exactly the events the memory must keep, so they may exceed 1.
+
+    `soft_clip` c (wrench histories only; None: off, the paper's) then bounds the result smoothly,
+    c * tanh(y / c): [-1, 1] is nearly unchanged, a peak still stands out but stays below c. Without it the
+    cups' rare impact spikes (up to ~46 in normalised units) hold most of a history's squared energy and
+    so most of Stage 1's reconstruction loss (experiments/README.md, session 47)."""
 
     q01: np.ndarray
     q99: np.ndarray
+    soft_clip: float | None = None
+
+    def __post_init__(self):
+        if self.soft_clip is not None and not float(self.soft_clip) > 0:
+            raise ValueError(f"soft_clip must be > 0 or None, got {self.soft_clip!r}")
 
     @classmethod
-    def fit(cls, data: np.ndarray, low: float = 0.01, high: float = 0.99) -> QuantileNormalizer:
+    def fit(cls, data: np.ndarray, low: float = 0.01, high: float = 0.99,
+            soft_clip: float | None = None) -> QuantileNormalizer:
         data = np.asarray(data, dtype=np.float64)
         if not np.isfinite(data).all():
             raise ValueError("quantile statistics: data contains NaN or inf")
-        return cls(np.quantile(data, low, axis=0), np.quantile(data, high, axis=0))
+        return cls(np.quantile(data, low, axis=0), np.quantile(data, high, axis=0), soft_clip)
 
     # A channel whose 1%-99% range is (almost) empty, e.g. an idle arm's actions (0 up to rare 1e-6
     # corrections), gets this range around its centre: with the bare range a 1e-6 deviation became
@@ -94,17 +105,29 @@ class QuantileNormalizer:
         return (np.asarray(self.q01) + np.asarray(self.q99)) / 2.0
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        return 2.0 * (np.asarray(x) - self._centre()) / self._scale()
+        y = 2.0 * (np.asarray(x) - self._centre()) / self._scale()
+        if self.soft_clip is None:
+            return y
+        c = float(self.soft_clip)
+        return c * np.tanh(y / c)
 
     def denormalize(self, y: np.ndarray) -> np.ndarray:
-        return np.asarray(y) / 2.0 * self._scale() + self._centre()
+        y = np.asarray(y)
+        if self.soft_clip is not None:  # values at the bound map to the largest finite input
+            c = float(self.soft_clip)
+            y = c * np.arctanh(np.clip(y / c, -1.0 + 1e-12, 1.0 - 1e-12))
+        return y / 2.0 * self._scale() + self._centre()
 
     def state_dict(self) -> dict:
-        return {"q01": np.asarray(self.q01).tolist(), "q99": np.asarray(self.q99).tolist()}
+        state = {"q01": np.asarray(self.q01).tolist(), "q99": np.asarray(self.q99).tolist()}
+        if self.soft_clip is not None:  # absent when off: as the checkpoints from before the option
+            state["soft_clip"] = float(self.soft_clip)
+        return state
 
     @classmethod
     def from_state_dict(cls, state: dict) -> QuantileNormalizer:
-        return cls(np.asarray(state["q01"], dtype=np.float64), np.asarray(state["q99"], dtype=np.float64))
+        return cls(np.asarray(state["q01"], dtype=np.float64), np.asarray(state["q99"], dtype=np.float64),
+                   state.get("soft_clip"))
 
 
 def noise_prepad(x: np.ndarray, rng: np.random.Generator, max_len: int = 1000, sigma: float = 0.05) -> np.ndarray:

@@ -67,7 +67,7 @@ class HistoryDataModule(L.LightningDataModule):
                  batch_size: int = 512, val_batch_size: int | None = None, steps_per_epoch: int = 1000,
                  num_workers: int = 0, whole_prob: float = 0.2, prepad_max: int = 1000,
                  prepad_sigma: float = 0.05, length_grouping: int = 0, normalize_per_task: bool = False,
-                 seed: int = 0):
+                 soft_clip: float | None = None, seed: int = 0):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
         self.stream, self.arm, self.rate, self.ema_alpha = stream, arm, float(rate), float(ema_alpha)
@@ -76,6 +76,7 @@ class HistoryDataModule(L.LightningDataModule):
         self.length_grouping = check_length_grouping(length_grouping)  # batches per sorted pool; 0: off (the paper)
         self.item_kwargs = dict(whole_prob=whole_prob, prepad_max=int(prepad_max), prepad_sigma=float(prepad_sigma))
         self.normalize_per_task = bool(normalize_per_task)
+        self.soft_clip = None if soft_clip is None else float(soft_clip)  # QuantileNormalizer.soft_clip
         self.normalizer: QuantileNormalizer | None = None  # pooled over every task (the paper's)
         self.task_normalizers: dict[str, QuantileNormalizer] | None = None  # normalize_per_task only
         self.train_histories: list[History] = []
@@ -89,9 +90,9 @@ class HistoryDataModule(L.LightningDataModule):
         load = dict(stream=self.stream, arm=self.arm, rate=self.rate, ema_alpha=self.ema_alpha)
         self.train_histories = load_histories(self.paths, split="train", **load)
         self.valid_histories = load_histories(self.paths, split="valid", **load)
-        self.normalizer = fit_normalizer(self.train_histories)
+        self.normalizer = fit_normalizer(self.train_histories, self.soft_clip)
         if self.normalize_per_task:
-            self.task_normalizers = fit_task_normalizers(self.train_histories)
+            self.task_normalizers = fit_task_normalizers(self.train_histories, self.soft_clip)
 
     @property
     def channels(self) -> int:

@@ -53,6 +53,26 @@ def test_quantile_normaliser_round_trips_and_maps_quantiles_to_unit_range():
         QuantileNormalizer.fit(np.array([[np.nan] * 6]))
 
 
+def test_soft_clip_bounds_peaks_keeps_the_unit_range_and_round_trips():
+    data = np.random.default_rng(5).normal(0.0, 1.0, size=(20000, 3))
+    data[::1000, 2] = 200.0  # rare impact spikes, far beyond q99
+    plain, clipped = QuantileNormalizer.fit(data), QuantileNormalizer.fit(data, soft_clip=3.0)
+    y, yc = plain.normalize(data), clipped.normalize(data)
+    assert np.abs(y).max() > 50 and np.abs(yc).max() <= 3.0  # the spike stays the largest value, at most c
+    assert np.argmax(yc[:, 2]) == np.argmax(y[:, 2])
+    inside = np.abs(y) <= 1
+    assert np.abs(yc[inside] - y[inside]).max() < 0.04  # 3 tanh(1/3) = 0.965: [-1, 1] barely moves
+    assert np.all(np.diff(clipped.normalize(np.linspace(-20, 20, 1001)[:, None].repeat(3, 1)), axis=0) > 0)
+    np.testing.assert_allclose(clipped.denormalize(yc[inside.all(1)]), data[inside.all(1)], atol=1e-8)
+    again = QuantileNormalizer.from_state_dict(clipped.state_dict())
+    assert again.soft_clip == 3.0
+    np.testing.assert_allclose(again.normalize(data), yc)
+    assert "soft_clip" not in plain.state_dict()  # off: the state dict of the checkpoints before the option
+    assert QuantileNormalizer.from_state_dict(plain.state_dict()).soft_clip is None
+    with pytest.raises(ValueError, match="soft_clip must be > 0"):
+        QuantileNormalizer.fit(data, soft_clip=0.0)
+
+
 def test_quantile_normaliser_keeps_a_near_constant_channel_bounded():
     # an idle arm: actions 0 except rare 1e-6 corrections (q01 == q99 == 0)
     data = np.zeros((10000, 2))

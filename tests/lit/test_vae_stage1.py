@@ -342,6 +342,30 @@ def test_per_task_normalisation_gives_each_task_its_own_scale_through_stage1_and
         both.setup()
 
 
+def test_soft_clip_travels_from_stage1_into_the_encoder_and_stage2(tiny_dataset, tmp_path):
+    from fmvla.lit.vla_datamodule import VLADataModule
+
+    path, _ = tiny_dataset
+    loud = _louder_copy(path, tmp_path, gain=40.0)  # its contact peaks far beyond the pooled q99
+    cfg = compose_train_config(["+experiment=vae_stage1_cpu", *tiny_stage1_overrides(path),
+                                f"data.files=[{path},{loud}]", "data.soft_clip=2.0", "data.steps_per_epoch=2",
+                                "trainer.max_steps=2", "model.decode_frames=16"], tmp_path)
+    enc = load_history_encoder(run_training(cfg)["last_checkpoint"])
+    assert enc.pipeline["normalizer"]["soft_clip"] == 2.0
+    with h5py.File(loud, "r") as f:
+        raw = f["data/demo_0/wrench/right"][()]
+    frames = enc.process(raw)
+    linear = 2.0 * (enc.pipeline.process(raw) - enc.normalizer._centre()) / enc.normalizer._scale()
+    assert np.abs(linear).max() > 3.0 and np.abs(frames).max() < 2.0  # the peaks bounded, not cut off
+    np.testing.assert_allclose(frames, 2.0 * np.tanh(linear / 2.0))
+    memory = {"name": "fm_vae", "encoder": "vae", "long_history": "force",
+              "vae_checkpoint": str(tmp_path / "checkpoints" / "last.ckpt")}
+    stage2 = VLADataModule(memory=memory, obs="lowdim", cameras=[], files=[str(loud)], num_workers=0,
+                           prepad_max_frames=0)
+    stage2.setup()
+    assert stage2.normalizers["wrench"].soft_clip == 2.0  # Stage 2 and the online policy normalise the same way
+
+
 def test_last_checkpoint_is_the_latest_step_even_when_the_best_is_older(tiny_dataset, tmp_path):
     """A run resumed from last.ckpt continues where it stopped, not from its best validation (Lightning 2.6
     alone rewrites last.ckpt only with a new best). With lr 0 every validation ties, so the first stays the best."""
