@@ -1,0 +1,8 @@
+- +experiment=paper/pi05
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- ckpt_path=outputs/cells/cups/pi05_seed0/checkpoints/last.ckpt
