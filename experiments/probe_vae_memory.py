@@ -17,6 +17,11 @@ Baselines, same probe and folds:
 It also scores whether the decoder draws the contacts (fmvla.lit.recon_metrics): the share of the
 frames around each event that the reconstruction of the whole held-out episode explains.
 
+`--split train` probes the VAE's training episodes instead: Stage 1 never sees the counts, so the probe stays a
+test of what the latent holds, on 9x the episodes of wipe and cups, whose 15 held-out ones leave a 768-feature
+probe overfit (there the Force-VAE + length probe fell 11 points below the length alone; experiments/README.md,
+session 47).
+
   python experiments/probe_vae_memory.py --ckpt outputs/vae_stage1_cpu/<run>/checkpoints/last.ckpt
 """
 
@@ -225,7 +230,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--ckpt", required=True, help="Stage-1 checkpoint (train.py +experiment=vae_stage1*)")
     ap.add_argument("--files", nargs="*", help="datasets (default: the files the VAE was trained on)")
-    ap.add_argument("--split", default="valid", help="mask/<split> episodes to probe (default: held out)")
+    ap.add_argument("--split", default="valid", help="mask/<split> episodes to probe (default: held out; train: Stage 1's own, more of them)")
     ap.add_argument("--stride-s", type=float, default=0.5, help="seconds between cut points")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--folds", type=int, default=5, help="folds over episodes (sessions before 46: 2)")
