@@ -1,0 +1,7 @@
+- +experiment=paper/ta_vla
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
