@@ -17,10 +17,12 @@ Baselines, same probe and folds:
 It also scores whether the decoder draws the contacts (fmvla.lit.recon_metrics): the share of the
 frames around each event that the reconstruction of the whole held-out episode explains.
 
-`--split train` probes the VAE's training episodes instead: Stage 1 never sees the counts, so the probe stays a
-test of what the latent holds, on 9x the episodes of wipe and cups, whose 15 held-out ones leave a 768-feature
-probe overfit (there the Force-VAE + length probe fell 11 points below the length alone; experiments/README.md,
-session 47).
+Wipe and cups have 15 held-out episodes: cross-validated over them, a 768-feature probe overfits (the Force-VAE +
+length probe fell 11 points below the length alone; experiments/README.md, session 47). Stage 1 never sees the
+counts, so its training episodes can train the probe:
+  --fit-split train   one probe fitted on the training episodes, tested on the held-out ones (no test episode
+                      seen by the VAE or the probe); spread from bootstrap resamples of the test episodes
+  --split train       cross-validation over the training episodes (9x the episodes on wipe and cups)
 
   python experiments/probe_vae_memory.py --ckpt outputs/vae_stage1_cpu/<run>/checkpoints/last.ckpt
 """
@@ -162,16 +164,46 @@ def random_encoder_like(enc: FrozenHistoryEncoder, seed: int) -> FrozenHistoryEn
     return FrozenHistoryEncoder(ForceVAE(enc.vae.cfg), enc.pipeline, "random")
 
 
-def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, repeats: int = 10) -> dict:
-    enc = load_history_encoder(ckpt)
-    files = files or enc.pipeline["files"]
-    prefixes, labels, episodes, tasks = probe_samples(enc, files, split, stride_s)
+def held_out_predictions(x_fit, y_fit, x_test, classes: int) -> np.ndarray:
+    """Each test cut's predicted count from one probe fitted on every cut of the other split's episodes."""
+    return fit_logistic(x_fit, y_fit, classes)(x_test)
+
+
+def bootstrap_accuracies(correct: np.ndarray, episodes: np.ndarray, repeats: int, seed: int) -> list[float]:
+    """Accuracy over `repeats` resamples (with replacement) of the test episodes, seeds seed .. seed + repeats - 1:
+    the same draws for every feature set, so differences between them are paired."""
+    unique = np.unique(episodes)
+    cuts = {e: np.flatnonzero(episodes == e) for e in unique}
+    out = []
+    for r in range(repeats):
+        drawn = np.random.default_rng(seed + r).choice(unique, size=len(unique), replace=True)
+        out.append(float(correct[np.concatenate([cuts[e] for e in drawn])].mean()))
+    return out
+
+
+def features(enc: FrozenHistoryEncoder, prefixes, seed: int) -> dict[str, np.ndarray]:
     feats = {"force_vae": encode_all(enc, prefixes), "random_encoder": encode_all(random_encoder_like(enc, seed),
                                                                                 prefixes),
              "length": length_features(prefixes)}
     feats["force_vae+length"] = np.concatenate([feats["force_vae"], feats["length"]], axis=1)
-    results = {"checkpoint": str(ckpt), "split": split, "stride_s": stride_s, "folds": folds, "repeats": repeats,
-               "tasks": {}}
+    return feats
+
+
+def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, repeats: int = 10,
+        fit_split: str | None = None) -> dict:
+    """fit_split None: cross-validation over `split`'s episodes. fit_split given: one probe fitted on that split's
+    episodes, tested on `split`'s (no episode in both), its spread from bootstrap resamples of the test episodes."""
+    if fit_split == split:
+        raise ValueError(f"fit_split and split are both {split!r}: the probe would be tested on its training cuts")
+    enc = load_history_encoder(ckpt)
+    files = files or enc.pipeline["files"]
+    prefixes, labels, episodes, tasks = probe_samples(enc, files, split, stride_s)
+    feats = features(enc, prefixes, seed)
+    if fit_split is not None:
+        fit_prefixes, fit_labels, fit_episodes, fit_tasks = probe_samples(enc, files, fit_split, stride_s)
+        fit_feats = features(enc, fit_prefixes, seed)
+    results = {"checkpoint": str(ckpt), "split": split, "fit_split": fit_split, "stride_s": stride_s,
+               "folds": folds, "repeats": repeats, "tasks": {}}
     drawn = contact_scores(enc, files, split)
     for task in sorted(set(tasks)):
         sel = tasks == task
@@ -180,11 +212,22 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, r
                "majority": float(np.bincount(y).max() / len(y)), "contacts_drawn": drawn.get(task, float("nan"))}
         row["per_count"], row["per_repeat"] = {}, {}
         for name, x in feats.items():
-            # the same episode splits for every feature set (seed + r), so the differences below are paired
-            predicted = [cross_validated_predictions(x[sel], y, ep, folds, seed + r) for r in range(repeats)]
-            row["per_repeat"][name] = [float((p == y).mean()) for p in predicted]
-            row[name] = float(np.mean(row["per_repeat"][name]))
-            row["per_count"][name] = accuracy_per_count(np.concatenate(predicted), np.tile(y, repeats))
+            if fit_split is None:
+                # the same episode splits for every feature set (seed + r), so the differences below are paired
+                predicted = [cross_validated_predictions(x[sel], y, ep, folds, seed + r) for r in range(repeats)]
+                row["per_repeat"][name] = [float((p == y).mean()) for p in predicted]
+                row["per_count"][name] = accuracy_per_count(np.concatenate(predicted), np.tile(y, repeats))
+                row[name] = float(np.mean(row["per_repeat"][name]))
+            else:
+                fit_sel = fit_tasks == task
+                if not fit_sel.any():
+                    raise ValueError(f"no {fit_split!r} episodes of task {task!r} in {files} to fit the probe on")
+                row["fit_episodes"] = int(len(np.unique(fit_episodes[fit_sel])))
+                classes = int(max(y.max(), fit_labels[fit_sel].max())) + 1
+                predicted = held_out_predictions(fit_feats[name][fit_sel], fit_labels[fit_sel], x[sel], classes)
+                row["per_repeat"][name] = bootstrap_accuracies(predicted == y, ep, repeats, seed)
+                row["per_count"][name] = accuracy_per_count(predicted, y)
+                row[name] = float((predicted == y).mean())
         row["vs_length"] = {name: paired_difference(row["per_repeat"][name], row["per_repeat"]["length"])
                             for name in ("force_vae", "force_vae+length", "random_encoder")}
         # what training added: an untrained encoder of the same architecture also beats the length on some tasks
@@ -201,9 +244,15 @@ def paired_difference(a, b) -> dict:
 
 
 def format_table(results: dict) -> str:
-    lines = [f"{results.get('folds', 2)}-fold probe over episodes, mean of {results.get('repeats', 1)} splits; "
-             "Force-VAE - length (- random encoder): paired differences over the same splits (mean +- sd, "
-             "splits ahead)", "",
+    if results.get("fit_split"):
+        head = (f"probe fitted on the {results['fit_split']} episodes, tested on the {results['split']} ones; "
+                "Force-VAE - length (- random encoder): paired differences over "
+                f"{results['repeats']} bootstrap resamples of the test episodes (mean +- sd, resamples ahead)")
+    else:
+        head = (f"{results.get('folds', 2)}-fold probe over episodes, mean of {results.get('repeats', 1)} splits; "
+                "Force-VAE - length (- random encoder): paired differences over the same splits (mean +- sd, "
+                "splits ahead)")
+    lines = [head, "",
              "| task | episodes | cuts | Force-VAE probe | history length | Force-VAE + length | random encoder "
              "| majority | contacts drawn | Force-VAE - length | Force-VAE - random |", "| --- |" + " --- |" * 10]
 
@@ -236,10 +285,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--folds", type=int, default=5, help="folds over episodes (sessions before 46: 2)")
     ap.add_argument("--repeats", type=int, default=10,
                     help="episode splits averaged, seeds seed .. seed + repeats - 1 (sessions before 46: 1)")
+    ap.add_argument("--fit-split", help="fit the probe on these episodes (e.g. train) and test it on --split's: "
+                                       "no cross-validation; --repeats bootstrap resamples of the test episodes")
     ap.add_argument("--out", help="also write the results JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(torch.get_num_threads(), 1))
-    results = run(args.ckpt, args.files, args.split, args.stride_s, args.seed, args.folds, args.repeats)
+    results = run(args.ckpt, args.files, args.split, args.stride_s, args.seed, args.folds, args.repeats,
+                  args.fit_split)
     print(format_table(results))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+import pytest
 
 from fmvla.paths import REPO_ROOT
 
@@ -51,3 +52,28 @@ def test_probe_reads_a_state_vae_from_its_joint_state_stream(tiny_vae_checkpoint
     row = results["tasks"]["buttons"]
     assert row["samples"] == force["tasks"]["buttons"]["samples"]  # the same cuts of the same episodes
     assert 0.0 <= row["force_vae"] <= 1.0 and 0.0 <= row["length"] <= 1.0
+
+
+def test_probe_fitted_on_one_split_is_tested_on_the_other(tiny_vae_checkpoints, tiny_dataset):
+    """--fit-split: one probe fitted on the training episodes, scored on the held-out ones, paired bootstraps."""
+    path = str(tiny_dataset[0])
+    results = probe_vae_memory.run(tiny_vae_checkpoints["force"], files=[path], split="valid", stride_s=1.0,
+                                   repeats=4, fit_split="train")
+    enc = probe_vae_memory.load_history_encoder(tiny_vae_checkpoints["force"])
+    _, test_labels, test_episodes, _ = probe_vae_memory.probe_samples(enc, [path], "valid", 1.0)
+    _, _, fit_episodes, _ = probe_vae_memory.probe_samples(enc, [path], "train", 1.0)
+    assert not set(test_episodes) & set(fit_episodes)
+    row = results["tasks"]["buttons"]
+    assert row["samples"] == len(test_labels) and row["fit_episodes"] == len(set(fit_episodes))
+    for name in ("force_vae", "length", "force_vae+length", "random_encoder"):
+        per_count = row["per_count"][name]  # the single probe's accuracy, split by count, weights its cuts
+        weighted = sum(per_count[c] * (test_labels == c).sum() for c in per_count) / len(test_labels)
+        assert abs(weighted - row[name]) < 1e-9
+        assert len(row["per_repeat"][name]) == 4 and all(0.0 <= a <= 1.0 for a in row["per_repeat"][name])
+    assert row["vs_length"]["force_vae"]["repeats"] == 4
+    assert "probe fitted on the train episodes, tested on the valid ones" in probe_vae_memory.format_table(results)
+    correct = np.array([True, False, True, True])  # episode a: 2 of 2 right, b: 1 of 2
+    accs = probe_vae_memory.bootstrap_accuracies(correct, np.array(["a", "a", "b", "b"]), 50, 0)
+    assert set(np.round(accs, 6)) <= {1.0, 0.75, 0.5} and len(set(accs)) > 1
+    with pytest.raises(ValueError, match="both 'valid'"):
+        probe_vae_memory.run(tiny_vae_checkpoints["force"], files=[path], split="valid", fit_split="valid")
