@@ -1,0 +1,7 @@
+- +experiment=diagnostic/event_oracle
+- task=cups
+- +preset=sim_cups
+- seed=1
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
