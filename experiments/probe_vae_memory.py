@@ -164,11 +164,6 @@ def random_encoder_like(enc: FrozenHistoryEncoder, seed: int) -> FrozenHistoryEn
     return FrozenHistoryEncoder(ForceVAE(enc.vae.cfg), enc.pipeline, "random")
 
 
-def held_out_predictions(x_fit, y_fit, x_test, classes: int) -> np.ndarray:
-    """Each test cut's predicted count from one probe fitted on every cut of the other split's episodes."""
-    return fit_logistic(x_fit, y_fit, classes)(x_test)
-
-
 def bootstrap_accuracies(correct: np.ndarray, episodes: np.ndarray, repeats: int, seed: int) -> list[float]:
     """Accuracy over `repeats` resamples (with replacement) of the test episodes, seeds seed .. seed + repeats - 1:
     the same draws for every feature set, so differences between them are paired."""
@@ -211,6 +206,12 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, r
         row = {"samples": int(sel.sum()), "episodes": int(len(np.unique(ep))),
                "majority": float(np.bincount(y).max() / len(y)), "contacts_drawn": drawn.get(task, float("nan"))}
         row["per_count"], row["per_repeat"] = {}, {}
+        if fit_split is not None:
+            fit_sel = fit_tasks == task
+            if not fit_sel.any():
+                raise ValueError(f"no {fit_split!r} episodes of task {task!r} in {files} to fit the probe on")
+            row["fit_episodes"] = int(len(np.unique(fit_episodes[fit_sel])))
+            classes = int(max(y.max(), fit_labels[fit_sel].max())) + 1
         for name, x in feats.items():
             if fit_split is None:
                 # the same episode splits for every feature set (seed + r), so the differences below are paired
@@ -218,13 +219,8 @@ def run(ckpt, files=None, split="valid", stride_s=0.5, seed=0, folds: int = 5, r
                 row["per_repeat"][name] = [float((p == y).mean()) for p in predicted]
                 row["per_count"][name] = accuracy_per_count(np.concatenate(predicted), np.tile(y, repeats))
                 row[name] = float(np.mean(row["per_repeat"][name]))
-            else:
-                fit_sel = fit_tasks == task
-                if not fit_sel.any():
-                    raise ValueError(f"no {fit_split!r} episodes of task {task!r} in {files} to fit the probe on")
-                row["fit_episodes"] = int(len(np.unique(fit_episodes[fit_sel])))
-                classes = int(max(y.max(), fit_labels[fit_sel].max())) + 1
-                predicted = held_out_predictions(fit_feats[name][fit_sel], fit_labels[fit_sel], x[sel], classes)
+            else:  # one probe fitted on every cut of the other split's episodes
+                predicted = fit_logistic(fit_feats[name][fit_sel], fit_labels[fit_sel], classes)(x[sel])
                 row["per_repeat"][name] = bootstrap_accuracies(predicted == y, ep, repeats, seed)
                 row["per_count"][name] = accuracy_per_count(predicted, y)
                 row[name] = float((predicted == y).mean())
