@@ -107,13 +107,14 @@ def test_tables_from_the_real_sweep_job_folders(sweep):
     tables = sweep["tmp"] / "tables"
     _metrics(ok, "fm_vla", None, 13)  # no "task": read from the job's .hydra/config.yaml (task.name: buttons)
     _metrics(bad, "pi05", "cups", 13)
-    dup = sweep["dir"] / "older" / "pi05_cups"  # a second (row, task) job, older: warned about and ignored
+    dup = sweep["dir"] / "older" / "pi05_cups"  # a second (row, task) job of the same seed, older: warned, ignored
     _metrics(dup, "pi05", "cups", 1)
+    shutil.copytree(bad / ".hydra", dup / ".hydra")
     os.utime(dup / "eval" / "metrics.json", (time.time() - 100, time.time() - 100))
     _metrics(sweep["dir"] / "k16", "fm_vla", "wipe", 11, num_memory_tokens=16)  # token ablation: not in Table 1
     _metrics(sweep["dir"] / "k8", "fm_vla", "wipe", 14, num_memory_tokens=8)
 
-    with pytest.warns(UserWarning, match="Table 1 cell .*pi05.*cups.*2 jobs"):
+    with pytest.warns(UserWarning, match="Table 1 cell .*pi05.*cups.*seed .*2 jobs"):
         report = table.write_tables(sweep["dir"], tables)
     assert report["jobs"] == 5
     md = (tables / "table1.md").read_text()
@@ -131,7 +132,7 @@ def test_tables_from_the_real_sweep_job_folders(sweep):
     assert "$\\pi_{0.5}$ (no history) & 72.2 (13/18) & -- & -- & 72.2$^*$ \\\\" in tex
     rows = list(csv.reader((tables / "table1.csv").read_text().splitlines()))
     assert rows[0][:5] == ["row", "method", "cups_success_rate", "cups_successes", "cups_trials"]
-    assert rows[1][:5] == ["pi05", "π0.5 (no history)", "72.2222", "13", "18"] and rows[1][5] == str(bad)
+    assert rows[1][:5] == ["pi05", "π0.5 (no history)", "72.2222", "13", "18"] and rows[1][6] == str(bad)
 
     ablation = (tables / "token_ablation.md").read_text()
     assert "| 8 | 77.8 | 14/18 |" in ablation and "| 16 | 61.1 | 11/18 |" in ablation and "| 4 | – | – |" in ablation
@@ -273,6 +274,40 @@ def test_evaluations_named_by_their_metrics_file_and_the_oracle_diagnostic_row(t
         table.write_tables(run / "eval36_unstick" / "metrics.json")
     with pytest.raises(SystemExit):
         table.main([str(run / ".hydra" / "config.yaml"), "--out", str(out)])  # neither a folder nor a .json
+
+
+def _seeded(job_dir: Path, row, task, seed, successes, trials=36, steps=None) -> None:
+    _metrics(job_dir, row, task, successes, trials=trials)
+    (job_dir / ".hydra").mkdir(exist_ok=True)
+    (job_dir / ".hydra" / "config.yaml").write_text(f"row: {row}\nseed: {seed}\ntask: {{name: {task}}}\n")
+    if steps is not None:
+        (job_dir / "metrics.json").write_text(json.dumps({"global_step": steps, "train_seconds": 3600.0}))
+
+
+def test_a_cell_pools_its_seeds_and_keeps_the_newest_job_of_each_seed(tmp_path):
+    _seeded(tmp_path / "oracle_seed0", "event_oracle", "cups", 0, 30, steps=48000)
+    _seeded(tmp_path / "oracle_seed1", "event_oracle", "cups", 1, 33, steps=51000)
+    _seeded(tmp_path / "pi05_seed0", "pi05", "cups", 0, 20)
+    _seeded(tmp_path / "pi05_seed1_first", "pi05", "cups", 1, 1)
+    os.utime(tmp_path / "pi05_seed1_first" / "eval" / "metrics.json", (1e9, 1e9))  # older: the rerun replaces it
+    _seeded(tmp_path / "pi05_seed1_rerun", "pi05", "cups", 1, 7)
+    with pytest.warns(UserWarning, match=r"seed 1: 2 jobs, taking the newest .*pi05_seed1_rerun"):
+        cells = table.table1_cells(table.scan(tmp_path))
+    oracle, pi05 = cells[("event_oracle", "cups")], cells[("pi05", "cups")]
+    assert (oracle.successes, oracle.trials, oracle.seeds) == (63, 72, [0, 1])
+    assert (pi05.successes, pi05.trials, [j.job_dir.name for j in pi05.jobs]) == (27, 72, ["pi05_seed0", "pi05_seed1_rerun"])
+    out = tmp_path / "table"
+    with pytest.warns(UserWarning):
+        table.write_tables(tmp_path, out)
+    assert "| True-progress oracle (diagnostic) | 87.5 (63/72) |" in (out / "table1.md").read_text()
+    assert "| π0.5 (no history) | 37.5 (27/72) |" in (out / "table1.md").read_text()
+    assert "| True-progress oracle (diagnostic) | 48000 / 51000 | 60.0 / 60.0 |" in (out / "table1_budget.md").read_text()
+    p = table.fisher_one_sided(63, 72, 27, 72)  # the pooled cells are what the significance compares
+    assert f"87.5 [77.9, 93.3] | {p:.3g} |" in (out / "table1_significance.md").read_text()
+    rows = {r["row"]: r for r in csv.DictReader(io.StringIO((out / "table1.csv").read_text()))}
+    assert (rows["event_oracle"]["cups_successes"], rows["event_oracle"]["cups_trials"]) == ("63", "72")
+    assert rows["event_oracle"]["cups_seeds"] == "0;1"
+    assert rows["pi05"]["cups_job"] == f"{tmp_path / 'pi05_seed0'};{tmp_path / 'pi05_seed1_rerun'}"
 
 
 def test_a_column_of_ties_bolds_nothing(tmp_path):

@@ -13,8 +13,9 @@ for VAE memories, "num_memory_tokens" (K). What is read, in order:
   task  metrics "task", else the job config's `task.name`
   K     metrics "num_memory_tokens", else a top-level `vae_k` in the job config (e.g. `+vae_k=16` beside
         `memory.vae_checkpoint=...`), else unknown
-Table 1 takes each (row, task) from one job: the newest eval/metrics.json, with a warning when several
-exist. VAE rows (fm_vla, force_only) with a K other than the paper's 8 are token-ablation jobs and stay
+  seed  the job config's `seed`, else unknown
+Table 1 pools each (row, task) over its seeds: one job per seed (the newest eval/metrics.json of that seed,
+with a warning when a seed has several), successes and trials summed. VAE rows (fm_vla, force_only) with a K other than the paper's 8 are token-ablation jobs and stay
 out of Table 1; the ablation plots fm_vla on wipe against K. Written into --out (default SWEEP_DIR):
 table1.{md,csv,tex}, table1_significance.md (95% intervals, Fisher p vs pi0.5), table1_budget.md (each
 cell's training steps and minutes, from the job's metrics.json), token_ablation.{png,md,csv}
@@ -88,10 +89,38 @@ class JobResult:
     mtime: float
     steps: int | None = None  # the training's global_step and seconds (the job's metrics.json), when recorded
     train_seconds: float | None = None
+    seed: int | None = None
 
     @property
     def rate(self) -> float | None:
         return 100.0 * self.successes / self.trials if self.trials > 0 else None
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One table cell: the jobs of one (row, task) (or ablation K), one per seed, in seed order, pooled:
+    successes and trials summed, so two 36-trial seeds make one 72-trial cell."""
+    jobs: tuple[JobResult, ...]
+
+    @property
+    def successes(self) -> int:
+        return sum(j.successes for j in self.jobs)
+
+    @property
+    def trials(self) -> int:
+        return sum(j.trials for j in self.jobs)
+
+    @property
+    def rate(self) -> float | None:
+        return 100.0 * self.successes / self.trials if self.trials > 0 else None
+
+    @property
+    def seeds(self) -> list[int | None]:
+        return [j.seed for j in self.jobs]
+
+    @property
+    def job_dirs(self) -> str:
+        return ";".join(str(j.job_dir) for j in self.jobs)
 
 
 # ---------------------------------------------------------------------------------------------- scanning
@@ -122,9 +151,7 @@ def load_job(metrics_path: Path) -> JobResult:
     m = json.loads(metrics_path.read_text())
     if not isinstance(m, dict) or "trials" not in m or "successes" not in m:
         raise ValueError(f"{metrics_path}: expected a JSON object with 'trials' and 'successes'")
-    cfg = None
-    if m.get("row") is None or m.get("task") is None or m.get("num_memory_tokens") is None:
-        cfg = _job_config(job_dir)
+    cfg = _job_config(job_dir)
     row = m.get("row") if m.get("row") is not None else _select(cfg, "row")
     task = m.get("task") if m.get("task") is not None else _select(cfg, "task.name")
     k = _optional_int(m.get("num_memory_tokens"))
@@ -135,7 +162,8 @@ def load_job(metrics_path: Path) -> JobResult:
     steps, seconds = _training_budget(job_dir)
     return JobResult(job_dir=job_dir, row=row, task=None if task is None else str(task),
                      trials=int(m["trials"]), successes=int(m["successes"]), k=k,
-                     mtime=metrics_path.stat().st_mtime, steps=steps, train_seconds=seconds)
+                     mtime=metrics_path.stat().st_mtime, steps=steps, train_seconds=seconds,
+                     seed=_optional_int(_select(cfg, "seed")))
 
 
 def _training_budget(job_dir: Path) -> tuple[int | None, float | None]:
@@ -173,20 +201,24 @@ def scan(sweep_dirs) -> list[JobResult]:
     return results
 
 
-def newest_per_key(results, key, what: str) -> dict:
-    """{key(r): the newest r}; a key with several jobs warns and names them all."""
+def pool_seeds(results, key, what: str) -> dict:
+    """{key(r): Cell of its jobs, one per seed}. Several jobs of one key and seed (re-evaluations, reruns)
+    keep the newest, with a warning naming the others; jobs of unknown seed count as one seed."""
     groups: dict = {}
     for r in results:
-        groups.setdefault(key(r), []).append(r)
-    chosen = {}
-    for k, rs in groups.items():
-        rs = sorted(rs, key=lambda r: r.mtime)
-        chosen[k] = rs[-1]
-        if len(rs) > 1:
-            others = ", ".join(str(r.job_dir) for r in rs[:-1])
-            warnings.warn(f"{what} {k}: {len(rs)} jobs, taking the newest {rs[-1].job_dir} (ignoring {others})",
-                          stacklevel=2)
-    return chosen
+        groups.setdefault(key(r), {}).setdefault(r.seed, []).append(r)
+    cells = {}
+    for k, by_seed in groups.items():
+        chosen = []
+        for seed, rs in by_seed.items():
+            rs = sorted(rs, key=lambda r: r.mtime)
+            chosen.append(rs[-1])
+            if len(rs) > 1:
+                others = ", ".join(str(r.job_dir) for r in rs[:-1])
+                warnings.warn(f"{what} {k}, seed {seed}: {len(rs)} jobs, taking the newest {rs[-1].job_dir} "
+                              f"(ignoring {others})", stacklevel=2)
+        cells[k] = Cell(tuple(sorted(chosen, key=lambda r: (r.seed is None, r.seed or 0))))
+    return cells
 
 
 # ---------------------------------------------------------------------------------------------- Table 1
@@ -197,8 +229,8 @@ def _in_table1(r: JobResult) -> bool:
     return r.row is not None and r.task is not None and not (r.row in VAE_ROWS and r.k not in (None, PAPER_K))
 
 
-def table1_cells(results) -> dict[tuple[str, str], JobResult]:
-    return newest_per_key([r for r in results if _in_table1(r)], lambda r: (r.row, r.task), "Table 1 cell")
+def table1_cells(results) -> dict[tuple[str, str], Cell]:
+    return pool_seeds([r for r in results if _in_table1(r)], lambda r: (r.row, r.task), "Table 1 cell")
 
 
 def _table_rows(cells) -> list[Row]:
@@ -223,7 +255,7 @@ def _round(v: float) -> float:
 
 
 def table1_data(cells) -> list[dict]:
-    """One dict per table row: {row: Row, cells: {task: JobResult|None}, average, average_tasks, best: set}."""
+    """One dict per table row: {row: Row, cells: {task: Cell|None}, average, average_tasks, best: set}."""
     rows = [{"row": row, "cells": {t: cells.get((row.id, t)) for t, _ in TASKS}} for row in _table_rows(cells)]
     for d in rows:
         d["average"], d["average_tasks"] = _average(cells, d["row"].id)
@@ -239,7 +271,7 @@ def table1_data(cells) -> list[dict]:
     return rows
 
 
-def format_cell(r: JobResult | None) -> str:
+def format_cell(r: Cell | None) -> str:
     if r is None or r.rate is None:
         return DASH
     return f"{r.rate:.1f} ({r.successes}/{r.trials})"
@@ -307,13 +339,15 @@ def table1_latex(data) -> str:
 def table1_csv(data) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["row", "method"] + [f"{t}_{x}" for t, _ in TASKS for x in ("success_rate", "successes", "trials", "job")]
-               + ["average", "average_tasks"])
+    fields = ("success_rate", "successes", "trials", "seeds", "job")
+    w.writerow(["row", "method"] + [f"{t}_{x}" for t, _ in TASKS for x in fields] + ["average", "average_tasks"])
     for d in data:
         cells = []
         for t, _ in TASKS:
             r = d["cells"][t]
-            cells += ["", "", "", ""] if r is None else [_csv_rate(r.rate), r.successes, r.trials, str(r.job_dir)]
+            cells += [""] * len(fields) if r is None else [
+                _csv_rate(r.rate), r.successes, r.trials, ";".join("" if s is None else str(s) for s in r.seeds),
+                r.job_dirs]
         w.writerow([d["row"].id, d["row"].label, *cells, _csv_rate(d["average"]), d["average_tasks"]])
     return buf.getvalue()
 
@@ -335,14 +369,19 @@ def _pairs_per_task_markdown(data, heading: str, texts_for, footer: list[str]) -
 
 def table1_budget_markdown(data) -> str:
     """Each Table-1 cell's training budget: steps and minutes (table1_budget.md), where the job recorded them."""
+    def per_seed(values) -> str:
+        return DASH if all(v is None for v in values) else " / ".join(DASH if v is None else v for v in values)
+
     def texts(d, t):
         r = d["cells"][t]
-        return (DASH if r is None or r.steps is None else str(r.steps),
-                DASH if r is None or r.train_seconds is None else f"{r.train_seconds / 60:.1f}")
+        if r is None:
+            return DASH, DASH
+        return (per_seed([None if j.steps is None else str(j.steps) for j in r.jobs]),
+                per_seed([None if j.train_seconds is None else f"{j.train_seconds / 60:.1f}" for j in r.jobs]))
 
     return _pairs_per_task_markdown(data, "steps | min", texts, [
         "steps: the training's global_step; min: its fitting time (Lightning's Timer, resumed legs included), "
-        "not counting the evaluation."])
+        "not counting the evaluation; one value per seed of a pooled cell, in seed order."])
 
 
 def table1_significance_markdown(data) -> str:
@@ -377,7 +416,7 @@ def token_ablation(sweep_dirs, out: str | Path | None = None, *, results=None, r
     tagged = [r for r in results if r.row == row and r.task == task and r.k is not None]
     if not tagged:
         return []
-    chosen = newest_per_key(tagged, lambda r: r.k, f"token ablation ({row}, {task}) K =")
+    chosen = pool_seeds(tagged, lambda r: r.k, f"token ablation ({row}, {task}) K =")
     points = [_ablation_point(k, chosen.get(k)) for k in sorted(set(ks) | set(chosen))]
     out = Path(out if out is not None else _as_dirs(sweep_dirs)[0])
     out.mkdir(parents=True, exist_ok=True)
@@ -387,10 +426,10 @@ def token_ablation(sweep_dirs, out: str | Path | None = None, *, results=None, r
     return points
 
 
-def _ablation_point(k: int, r: JobResult | None) -> dict:
+def _ablation_point(k: int, r: Cell | None) -> dict:
     if r is None:
         return {"k": k, "trials": None, "successes": None, "success_rate": None, "job": None}
-    return {"k": k, "trials": r.trials, "successes": r.successes, "success_rate": r.rate, "job": str(r.job_dir)}
+    return {"k": k, "trials": r.trials, "successes": r.successes, "success_rate": r.rate, "job": r.job_dirs}
 
 
 def _ablation_markdown(points, row: str, task: str) -> str:
