@@ -23,6 +23,10 @@ num_workers: 2
 # N >= 1: a frozen VAE's latents computed once per demo and N pre-pad draws before training, not in every
 # step (fmvla/lit/latent_cache.py); 0: encoded in the step, a fresh pre-pad per read (the paper)
 memory_cache_draws: 0
+# G > 1 (memory=gru only): a training batch holds batch_size / G demos, G windows of each under one shared
+# pre-pad draw, so the GRU runs once per demo's history and reads each window's state at its own length
+# (fmvla/data/vla_dataset.py, HistoryGroupBatchSampler); 1: every window drawn on its own (the paper)
+items_per_history: 1
 # > 1: training windows from 1.5 s before to 3 s after a memory event (a click, a wipe round, a cup lift:
 # events/<name> in the data) are drawn this many times as often as the others (1: uniform, the paper)
 near_event_weight: 1.0

@@ -46,7 +46,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import Dataset, WeightedRandomSampler
+from torch.utils.data import Dataset, Sampler, WeightedRandomSampler
 
 from fmvla.data import store
 from fmvla.data.action_repr import (
@@ -642,16 +642,33 @@ class VLAWindowDataset(Dataset):
         return WeightedRandomSampler(self.sampling_weights(near_event), num_samples, replacement=True,
                                      generator=torch.Generator().manual_seed(seed))
 
-    def __getitem__(self, i: int) -> dict:
+    def history_group_batches(self, batch_size: int, items_per_history: int, num_batches: int, seed: int = 0,
+                              near_event: EventSampling | None = None) -> HistoryGroupBatchSampler:
+        """Training batches of `batch_size // items_per_history` groups, each `items_per_history` items of one
+        demo under one shared pre-pad draw, so each item's long history is a prefix of its group's longest."""
+        return HistoryGroupBatchSampler(self.sampling_weights(near_event), self._ends, batch_size,
+                                        items_per_history, num_batches, seed)
+
+    def __getitem__(self, i) -> dict:
+        if isinstance(i, tuple):  # (item, history group) from HistoryGroupBatchSampler
+            return self.item(*i)
         return self.item(i)
 
-    def item(self, i: int, without: frozenset = frozenset()) -> dict:
-        """Item i, leaving out the fields in `without` (a long history whose encoding is cached elsewhere)."""
+    def item(self, i: int, history_group: int | None = None, without: frozenset = frozenset()) -> dict:
+        """Item i, leaving out the fields in `without` (a long history whose encoding is cached elsewhere).
+        Items given the same `history_group` (training only) share one pre-pad draw and carry the group's id
+        as `history_group`: items of one demo then hold prefixes of one history."""
         d_idx, t = self.locate(i)
         demo = self.demos[d_idx]
         item = self._base(demo, t)
         item.update(self._obs(demo, t))
-        rng = self._rng(i)
+        if history_group is None:
+            rng = self._rng(i)
+        else:
+            if not self.train:
+                raise ValueError("history groups share a training pre-pad: this dataset is not a training one")
+            rng = self._group_rng(history_group)
+            item["history_group"] = torch.tensor(history_group)
         fields = self.cfg.fields - without
         if "state_window" in fields:
             item["state_window"] = self._state_window(demo, t)
@@ -682,6 +699,10 @@ class VLAWindowDataset(Dataset):
         # must not replay the same pre-pads. The draw counter varies repeated reads of one item.
         self._draws += 1
         return np.random.default_rng([self.seed, torch.initial_seed(), i, self._draws])
+
+    def _group_rng(self, group: int) -> np.random.Generator:
+        # the same for every item of a group, and apart from every item's own stream (_rng) by its spawn key
+        return np.random.default_rng(np.random.SeedSequence([self.seed, torch.initial_seed(), group], spawn_key=(1,)))
 
     def _base(self, d: _Demo, t: int) -> dict:
         idx, real = chunk_indices(t, self.cfg.action_horizon, d.T)
@@ -765,6 +786,41 @@ class VLAWindowDataset(Dataset):
         state = self.__dict__.copy()
         state["_handles"] = {}  # open HDF5 handles do not pickle (spawned workers)
         return state
+
+
+class HistoryGroupBatchSampler(Sampler):
+    """Batches of (item, history group) pairs: `batch_size // items_per_history` anchor items drawn by
+    `weights`, each with `items_per_history - 1` more items of the anchor's demo (drawn by the weights within
+    that demo). A group id is never reused, so every group gets its own pre-pad draw, epoch after epoch."""
+
+    def __init__(self, weights: torch.Tensor, demo_ends: np.ndarray, batch_size: int, items_per_history: int,
+                 num_batches: int, seed: int = 0):
+        if items_per_history < 1 or batch_size % items_per_history:
+            raise ValueError(f"data.items_per_history={items_per_history} must be >= 1 and divide "
+                             f"data.batch_size={batch_size}")
+        self.weights, self.ends = weights.double(), np.asarray(demo_ends)
+        self.batch_size, self.per_history, self.num_batches = int(batch_size), int(items_per_history), int(num_batches)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.next_group = 0
+
+    def __len__(self) -> int:
+        return self.num_batches
+
+    def __iter__(self):
+        for _ in range(self.num_batches):
+            anchors = torch.multinomial(self.weights, self.batch_size // self.per_history, replacement=True,
+                                        generator=self.generator).tolist()
+            batch = []
+            for anchor in anchors:
+                d = int(np.searchsorted(self.ends, anchor, side="right"))
+                start, end = (int(self.ends[d - 1]) if d else 0), int(self.ends[d])
+                others = []
+                if self.per_history > 1:
+                    others = (torch.multinomial(self.weights[start:end], self.per_history - 1, replacement=True,
+                                                generator=self.generator) + start).tolist()
+                batch += [(i, self.next_group) for i in [anchor, *others]]
+                self.next_group += 1
+            yield batch
 
 
 # ----------------------------------------------------------------------------- collate

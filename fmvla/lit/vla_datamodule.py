@@ -33,7 +33,7 @@ from fmvla.lit.history_datamodule import dataset_files
 from fmvla.lit.latent_cache import CachedLatentDataset
 from fmvla.modules.history_encoder import load_history_encoder
 from fmvla.policy.config import MemoryConfig
-from fmvla.policy.memories import memory_kind
+from fmvla.policy.memories import kind_class, memory_kind, registered
 from fmvla.tasks.registry import env_setting_differences
 from fmvla.utils import dataclass_from_dict
 
@@ -103,6 +103,7 @@ class VLADataModule(L.LightningDataModule):
                  lowdim_rotation: str = "quat",
                  rot6d_scale: str = "unit", task: str | None = None,
                  action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
+                 items_per_history: int = 1,
                  near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0), task_env=None):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
@@ -134,6 +135,15 @@ class VLADataModule(L.LightningDataModule):
             raise ValueError(f"data.memory_cache_draws={self.memory_cache_draws}: only a frozen VAE's latents can be "
                              f"cached (memory=fm_vae, force_only, state_only); memory {self.memory.name} has "
                              f"encoder={self.memory.encoder}, which trains with the policy: set it to 0")
+        self.items_per_history = int(items_per_history)
+        if self.items_per_history < 1 or self.batch_size % self.items_per_history:
+            raise ValueError(f"data.items_per_history={items_per_history} must be >= 1 and divide "
+                             f"data.batch_size={self.batch_size}")
+        if self.items_per_history > 1 and not (kind is not None and kind.shares_history_prefixes):
+            sharing = [name for name in registered() if kind_class(name).shares_history_prefixes]
+            raise ValueError(f"data.items_per_history={self.items_per_history}: memory {self.memory.name} "
+                             f"(encoder={self.memory.encoder}) reads each item's history on its own; only the "
+                             f"encoders {sharing} serve prefixes of one history with one pass: set it to 1")
         self.normalizers: dict[str, QuantileNormalizer] | None = None
         self.train_set = self.valid_set = None
 
@@ -200,6 +210,11 @@ class VLADataModule(L.LightningDataModule):
         return {"data_meta": self.data_meta()}
 
     def train_dataloader(self) -> DataLoader:
+        if self.items_per_history > 1:
+            batches = self.train_set.history_group_batches(self.batch_size, self.items_per_history,
+                                                           self.steps_per_epoch, self.seed, self.near_event)
+            return DataLoader(self.train_set, batch_sampler=batches, collate_fn=vla_collate,
+                              num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
         sampler = self.train_set.sampler(self.steps_per_epoch * self.batch_size, self.seed, self.near_event)
         return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler, collate_fn=vla_collate,
                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)

@@ -31,22 +31,48 @@ class GRUHistoryEncoder(nn.Module):
         self.gru = nn.GRU(in_dim, hidden, num_layers=1, batch_first=True)
         self.out_dim = hidden
 
-    def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
+    def forward(self, frames: Tensor, mask: Tensor, groups: Tensor | None = None) -> Tensor:
         # Each item's summary is its hidden state at its last valid frame (right padding comes after it).
-        # The items run longest first, in segments between their distinct lengths; an item leaves the batch
-        # once its frames end, so the recurrence costs the sum of the lengths, not batch x longest (the
-        # same function and gradients; on CPU pack_padded_sequence's backward is ~20x slower).
+        # The sequences run longest first, in segments between the items' distinct lengths; a sequence leaves
+        # the batch once its frames end, so the recurrence costs the sum of the lengths, not batch x longest
+        # (the same function and gradients; on CPU pack_padded_sequence's backward is ~20x slower).
+        # `groups` (B,): items with one id hold prefixes of one history (data.items_per_history), so one
+        # pass over the group's longest serves them all, each reading the hidden state at its own length.
         lengths = mask.sum(dim=1).clamp_min(1)  # an empty history reads its first (padding) frame
-        order = torch.argsort(lengths, descending=True, stable=True)
-        x, ends = frames[order], lengths[order].tolist()
-        finished, hidden, start, active = [], None, 0, len(ends)
-        for end in sorted(set(ends)):
+        if groups is None:
+            sequence_of_item = torch.arange(len(lengths), device=lengths.device)
+        else:
+            _, sequence_of_item = torch.unique(groups, return_inverse=True)
+        longest = torch.zeros(int(sequence_of_item.max()) + 1, dtype=lengths.dtype, device=lengths.device)
+        longest = longest.scatter_reduce(0, sequence_of_item, lengths, reduce="amax")
+        # each sequence's frames are those of its longest item (the first one, when several tie)
+        is_longest = lengths == longest[sequence_of_item]
+        source = torch.full_like(longest, len(lengths)).scatter_reduce(
+            0, sequence_of_item[is_longest], torch.nonzero(is_longest)[:, 0], reduce="amin")
+        if groups is not None:
+            self._check_prefixes(frames, lengths, sequence_of_item, source)
+        order = torch.argsort(longest, descending=True, stable=True)
+        x, ends = frames[source[order]], longest[order].tolist()
+        position = torch.argsort(order)[sequence_of_item]  # each item's sequence's row in x
+        item_lengths = lengths.tolist()
+        read_items, reads, hidden, start, active = [], [], None, 0, len(ends)
+        for end in sorted(set(item_lengths)):
             _, hidden = self.gru(x[:active, start:end], hidden)
+            here = [i for i, n in enumerate(item_lengths) if n == end]  # the items whose frames end here
+            read_items += here
+            reads.append(hidden[0, position[here]])
             still = sum(n > end for n in ends)
-            finished.append(hidden[0, still:active])  # the items whose frames end here
             hidden, start, active = hidden[:, :still].contiguous(), end, still
-        summary = torch.cat(finished[::-1])  # longest first, as `order`
-        return summary[torch.argsort(order)][:, None]
+        summary = torch.cat(reads)
+        return summary[torch.argsort(torch.tensor(read_items, device=summary.device))][:, None]
+
+    @staticmethod
+    def _check_prefixes(frames: Tensor, lengths: Tensor, sequence_of_item: Tensor, source: Tensor) -> None:
+        valid = torch.arange(frames.shape[1], device=frames.device)[None] < lengths[:, None]
+        shared = frames[source[sequence_of_item]]
+        if not torch.equal(torch.where(valid[..., None], frames, 0), torch.where(valid[..., None], shared, 0)):
+            raise ValueError("GRU memory: items of one history group must hold prefixes of one history "
+                             "(history_group in the batch, data.items_per_history)")
 
     def streaming(self) -> StreamingGRU:
         return StreamingGRU(self)

@@ -52,6 +52,33 @@ def test_gru_summary_and_its_gradients_equal_one_pass_over_the_padded_batch():
     assert grads[0][4, 0].abs().sum() > 0  # the empty history's summary is its first frame's
 
 
+def test_history_groups_give_each_item_its_own_summary_and_gradients_from_one_pass_per_group():
+    """Items of one history group hold prefixes of one history (data.items_per_history): the group's single
+    pass gives every item what it gets alone, gradients included; groups of one, ties and any order."""
+    torch.manual_seed(0)
+    enc = GRUHistoryEncoder(6, 16).double()
+    histories = torch.randn(3, 25, 6, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    groups = torch.tensor([7, 3, 7, 5, 3, 7, 3])  # ids need not be contiguous
+    lengths = [12, 25, 25, 9, 4, 3, 25]
+    source = {7: 0, 3: 1, 5: 2}
+    x = torch.stack([histories[source[int(g)]] for g in groups]).clone()
+    mask = torch.arange(25)[None] < torch.tensor(lengths)[:, None]
+    x[~mask] = 50.0  # what lies after an item's length is padding
+    x.requires_grad_(True)
+    weights = torch.randn(len(lengths), 1, 16, dtype=torch.float64)
+    alone = enc(x, mask)
+    want = torch.autograd.grad((alone * weights).sum(), [*enc.parameters()])
+    grouped = enc(x, mask, groups)
+    torch.testing.assert_close(grouped, alone, atol=1e-12, rtol=0)
+    got = torch.autograd.grad((grouped * weights).sum(), [*enc.parameters()])
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, atol=1e-12, rtol=0)
+    bad = x.detach().clone()
+    bad[2, 0] += 1.0  # not a prefix of its group's history any more
+    with pytest.raises(ValueError, match="prefixes of one history"):
+        enc(bad, mask, groups)
+
+
 def test_streaming_gru_equals_the_encoder_on_the_whole_history_after_every_chunk():
     torch.manual_seed(0)
     enc = GRUHistoryEncoder(6, 16).eval()

@@ -13,6 +13,8 @@ A kind declares everything the rest of fmvla needs to know about it, so nothing 
   uses_vae_checkpoint  whether it reads a frozen Stage-1 VAE (memory.vae_checkpoint): the data then takes
                        that VAE's normaliser and pre-pad, and the Stage-2 checkpoint carries its weights
   obs_keys             observation keys it needs beyond the robot's own (the oracle's simulator counts)
+  shares_history_prefixes  whether encode() serves items that hold prefixes of one history with one pass
+                       (the batch's `history_group`; data.items_per_history > 1 needs it)
 
 A kind is bound to the memory config that selected it (`memory_kind(cfg.memory)`). Register one with
 `@register` under the name `memory.encoder` uses; the kinds in this package register when it is imported,
@@ -86,6 +88,9 @@ class MemoryKind:
     name: ClassVar[str]
     histories: ClassVar[tuple[str, ...]] = ("force",)
     uses_vae_checkpoint: ClassVar[bool] = False
+    # whether encode() reads a batch's `history_group` ids (items holding prefixes of one history, one pass
+    # for them all): the kinds that data.items_per_history > 1 may be used with
+    shares_history_prefixes: ClassVar[bool] = False
     obs_keys: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, memory: MemoryConfig):
