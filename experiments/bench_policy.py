@@ -120,6 +120,7 @@ class Sizes:
     reencode_frames: int = int(60 * HISTORY_RATE)  # the naive variant's 60 s history
     prepad_max: int = 1000  # --drawn-histories: training's noise pre-pad, U{0..prepad_max} frames
     episode_frames: int = int(36 * HISTORY_RATE)  # --drawn-histories: a 36-s demo's whole history
+    items_per_history: int = 1  # --drawn-histories: items sharing one pre-pad and history (data.items_per_history)
     vae_net: dict = field(default_factory=lambda: dict(CPU_VAE_NET))
     memory: dict = field(default_factory=dict)
 
@@ -133,8 +134,15 @@ class Sizes:
         if not self.drawn_histories:
             return None
         g = torch.Generator().manual_seed(seed)
-        return (torch.randint(0, self.prepad_max + 1, (self.batch,), generator=g)
+        prepads = torch.randint(0, self.prepad_max + 1, (self.batch // self.items_per_history,), generator=g)
+        return (prepads.repeat_interleave(self.items_per_history)  # a group's items share their pre-pad
                 + torch.randint(1, self.episode_frames + 1, (self.batch,), generator=g))
+
+    def history_groups(self) -> torch.Tensor | None:
+        """Each item's history group (items holding prefixes of one history), None when each has its own."""
+        if not self.drawn_histories or self.items_per_history == 1:
+            return None
+        return torch.arange(self.batch // self.items_per_history).repeat_interleave(self.items_per_history)
 
 
 @dataclass
@@ -287,9 +295,11 @@ def build_base(cfg: PolicyConfig, backbone: BackboneConfig, device, dtype) -> VL
 
 # ---------------------------------------------------------------------------------------------- inputs
 def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int, device, dtype,
-               frames: int | None = None, seed: int = 0, lengths: torch.Tensor | None = None) -> dict:
+               frames: int | None = None, seed: int = 0, lengths: torch.Tensor | None = None,
+               groups: torch.Tensor | None = None) -> dict:
     """A synthetic batch with every key any variant reads (images (B, [F,] V, 3, H, W) for obs rgb); `lengths`
-    (B,): each item's valid history frames, right-padded to the longest (None: `history` frames, all valid)."""
+    (B,): each item's valid history frames, right-padded to the longest (None: `history` frames, all valid);
+    `groups` (B,): items of one group hold prefixes of one history (`history_group`, as HistoryGroupBatchSampler's)."""
     g = torch.Generator().manual_seed(seed)
     H, size = cfg.horizon, backbone.vision.image_size
 
@@ -316,6 +326,9 @@ def make_batch(B: int, cfg: PolicyConfig, backbone: BackboneConfig, history: int
         lengths = torch.full((B,), history) if lengths is None else lengths
         longest = int(lengths.max())
         batch[key] = rand(B, longest, channels)
+        if groups is not None:
+            batch[key] = batch[key][groups]  # one history per group: each item's frames are a prefix of it
+            batch["history_group"] = groups.to(device)
         batch[f"{key}_mask"] = (torch.arange(longest)[None] < lengths[:, None]).to(device)
     return batch
 
@@ -399,7 +412,7 @@ def train_step_fn(memory: str, obs: str, setup: Setup, compiled: bool = False):
     opt = adamw_with_warmup(params, lr=3e-4, weight_decay=1e-10, warmup_steps=0, fused=True)["optimizer"]  # as a sim run's
     frames = cfg.memory.visual_frames if cfg.memory.visual_frames > 1 else None
     batch = make_batch(sizes.batch, cfg, backbone, sizes.history_frames, device, torch.float32, frames,
-                       lengths=sizes.history_lengths())
+                       lengths=sizes.history_lengths(), groups=sizes.history_groups())
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -693,6 +706,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--drawn-histories", action="store_true",
                    help="train part: per-item history lengths as training draws them, right-padded (default: "
                         "every item 1100 valid frames)")
+    p.add_argument("--items-per-history", type=int, default=1, metavar="G",
+                   help="train part, with --drawn-histories: G items of a batch share one pre-pad and history "
+                        "(data.items_per_history; only the GRU reads it, the other rows see the lengths only)")
     p.add_argument("--compile", action="store_true",
                    help="train part: also time each row compiled (model.compile_training), in the same rounds")
     return p.parse_args(argv)
@@ -709,6 +725,11 @@ def main(argv=None) -> dict:
         raise SystemExit("--device cuda: no CUDA device visible to torch")
     sizes = Sizes.quick() if args.quick else Sizes()
     sizes.drawn_histories = args.drawn_histories
+    if args.items_per_history != 1 and not args.drawn_histories:
+        raise SystemExit("--items-per-history: needs --drawn-histories (groups share a drawn pre-pad)")
+    if args.items_per_history < 1 or sizes.batch % args.items_per_history:
+        raise SystemExit(f"--items-per-history {args.items_per_history}: must be >= 1 and divide the batch {sizes.batch}")
+    sizes.items_per_history = args.items_per_history
     setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
@@ -732,7 +753,8 @@ def main(argv=None) -> dict:
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
               + (f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}, "
-                 f"longest {int(lengths.max())}), " if lengths is not None
+                 f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history), "
+                 if lengths is not None
                  else f"{sizes.history_frames}-frame histories, ")
               + f"median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "

@@ -192,3 +192,21 @@ def test_drawn_histories_right_pad_each_item_to_its_drawn_length(restore_threads
     text = capsys.readouterr().out
     assert f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}" in text
     assert [r[0] for r in _table_rows(text, "| memory |")] == ["none", "gru"]
+
+
+def test_items_per_history_share_a_pre_pad_and_hold_prefixes_of_one_history(restore_threads, capsys):
+    bench = load_bench()
+    sizes = bench.Sizes.quick()
+    sizes.drawn_histories, sizes.items_per_history = True, 2
+    lengths, groups = sizes.history_lengths(), sizes.history_groups()
+    assert groups.tolist() == [0, 0]  # the quick batch of 2: one history
+    cfg = bench.policy_config("gru", "lowdim", sizes)
+    batch = bench.make_batch(sizes.batch, cfg, bench.backbone_preset("sim"), sizes.history_frames, "cpu",
+                             torch.float32, lengths=lengths, groups=groups)
+    shorter = int(lengths.min())
+    assert torch.equal(batch["force_history"][0, :shorter], batch["force_history"][1, :shorter])
+    assert torch.equal(batch["history_group"], groups)
+    bench.main(["--quick", "--part", "train", "--rows", "gru", "--drawn-histories", "--items-per-history", "2"])
+    assert "2 item(s) per history" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="needs --drawn-histories"):
+        bench.main(["--quick", "--part", "train", "--items-per-history", "2"])
