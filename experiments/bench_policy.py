@@ -709,6 +709,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--items-per-history", type=int, default=1, metavar="G",
                    help="train part, with --drawn-histories: G items of a batch share one pre-pad and history "
                         "(data.items_per_history; only the GRU reads it, the other rows see the lengths only)")
+    p.add_argument("--gru-frames-per-step", type=int, default=1, metavar="K",
+                   help="train part: the GRU row's memory.gru_frames_per_step (K frames side by side per step)")
     p.add_argument("--compile", action="store_true",
                    help="train part: also time each row compiled (model.compile_training), in the same rounds")
     return p.parse_args(argv)
@@ -730,6 +732,8 @@ def main(argv=None) -> dict:
     if args.items_per_history < 1 or sizes.batch % args.items_per_history:
         raise SystemExit(f"--items-per-history {args.items_per_history}: must be >= 1 and divide the batch {sizes.batch}")
     sizes.items_per_history = args.items_per_history
+    if args.gru_frames_per_step != 1:
+        sizes.memory["gru_frames_per_step"] = args.gru_frames_per_step
     setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
@@ -753,7 +757,8 @@ def main(argv=None) -> dict:
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
               + (f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}, "
-                 f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history), "
+                 f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history, "
+                 f"GRU frames per step {sizes.memory.get('gru_frames_per_step', 1)}), "
                  if lengths is not None
                  else f"{sizes.history_frames}-frame histories, ")
               + f"median of up to {repeats('train')} rounds (a row sits out "

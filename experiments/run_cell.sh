@@ -44,8 +44,10 @@ MEMORY_ARGS=()
 case "$ROW" in
   force_only|fm_vla) MEMORY_ARGS=("memory.vae_checkpoint=${FORCE_VAE:?$ROW needs FORCE_VAE=<Force-VAE checkpoint>}") ;;
   state_only) MEMORY_ARGS=("memory.vae_checkpoint=${STATE_VAE:?state_only needs STATE_VAE=<State-VAE checkpoint>}") ;;
-  # 4 windows of a demo share one GRU pass: the row's step 1.45x faster (experiments/README.md, session 48)
-  fm_gru) MEMORY_ARGS=("data.items_per_history=${GRU_ITEMS_PER_HISTORY:-4}") ;;
+  # 3 frames side by side per GRU step: the row's step ~3x faster at the sim preset (experiments/README.md,
+  # session 48); GRU_ITEMS_PER_HISTORY=G also shares one GRU pass between G windows of a demo (default 1: not)
+  fm_gru) MEMORY_ARGS=("memory.gru_frames_per_step=${GRU_FRAMES_PER_STEP:-3}"
+                       "data.items_per_history=${GRU_ITEMS_PER_HISTORY:-1}") ;;
 esac
 
 CELL=experiments/cells/$TASK/${ROW}_seed$SEED

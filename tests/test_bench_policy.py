@@ -206,7 +206,8 @@ def test_items_per_history_share_a_pre_pad_and_hold_prefixes_of_one_history(rest
     shorter = int(lengths.min())
     assert torch.equal(batch["force_history"][0, :shorter], batch["force_history"][1, :shorter])
     assert torch.equal(batch["history_group"], groups)
-    bench.main(["--quick", "--part", "train", "--rows", "gru", "--drawn-histories", "--items-per-history", "2"])
-    assert "2 item(s) per history" in capsys.readouterr().out
+    bench.main(["--quick", "--part", "train", "--rows", "gru", "--drawn-histories", "--items-per-history", "2",
+                "--gru-frames-per-step", "3"])
+    assert "2 item(s) per history, GRU frames per step 3" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="needs --drawn-histories"):
         bench.main(["--quick", "--part", "train", "--items-per-history", "2"])

@@ -8,6 +8,7 @@ state_window: false
 state_window_s: 0.9  # FM-VLA's short joint-state window: 10 taps over 0.9 s
 state_taps: 10
 gru_hidden: 256
+gru_frames_per_step: 1  # gru: k consecutive frames side by side per recurrent step, 1/k the sequential steps (1: one frame a step)
 qformer_queries: 8
 qformer_layers: 8
 qformer_heads: 8

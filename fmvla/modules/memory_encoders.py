@@ -22,22 +22,27 @@ def zero_linear(in_dim: int, out_dim: int) -> nn.Linear:
 
 
 class GRUHistoryEncoder(nn.Module):
-    """Single-layer GRU over the whole history; its final hidden state is the summary: (B, 1, hidden)."""
+    """Single-layer GRU over the whole history; its final hidden state is the summary: (B, 1, hidden).
+
+    `frames_per_step` k > 1: each recurrent step reads k consecutive frames side by side (input k x in_dim),
+    so the recurrence has 1/k as many sequential steps over the same frames. A history whose length is not a
+    multiple of k ends with one step on its last frames, zero-filled to k."""
 
     num_tokens = 1
 
-    def __init__(self, in_dim: int = 6, hidden: int = 256):
+    def __init__(self, in_dim: int = 6, hidden: int = 256, frames_per_step: int = 1):
         super().__init__()
-        self.gru = nn.GRU(in_dim, hidden, num_layers=1, batch_first=True)
+        if frames_per_step < 1:
+            raise ValueError(f"memory.gru_frames_per_step: expected >= 1, got {frames_per_step}")
+        self.in_dim, self.frames_per_step = in_dim, frames_per_step
+        self.gru = nn.GRU(in_dim * frames_per_step, hidden, num_layers=1, batch_first=True)
         self.out_dim = hidden
 
     def forward(self, frames: Tensor, mask: Tensor, groups: Tensor | None = None) -> Tensor:
         # Each item's summary is its hidden state at its last valid frame (right padding comes after it).
-        # The sequences run longest first, in segments between the items' distinct lengths; a sequence leaves
-        # the batch once its frames end, so the recurrence costs the sum of the lengths, not batch x longest
-        # (the same function and gradients; on CPU pack_padded_sequence's backward is ~20x slower).
         # `groups` (B,): items with one id hold prefixes of one history (data.items_per_history), so one
         # pass over the group's longest serves them all, each reading the hidden state at its own length.
+        k = self.frames_per_step
         lengths = mask.sum(dim=1).clamp_min(1)  # an empty history reads its first (padding) frame
         if groups is None:
             sequence_of_item = torch.arange(len(lengths), device=lengths.device)
@@ -51,20 +56,49 @@ class GRUHistoryEncoder(nn.Module):
             0, sequence_of_item[is_longest], torch.nonzero(is_longest)[:, 0], reduce="amin")
         if groups is not None:
             self._check_prefixes(frames, lengths, sequence_of_item, source)
-        order = torch.argsort(longest, descending=True, stable=True)
-        x, ends = frames[source[order]], longest[order].tolist()
+        full_steps, tail = lengths // k, lengths % k
+        hidden = self._states_after(self._stack(frames), full_steps, sequence_of_item, source, longest // k)
+        if k > 1 and bool((tail > 0).any()):  # the last, partial step of k frames, zero-filled
+            items = torch.nonzero(tail > 0)[:, 0]
+            offsets = torch.arange(k, device=frames.device)
+            index = (full_steps[items, None] * k + offsets).clamp_max(frames.shape[1] - 1)
+            last = frames[items[:, None], index] * (offsets < tail[items, None])[..., None]
+            _, stepped = self.gru(last.reshape(len(items), 1, -1), hidden[items][None].contiguous())
+            hidden = hidden.index_put((items,), stepped[0])
+        return hidden[:, None]
+
+    def _stack(self, frames: Tensor) -> Tensor:
+        """(B, T, C) -> (B, ceil(T / k), k C): k consecutive frames per recurrent step."""
+        k = self.frames_per_step
+        if k == 1:
+            return frames
+        B, T, C = frames.shape
+        frames = F.pad(frames, (0, 0, 0, -T % k))
+        return frames.reshape(B, -1, k * C)
+
+    def _states_after(self, steps: Tensor, reads: Tensor, sequence_of_item: Tensor, source: Tensor,
+                      sequence_steps: Tensor) -> Tensor:
+        """The hidden state (B, hidden) of each item after `reads` steps of its sequence (zeros after none).
+        The sequences run longest first, in segments between the distinct read lengths; a sequence leaves the
+        batch once its steps end, so the recurrence costs the sum of the lengths, not batch x longest (the
+        same function and gradients; on CPU pack_padded_sequence's backward is ~20x slower)."""
+        order = torch.argsort(sequence_steps, descending=True, stable=True)
+        x, ends = steps[source[order]], sequence_steps[order].tolist()
         position = torch.argsort(order)[sequence_of_item]  # each item's sequence's row in x
-        item_lengths = lengths.tolist()
-        read_items, reads, hidden, start, active = [], [], None, 0, len(ends)
-        for end in sorted(set(item_lengths)):
+        item_reads = reads.tolist()
+        unread = [i for i, n in enumerate(item_reads) if n == 0]
+        read_items = list(unread)
+        pieces = [steps.new_zeros(len(unread), self.out_dim)]
+        hidden, start, active = None, 0, sum(n > 0 for n in ends)
+        for end in sorted({n for n in item_reads if n > 0}):
             _, hidden = self.gru(x[:active, start:end], hidden)
-            here = [i for i, n in enumerate(item_lengths) if n == end]  # the items whose frames end here
+            here = [i for i, n in enumerate(item_reads) if n == end]  # the items whose steps end here
             read_items += here
-            reads.append(hidden[0, position[here]])
+            pieces.append(hidden[0, position[here]])
             still = sum(n > end for n in ends)
             hidden, start, active = hidden[:, :still].contiguous(), end, still
-        summary = torch.cat(reads)
-        return summary[torch.argsort(torch.tensor(read_items, device=summary.device))][:, None]
+        summary = torch.cat(pieces)
+        return summary[torch.argsort(torch.tensor(read_items, device=summary.device))]
 
     @staticmethod
     def _check_prefixes(frames: Tensor, lengths: Tensor, sequence_of_item: Tensor, source: Tensor) -> None:
@@ -81,24 +115,39 @@ class GRUHistoryEncoder(nn.Module):
 class StreamingGRU:
     """The GRU summary of one growing history, for the online policy: it carries the hidden state, so a
     call costs only the frames that arrived since the last one (a full re-run costs the whole history).
-    `append((n, C))`, `features() -> (1, hidden)`, equal to the encoder on all frames so far."""
+    `append((n, C))`, `features() -> (1, hidden)`, equal to the encoder on all frames so far. With k frames
+    per step, the frames short of a whole step wait, and features() steps them zero-filled without keeping it."""
 
     def __init__(self, encoder: GRUHistoryEncoder):
         self.encoder = encoder
-        self.hidden: Tensor | None = None  # (1, 1, hidden) after the first frame
+        self.hidden: Tensor | None = None  # (1, 1, hidden) after the first whole step
+        self.pending: Tensor | None = None  # (< k, C): frames not yet in a whole step
 
     @torch.no_grad()
     def append(self, frames: Tensor) -> None:
-        if frames.ndim != 2 or frames.shape[1] != self.encoder.gru.input_size:
-            raise ValueError(f"StreamingGRU.append: frames (n, {self.encoder.gru.input_size}), got {tuple(frames.shape)}")
-        if len(frames):
-            weight = self.encoder.gru.weight_ih_l0
-            _, self.hidden = self.encoder.gru(frames.to(weight.dtype)[None], self.hidden)
+        if frames.ndim != 2 or frames.shape[1] != self.encoder.in_dim:
+            raise ValueError(f"StreamingGRU.append: frames (n, {self.encoder.in_dim}), got {tuple(frames.shape)}")
+        if not len(frames):
+            return
+        k = self.encoder.frames_per_step
+        frames = frames.to(self.encoder.gru.weight_ih_l0.dtype)
+        if self.pending is not None:
+            frames = torch.cat([self.pending, frames])
+        whole = len(frames) // k * k
+        if whole:
+            _, self.hidden = self.encoder.gru(frames[:whole].reshape(1, -1, k * frames.shape[1]), self.hidden)
+        self.pending = frames[whole:] if whole < len(frames) else None
 
+    @torch.no_grad()
     def features(self) -> Tensor:
-        if self.hidden is None:
+        if self.hidden is None and self.pending is None:
             raise ValueError("StreamingGRU.features: no frames appended yet")
-        return self.hidden[0]
+        if self.pending is None:
+            return self.hidden[0]
+        k, (n, C) = self.encoder.frames_per_step, self.pending.shape
+        last = torch.cat([self.pending, self.pending.new_zeros(k - n, C)]).reshape(1, 1, k * C)
+        _, stepped = self.encoder.gru(last, self.hidden)
+        return stepped[0]
 
 
 class EventCountOracle(nn.Module):

@@ -39,6 +39,7 @@ class MemoryConfig:
     state_window_s: float = 0.9
     state_taps: int = 10
     gru_hidden: int = 256
+    gru_frames_per_step: int = 1  # k frames side by side per recurrent step (1: the paper's one frame a step)
     qformer_queries: int = 8
     qformer_layers: int = 8
     qformer_heads: int = 8

@@ -503,15 +503,17 @@ def test_online_policy_sees_exactly_the_training_windows(trained_fm_vla, tiny_da
         torch.testing.assert_close(online["memory_latent"][0], offline_latent, atol=1e-5, rtol=0)
 
 
-def test_online_gru_policy_streams_the_summary_of_the_training_history(tiny_dataset, tiny_vae_checkpoints,
-                                                                       tmp_path):
+@pytest.mark.parametrize("frames_per_step", [1, 3])
+def test_online_gru_policy_streams_the_summary_of_the_training_history(frames_per_step, tiny_dataset,
+                                                                       tiny_vae_checkpoints, tmp_path):
     from fmvla.modules.memory_encoders import StreamingGRU
     from fmvla.policy.runtime import load_policy
 
     cfg = stage2_config("fm_gru", tiny_dataset[0], tiny_vae_checkpoints, tmp_path, "trainer.max_steps=2",
-                        "data.steps_per_epoch=2")
+                        "data.steps_per_epoch=2", f"memory.gru_frames_per_step={frames_per_step}")
     policy = load_policy(run_training(cfg)["last_checkpoint"])
     assert isinstance(policy._memory.stream, StreamingGRU)  # the GRU is advanced per step, not re-run over the history
+    assert policy.model.memory.encoder.frames_per_step == frames_per_step  # from the checkpoint's config
     item_at = _training_items(policy, tiny_dataset[0])
     gru = policy.model.memory.encoder
     for t, obs in enumerate(_replayed_obs(tiny_dataset[0])):

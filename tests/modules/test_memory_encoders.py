@@ -97,6 +97,60 @@ def test_streaming_gru_equals_the_encoder_on_the_whole_history_after_every_chunk
         enc.streaming().features()
 
 
+def _stacked_reference(enc: GRUHistoryEncoder, x: torch.Tensor, lengths) -> torch.Tensor:
+    """Each item alone: its valid frames zero-filled to a multiple of k, k side by side per step, the GRU's last state."""
+    k, out = enc.frames_per_step, []
+    for b, n in enumerate(lengths):
+        n = max(n, 1)
+        frames = torch.cat([x[b, :n], x.new_zeros(-n % k, x.shape[2])])
+        out.append(enc.gru(frames.reshape(1, -1, k * x.shape[2]))[1][0])
+    return torch.cat(out)[:, None]
+
+
+@pytest.mark.parametrize("grouped", [False, True])
+def test_k_frames_per_step_equal_each_history_stacked_alone_with_gradients(grouped):
+    """memory.gru_frames_per_step = 3: lengths that are and are not multiples of 3, one and two frames,
+    an empty history; alone and in history groups, values and weight gradients."""
+    torch.manual_seed(0)
+    enc = GRUHistoryEncoder(6, 16, frames_per_step=3).double()
+    lengths = [25, 7, 1, 0, 9, 2, 24]
+    if grouped:
+        history = torch.randn(25, 6, dtype=torch.float64)
+        x = history.expand(len(lengths), 25, 6).clone()
+        groups = torch.tensor([0, 0, 1, 2, 0, 1, 0])
+        x[2], x[5] = torch.randn(25, 6, dtype=torch.float64), 0.0
+        x[5, :2] = x[2, :2]  # group 1: items 2 (1 frame) and 5 (2 frames) share a history
+    else:
+        x, groups = torch.randn(len(lengths), 25, 6, dtype=torch.float64), None
+    mask = torch.arange(25)[None] < torch.tensor(lengths)[:, None]
+    weights = torch.randn(len(lengths), 1, 16, dtype=torch.float64)
+    reference = _stacked_reference(enc, x, lengths)
+    want = torch.autograd.grad((reference * weights).sum(), [*enc.parameters()])
+    x_padded = torch.where(mask[..., None], x, torch.full_like(x, 50.0))  # padding content must not matter
+    x_padded[3] = x[3]  # the empty history reads its first frame
+    summary = enc(x_padded, mask, groups)
+    torch.testing.assert_close(summary, reference, atol=1e-12, rtol=0)
+    got = torch.autograd.grad((summary * weights).sum(), [*enc.parameters()])
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, atol=1e-12, rtol=0)
+
+
+def test_streaming_gru_with_k_frames_per_step_equals_the_encoder_after_every_chunk():
+    torch.manual_seed(0)
+    enc = GRUHistoryEncoder(6, 16, frames_per_step=3).eval()
+    frames = torch.randn(60, 6)
+    stream, done = enc.streaming(), 0
+    for n in (1, 1, 0, 4, 17, 3, 2, 32):  # whole steps, partial ones, and frames left waiting across calls
+        stream.append(frames[done:done + n])
+        done += n
+        if done:
+            full = enc(frames[None, :done], torch.ones(1, done, dtype=torch.bool))[0]
+            torch.testing.assert_close(stream.features(), full, atol=1e-5, rtol=0)
+            torch.testing.assert_close(stream.features(), full, atol=1e-5, rtol=0)  # reading does not advance it
+    with pytest.raises(ValueError, match="gru_frames_per_step"):
+        GRUHistoryEncoder(6, 16, frames_per_step=0)
+
+
 def test_qformer_shapes_and_padding_is_ignored():
     torch.manual_seed(0)
     enc = QFormerHistoryEncoder(6, queries=8, layers=2, heads=2, width=32).eval()

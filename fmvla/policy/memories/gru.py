@@ -16,7 +16,7 @@ class GRUMemory(MemoryKind):
     shares_history_prefixes = True  # data.items_per_history > 1: one pass per history group
 
     def build(self, cfg, vae) -> nn.Module:
-        return GRUHistoryEncoder(WRENCH_DIM, self.memory.gru_hidden)  # streams online: HistoryMemory
+        return GRUHistoryEncoder(WRENCH_DIM, self.memory.gru_hidden, self.memory.gru_frames_per_step)  # streams online: HistoryMemory
 
     def encode(self, encoder: nn.Module, batch: dict) -> Tensor:
         frames = batch[self.history_key].to(encoder.gru.weight_ih_l0.dtype)
