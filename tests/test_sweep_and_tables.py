@@ -157,7 +157,8 @@ def test_tables_from_the_real_sweep_job_folders(sweep):
     # minute); the cells without a training summary show dashes
     budget = (tables / "table1_budget.md").read_text()
     assert "| FM-VLA (VAE, ours) | – | – | 2 | 0.0 | – | – |" in budget, budget
-    for name in ["table1.md", "table1.csv", "table1.tex", "table1_significance.md", "table1_budget.md"] + [
+    for name in ["table1.md", "table1.csv", "table1.tex", "table1_significance.md", "table1_budget.md",
+                 "table1_vs_paper.md"] + [
             f"token_ablation.{e}" for e in ("png", "md", "csv")]:
         (sweep["dir"] / name).unlink()
 
@@ -304,6 +305,10 @@ def test_a_cell_pools_its_seeds_and_keeps_the_newest_job_of_each_seed(tmp_path):
     assert "| True-progress oracle (diagnostic) | 48000 / 51000 | 60.0 / 60.0 |" in (out / "table1_budget.md").read_text()
     p = table.fisher_one_sided(63, 72, 27, 72)  # the pooled cells are what the significance compares
     assert f"87.5 [77.9, 93.3] | {p:.3g} |" in (out / "table1_significance.md").read_text()
+    vs_paper = (out / "table1_vs_paper.md").read_text()
+    assert "| π0.5 (no history) | 37.5 (27/72) [27.2, 49.0] | 72.2 (13/18) | – | 11.1 (2/18) | – | 0.0 (0/18) |" in vs_paper
+    assert "| FM-VLA (VAE, ours) | – | 100.0 (18/18) | – | 72.2 (13/18) | – | 77.8 (14/18) |" in vs_paper  # no cell yet
+    assert "| True-progress oracle (diagnostic) | 87.5 (63/72) [77.9, 93.3] | – |" in vs_paper
     rows = {r["row"]: r for r in csv.DictReader(io.StringIO((out / "table1.csv").read_text()))}
     assert (rows["event_oracle"]["cups_successes"], rows["event_oracle"]["cups_trials"]) == ("63", "72")
     assert rows["event_oracle"]["cups_seeds"] == "0;1"

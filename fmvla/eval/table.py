@@ -18,7 +18,8 @@ Table 1 pools each (row, task) over its seeds: one job per seed (the newest eval
 with a warning when a seed has several), successes and trials summed. VAE rows (fm_vla, force_only) with a K other than the paper's 8 are token-ablation jobs and stay
 out of Table 1; the ablation plots fm_vla on wipe against K. Written into --out (default SWEEP_DIR):
 table1.{md,csv,tex}, table1_significance.md (95% intervals, Fisher p vs pi0.5), table1_budget.md (each
-cell's training steps and minutes, from the job's metrics.json), token_ablation.{png,md,csv}
+cell's training steps and minutes, from the job's metrics.json), table1_vs_paper.md (each cell beside the
+paper's), token_ablation.{png,md,csv}
 (when K-tagged jobs exist), latency.{md,tex} (--latency).
 
 `WriteTablesOnMultirunEnd` (registered in conf/hydra/default.yaml) does the same at the end of every multirun.
@@ -70,6 +71,18 @@ ROWS = [
     Row("fm_vla", "FM-VLA (VAE, ours)", "FM-VLA (VAE, ours)", ARCHITECTURE),
 ]
 ROW_BY_ID = {r.id: r for r in ROWS}
+# the paper's Table 1 (18 trials a cell on the real robot): row -> task -> successes
+PAPER_TRIALS = 18
+PAPER_SUCCESSES = {
+    "pi05": {"cups": 13, "buttons": 2, "wipe": 0},
+    "ta_vla": {"cups": 9, "buttons": 2, "wipe": 1},
+    "pi_mem": {"cups": 14, "buttons": 6, "wipe": 9},
+    "force_only": {"cups": 10, "buttons": 0, "wipe": 4},
+    "state_only": {"cups": 18, "buttons": 2, "wipe": 2},
+    "fm_gru": {"cups": 10, "buttons": 7, "wipe": 1},
+    "fm_qformer": {"cups": 18, "buttons": 3, "wipe": 10},
+    "fm_vla": {"cups": 18, "buttons": 13, "wipe": 14},
+}
 # rows the paper lacks that fmvla defines (conf/experiment/diagnostic/); other unknown rows show as their ids
 DIAGNOSTIC_ROWS = {"event_oracle": Row("event_oracle", "True-progress oracle (diagnostic)",
                                        "True-progress oracle (diagnostic)", "Diagnostic (not in the paper)")}
@@ -356,15 +369,31 @@ def _csv_rate(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
 
 
-def _pairs_per_task_markdown(data, heading: str, texts_for, footer: list[str]) -> str:
-    """A Markdown table of two columns per task (`heading` names them) for every row with a cell:
-    `texts_for(d, task)` gives the pair of a table row `d` (table1_data) on a task."""
+def _pairs_per_task_markdown(data, heading: str, texts_for, footer: list[str], every_row: bool = False) -> str:
+    """A Markdown table of two columns per task (`heading` names them) for every row with a cell (every row:
+    all of them): `texts_for(d, task)` gives the pair of a table row `d` (table1_data) on a task."""
     lines = ["| Method | " + " | ".join(f"{label}: {heading}" for _, label in TASKS) + " |",
              "|---|" + "---:|---:|" * len(TASKS)]
     for d in data:
-        if any(d["cells"].values()):
+        if every_row or any(d["cells"].values()):
             lines.append(f"| {d['row'].label} | " + " | ".join(x for t, _ in TASKS for x in texts_for(d, t)) + " |")
     return "\n".join(lines + ["", *footer]) + "\n"
+
+
+def table1_vs_paper_markdown(data) -> str:
+    """Each cell beside the paper's (table1_vs_paper.md): rate (k/n) [95% interval] | the paper's rate (k/18)."""
+    def texts(d, t):
+        r = d["cells"][t]
+        ours = DASH
+        if r is not None and r.trials > 0:
+            low, high = wilson_interval(r.successes, r.trials)
+            ours = f"{format_cell(r)} [{100 * low:.1f}, {100 * high:.1f}]"
+        paper = PAPER_SUCCESSES.get(d["row"].id, {}).get(t)
+        return ours, DASH if paper is None else f"{100 * paper / PAPER_TRIALS:.1f} ({paper}/{PAPER_TRIALS})"
+
+    return _pairs_per_task_markdown(data, "here [95% CI] | paper", texts, [
+        f"paper: the paper's Table 1 ({PAPER_TRIALS} real-robot trials a cell); here: the cells read "
+        "(seeds pooled), with Wilson intervals."], every_row=True)
 
 
 def table1_budget_markdown(data) -> str:
@@ -602,7 +631,8 @@ def write_tables(sweep_dirs, out: str | Path | None = None) -> dict:
     files = []
     for name, text in (("table1.md", md), ("table1.csv", table1_csv(data)), ("table1.tex", table1_latex(data)),
                        ("table1_significance.md", table1_significance_markdown(data)),
-                       ("table1_budget.md", table1_budget_markdown(data))):
+                       ("table1_budget.md", table1_budget_markdown(data)),
+                       ("table1_vs_paper.md", table1_vs_paper_markdown(data))):
         _write(out / name, text)
         files.append(out / name)
     if token_ablation(dirs, out, results=results):
