@@ -7,7 +7,7 @@
 #
 # ROW: a Table-1 row (pi05 ta_vla pi_mem force_only state_only fm_gru fm_qformer fm_vla) or event_oracle (the
 # true-progress diagnostic). force_only / fm_vla need FORCE_VAE=<Force-VAE checkpoint>, state_only STATE_VAE=<...>
-# (the three-task VAEs; experiments/README.md, "Stage 1 on CPU"). Resumable: rerun the same line after a stop
+# (the three-task VAEs: experiments/run_vae.sh force|state). Resumable: rerun the same line after a stop
 # (the dataset continues from its parts, training from last.ckpt with its clock). Environment: PY (default
 # .venv/bin/python), one torch thread; run at most two side by side on 2 cores.
 set -euo pipefail
@@ -18,22 +18,8 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} WANDB_MODE=${WANDB_MODE:-offline}
 
-# each column's dataset and its generation (the sets the presets' recipes were measured on)
-case "$TASK" in
-  buttons)
-    DATA=data/buttons.hdf5
-    GEN=(task=buttons num_demos=350) ;;
-  wipe)
-    DATA=data/wipe_dart_reach.hdf5
-    GEN=(task=wipe num_demos=150 'task.expert.grasp_height=[0.0,0.012]'
-         'task.expert.action_noise={std: 0.15, corr_s: 0.5, duty: 0.5, burst_s: 1.0, phases: [start, to_sponge, descend, lift, to_bowl]}') ;;
-  cups)
-    # the reach set with the left hand's reach to the block perturbed too (session 46: the oracle 30/36)
-    DATA=data/cups_dart_reach_left.hdf5
-    GEN=(task=cups num_demos=150 '~task.expert.action_noise'
-         '+task.expert.action_noise=[{std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, phases: [start, to_hover, dwell_0, descend_front, dwell_1, to_back, pause_back, descend_back]}, {std: 0.3, corr_s: 0.5, duty: 0.6, burst_s: 1.0, arms: [left], phases: [left_to_block, left_descend]}]') ;;
-  *) echo "run_cell.sh: unknown task '$TASK' (buttons, wipe, cups)" >&2; exit 2 ;;
-esac
+source experiments/sim_data.sh
+column_data "$TASK" || exit 2
 
 case "$ROW" in
   event_oracle) EXPERIMENT=diagnostic/event_oracle ;;
@@ -42,8 +28,8 @@ case "$ROW" in
 esac
 MEMORY_ARGS=()
 case "$ROW" in
-  force_only|fm_vla) MEMORY_ARGS=("memory.vae_checkpoint=${FORCE_VAE:?$ROW needs FORCE_VAE=<Force-VAE checkpoint>}") ;;
-  state_only) MEMORY_ARGS=("memory.vae_checkpoint=${STATE_VAE:?state_only needs STATE_VAE=<State-VAE checkpoint>}") ;;
+  force_only|fm_vla) MEMORY_ARGS=("memory.vae_checkpoint=${FORCE_VAE:?$ROW needs FORCE_VAE=<Force-VAE checkpoint> (experiments/run_vae.sh force makes one)}") ;;
+  state_only) MEMORY_ARGS=("memory.vae_checkpoint=${STATE_VAE:?state_only needs STATE_VAE=<State-VAE checkpoint> (experiments/run_vae.sh state makes one)}") ;;
   # 3 frames side by side per GRU step: the row's step ~3x faster at the sim preset (experiments/README.md,
   # session 48); GRU_ITEMS_PER_HISTORY=G also shares one GRU pass between G windows of a demo (default 1: not)
   fm_gru) MEMORY_ARGS=("memory.gru_frames_per_step=${GRU_FRAMES_PER_STEP:-3}"
@@ -54,7 +40,7 @@ CELL=experiments/cells/$TASK/${ROW}_seed$SEED
 RUN=outputs/cells/$TASK/${ROW}_seed$SEED
 if [ -e "$CELL" ]; then echo "$CELL exists: this cell is done"; exit 0; fi
 
-[ -f "$DATA" ] || "$PY" generate.py workers=1 progress=false "out=$DATA" "${GEN[@]}"
+ensure_data "$TASK"
 RESUME=()
 [ -f "$RUN/checkpoints/last.ckpt" ] && RESUME=("ckpt_path=$RUN/checkpoints/last.ckpt")
 if [ ! -f "$RUN/eval/metrics.json" ]; then

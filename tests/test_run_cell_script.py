@@ -1,4 +1,4 @@
-"""experiments/run_cell.sh refuses what it cannot run before it generates or trains anything."""
+"""experiments/run_cell.sh and run_vae.sh refuse what they cannot run before they generate or train anything."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from fmvla.paths import REPO_ROOT
 SCRIPT = REPO_ROOT / "experiments" / "run_cell.sh"
 
 
-def _run(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    # a copy of the script in an empty checkout-shaped folder: nothing it could generate or train exists there
+def _run(tmp_path: Path, *args: str, env: dict | None = None, script: str = "run_cell.sh") -> subprocess.CompletedProcess:
+    # a copy of the scripts in an empty checkout-shaped folder: nothing they could generate or train exists there
     (tmp_path / "experiments").mkdir(exist_ok=True)
-    shutil.copy(SCRIPT, tmp_path / "experiments" / "run_cell.sh")
-    return subprocess.run(["bash", str(tmp_path / "experiments" / "run_cell.sh"), *args], cwd=tmp_path,
+    for name in ("run_cell.sh", "run_vae.sh", "sim_data.sh"):
+        shutil.copy(SCRIPT.parent / name, tmp_path / "experiments" / name)
+    return subprocess.run(["bash", str(tmp_path / "experiments" / script), *args], cwd=tmp_path,
                           capture_output=True, text=True, timeout=60, env={"PATH": "/usr/bin:/bin", **(env or {})})
 
 
@@ -25,7 +26,7 @@ def test_unknown_task_row_and_missing_vae_are_named(tmp_path):
     proc = _run(tmp_path, "cups", "pi06")
     assert proc.returncode == 2 and "unknown row 'pi06'" in proc.stderr
     proc = _run(tmp_path, "cups", "fm_vla")
-    assert proc.returncode != 0 and "fm_vla needs FORCE_VAE" in proc.stderr
+    assert proc.returncode != 0 and "fm_vla needs FORCE_VAE" in proc.stderr and "run_vae.sh force" in proc.stderr
     proc = _run(tmp_path, "wipe", "state_only")
     assert proc.returncode != 0 and "state_only needs STATE_VAE" in proc.stderr
     proc = _run(tmp_path, "buttons")
@@ -38,3 +39,11 @@ def test_an_archived_cell_is_not_run_again(tmp_path):
     proc = _run(tmp_path, "cups", "pi05", "1")
     assert proc.returncode == 0 and "pi05_seed1 exists: this cell is done" in proc.stdout
     assert not (tmp_path / "data").exists()
+
+
+def test_run_vae_names_an_unknown_vae_before_anything_starts(tmp_path):
+    proc = _run(tmp_path, "torque", script="run_vae.sh")
+    assert proc.returncode == 2 and "unknown VAE 'torque' (force, state)" in proc.stderr
+    proc = _run(tmp_path, script="run_vae.sh")
+    assert proc.returncode != 0 and "usage: experiments/run_vae.sh force|state" in proc.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
