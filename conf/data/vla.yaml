@@ -27,6 +27,10 @@ memory_cache_draws: 0
 # pre-pad draw, so the GRU runs once per demo's history and reads each window's state at its own length
 # (fmvla/data/vla_dataset.py, HistoryGroupBatchSampler); 1: every window drawn on its own (the paper)
 items_per_history: 1
+# p > 0: a training window whose action chunk ends before its demo's first event (click, wipe round) gets,
+# with chance p, the instruction of a target drawn uniformly from its task's (the expert's actions before
+# the first event are the same for every N, so the chunk stays right); 0: the demo's own (the paper)
+instruction_swap: 0.0
 # > 1: training windows from 1.5 s before to 3 s after a memory event (a click, a wipe round, a cup lift:
 # events/<name> in the data) are drawn this many times as often as the others (1: uniform, the paper)
 near_event_weight: 1.0

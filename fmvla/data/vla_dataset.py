@@ -110,6 +110,10 @@ class WindowConfig:
     prepad_sigma: float = 0.05
     action_repr: str = "delta"  # or "chunk_relative" / "chunk_absolute" / "chunk_dual" (fmvla.data.action_repr)
     dual_hold_mm: float = 5.0  # chunk_dual: relative goals are executed when they move less than this
+    # training only: the chance that an item whose action chunk ends before its demo's first event gets the
+    # instruction of a target drawn uniformly from its task's (until the first event the expert acts the same
+    # whatever the count asked for, so the chunk is right for any of them); 0: the demo's own, the paper's
+    instruction_swap: float = 0.0
 
     def __post_init__(self):
         # Hydra hands over ListConfigs: normalise to plain immutable containers first.
@@ -150,6 +154,10 @@ class WindowConfig:
                 raise ValueError("WindowConfig.lowdim_near_mm scales the hand-relative offsets: it needs "
                                  "lowdim_hand_relative=true (obs.hand_relative=true)")
             self.lowdim_near_mm = near
+        self.instruction_swap = float(self.instruction_swap)
+        if not 0.0 <= self.instruction_swap <= 1.0:
+            raise ValueError(f"WindowConfig.instruction_swap (data.instruction_swap) is a probability in [0, 1], "
+                             f"got {self.instruction_swap}")
         if not self.arms or set(self.arms) - set(ARMS):
             raise ValueError(f"WindowConfig.arms must be a non-empty subset of {ARMS}, got {self.arms}")
         for name in ("action_horizon", "state_taps", "wrench_taps", "visual_history_frames"):
@@ -224,6 +232,12 @@ def images_to_tensor(images: np.ndarray) -> torch.Tensor:
     """uint8 (..., h, w, 3) camera frames -> float (..., 3, h, w) in [-1, 1] (the vision tower's input)."""
     x = torch.from_numpy(np.ascontiguousarray(images))
     return x.movedim(-1, -3).float().div_(127.5).sub_(1.0)
+
+
+def first_event_step(events: dict[str, np.ndarray], length: int) -> int:
+    """The first obs step at which any of a demo's event counts (per step, so far) is above 0; `length` if none."""
+    steps = [int(np.argmax(v > 0)) for v in events.values() if (np.asarray(v) > 0).any()]
+    return min(steps, default=length)
 
 
 def hold_action(last_action: np.ndarray) -> np.ndarray:
@@ -601,9 +615,12 @@ class VLAWindowDataset(Dataset):
         self.normalizers = self._normalizers(paths, split, raw, normalizers)
         self.demos = [_normalise(d, self.normalizers, self.cfg) for d in raw]
         self._ends = np.cumsum([d.T for d in self.demos])
+        self._instructions = {task: sorted({d.instruction for d in self.demos if d.task == task})
+                              for task in {d.task for d in self.demos}}
+        self._first_event = [first_event_step(d.events, d.T) for d in self.demos]
         self._handles: dict[str, h5py.File] = {}
         self._handles_pid = os.getpid()
-        self._draws = 0
+        self._draws = self._swaps = 0
 
     def _normalizers(self, paths, split, raw, given) -> dict[str, QuantileNormalizer]:
         keys = self.cfg.normalizer_keys()
@@ -677,7 +694,20 @@ class VLAWindowDataset(Dataset):
             item[field] = self._prepad(stream[: counts[t]], rng)
         if "ta_vla" in fields:
             item.update(self._ta_vla(demo, t))
+        if self.train and self.cfg.instruction_swap > 0 and t + self.cfg.action_horizon <= self._first_event[d_idx]:
+            item["instruction"] = self._swapped_instruction(demo, i)
         return item
+
+    def _swapped_instruction(self, d: _Demo, i: int) -> str:
+        choices = self._instructions[d.task]
+        # its own stream (the spawn key), so the pre-pads drawn with or without swapping stay the same; the
+        # counter varies repeated reads of one item
+        self._swaps += 1
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, torch.initial_seed(), i, self._swaps],
+                                                           spawn_key=(2,)))
+        if len(choices) < 2 or rng.random() >= self.cfg.instruction_swap:
+            return d.instruction
+        return choices[int(rng.integers(len(choices)))]
 
     def history_prefixes(self, d_idx: int, field: str, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
         """Demo d_idx's whole long history `field`, pre-padded once with rng (None: no pre-pad, as in

@@ -103,7 +103,7 @@ class VLADataModule(L.LightningDataModule):
                  lowdim_rotation: str = "quat",
                  rot6d_scale: str = "unit", task: str | None = None,
                  action_repr: str = "delta", dual_hold_mm: float = 5.0, memory_cache_draws: int = 0,
-                 items_per_history: int = 1,
+                 items_per_history: int = 1, instruction_swap: float = 0.0,
                  near_event_weight: float = 1.0, near_event_window_s=(1.5, 3.0), task_env=None):
         super().__init__()
         self.paths = dataset_files(data_dir, tasks, files)
@@ -121,7 +121,7 @@ class VLADataModule(L.LightningDataModule):
                                     lowdim_hand_relative=bool(lowdim_hand_relative), lowdim_near_mm=lowdim_near_mm,
                                     lowdim_rotation=str(lowdim_rotation),
                                     rot6d_scale=str(rot6d_scale), action_repr=str(action_repr),
-                                    dual_hold_mm=float(dual_hold_mm))
+                                    dual_hold_mm=float(dual_hold_mm), instruction_swap=float(instruction_swap))
         self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
         self.steps_per_epoch, self.val_items = int(steps_per_epoch), int(val_items)
         self.num_workers, self.seed = int(num_workers), int(seed)

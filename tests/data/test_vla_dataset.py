@@ -523,3 +523,32 @@ def test_the_datamodule_samples_training_windows_near_events_as_configured(tiny_
     torch.testing.assert_close(weights[3.0] / weights[1.0], torch.where(near, 3.0, 1.0).double())
     with pytest.raises(ValueError, match=r"near_event_window_s must be \[seconds before, seconds after\]"):
         VLADataModule(near_event_weight=2.0, near_event_window_s=[1.0], **kwargs)
+
+
+def test_instruction_swap_draws_another_target_only_where_the_chunk_ends_before_the_first_event(tiny_dataset, norms):
+    from fmvla.data.vla_dataset import first_event_step
+
+    plain = make(tiny_dataset[0], norms, (), train=True)
+    ds = make(tiny_dataset[0], norms, (), train=True, instruction_swap=1.0, action_horizon=8)
+    instructions = sorted({d.instruction for d in ds.demos})
+    assert len(instructions) >= 2, "the tiny dataset should hold several targets"
+    swapped, kept = set(), set()
+    for d_idx, d in enumerate(ds.demos):
+        first = first_event_step(d.events, d.T)
+        assert 0 < first < d.T  # every buttons demo clicks, and not at its first step
+        start = int(ds._ends[d_idx - 1]) if d_idx else 0
+        early = [start + t for t in range(0, first - 8 + 1)]  # chunks of 8 steps that end before the first click
+        late = [start + t for t in range(first - 7, d.T)]
+        drawn = {ds[i]["instruction"] for i in early for _ in range(3)}
+        assert drawn <= set(instructions)
+        swapped |= drawn
+        kept |= {ds[i]["instruction"] for i in late}
+        assert kept <= {d.instruction for d in ds.demos}
+        assert {ds[i]["instruction"] for i in late} == {d.instruction}
+        assert all(plain[i]["instruction"] == d.instruction for i in early[:5])  # off by default
+    assert swapped == set(instructions)  # before the first click every target's instruction is drawn
+    valid = make(tiny_dataset[0], norms, (), train=False, instruction_swap=1.0)  # evaluation-side items: never
+    assert all(valid[i]["instruction"] == valid.demos[valid.locate(i)[0]].instruction for i in range(0, len(valid), 7))
+    assert first_event_step({"clicks": np.array([0, 0, 1, 1])}, 4) == 2 and first_event_step({}, 5) == 5
+    with pytest.raises(ValueError, match="instruction_swap"):
+        WindowConfig(instruction_swap=1.5)
