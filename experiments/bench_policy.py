@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import functools
 import json
 import platform
@@ -58,6 +59,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+import yaml
 from torch import nn
 
 from fmvla.config import memory_config, memory_names, memory_rows
@@ -68,7 +70,7 @@ from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
 from fmvla.modules.history_encoder import FrozenHistoryEncoder
 from fmvla.modules.pi05.config import BackboneConfig, backbone_preset
 from fmvla.modules.pi05.gemma import RMSNorm, Rotary
-from fmvla.policy.config import PolicyConfig
+from fmvla.policy.config import MemoryConfig, PolicyConfig
 from fmvla.policy.memories import kind_class, memory_kind
 from fmvla.policy.model import VLAPolicy
 from fmvla.shapes import WRENCH_DIM
@@ -709,11 +711,24 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--items-per-history", type=int, default=1, metavar="G",
                    help="train part, with --drawn-histories: G items of a batch share one pre-pad and history "
                         "(data.items_per_history; only the GRU reads it, the other rows see the lengths only)")
-    p.add_argument("--gru-frames-per-step", type=int, default=1, metavar="K",
-                   help="train part: the GRU row's memory.gru_frames_per_step (K frames side by side per step)")
+    p.add_argument("--memory-set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="train part: memory settings for every row that reads them, e.g. gru_frames_per_step=3 "
+                        "qformer_frames_per_token=3 (conf/memory/none.yaml's keys)")
     p.add_argument("--compile", action="store_true",
                    help="train part: also time each row compiled (model.compile_training), in the same rounds")
     return p.parse_args(argv)
+
+
+def parse_memory_settings(pairs: list[str]) -> dict:
+    """--memory-set KEY=VALUE ... -> {key: value} (values as YAML reads them), checked against MemoryConfig."""
+    known = {f.name for f in dataclasses.fields(MemoryConfig)}
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known:
+            raise SystemExit(f"--memory-set {pair!r}: expected KEY=VALUE with KEY one of {sorted(known)}")
+        out[key] = yaml.safe_load(value)
+    return out
 
 
 def main(argv=None) -> dict:
@@ -732,8 +747,7 @@ def main(argv=None) -> dict:
     if args.items_per_history < 1 or sizes.batch % args.items_per_history:
         raise SystemExit(f"--items-per-history {args.items_per_history}: must be >= 1 and divide the batch {sizes.batch}")
     sizes.items_per_history = args.items_per_history
-    if args.gru_frames_per_step != 1:
-        sizes.memory["gru_frames_per_step"] = args.gru_frames_per_step
+    sizes.memory.update(parse_memory_settings(args.memory_set))
     setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
@@ -757,10 +771,10 @@ def main(argv=None) -> dict:
         print(f"\ntraining step (forward + backward + AdamW), sim preset, fp32{' + bf16 autocast' * setup.amp}, "
               f"batch {sizes.batch}, "
               + (f"histories drawn as training's (valid frames mean {float(lengths.float().mean()):.0f}, "
-                 f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history, "
-                 f"GRU frames per step {sizes.memory.get('gru_frames_per_step', 1)}), "
+                 f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history), "
                  if lengths is not None
                  else f"{sizes.history_frames}-frame histories, ")
+              + (f"memory settings {parse_memory_settings(args.memory_set)}, " if args.memory_set else "")
               + f"median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
               f"({time.perf_counter() - start:.0f} s)")

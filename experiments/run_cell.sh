@@ -34,6 +34,8 @@ case "$ROW" in
   # session 48); GRU_ITEMS_PER_HISTORY=G also shares one GRU pass between G windows of a demo (default 1: not)
   fm_gru) MEMORY_ARGS=("memory.gru_frames_per_step=${GRU_FRAMES_PER_STEP:-3}"
                        "data.items_per_history=${GRU_ITEMS_PER_HISTORY:-1}") ;;
+  # 3 frames side by side per key token: the row's step ~1.7x faster at the sim preset (the same section)
+  fm_qformer) MEMORY_ARGS=("memory.qformer_frames_per_token=${QFORMER_FRAMES_PER_TOKEN:-3}") ;;
 esac
 
 CELL=experiments/cells/$TASK/${ROW}_seed$SEED

@@ -206,8 +206,12 @@ def test_items_per_history_share_a_pre_pad_and_hold_prefixes_of_one_history(rest
     shorter = int(lengths.min())
     assert torch.equal(batch["force_history"][0, :shorter], batch["force_history"][1, :shorter])
     assert torch.equal(batch["history_group"], groups)
-    bench.main(["--quick", "--part", "train", "--rows", "gru", "--drawn-histories", "--items-per-history", "2",
-                "--gru-frames-per-step", "3"])
-    assert "2 item(s) per history, GRU frames per step 3" in capsys.readouterr().out
+    bench.main(["--quick", "--part", "train", "--rows", "gru", "qformer", "--drawn-histories", "--items-per-history",
+                "2", "--memory-set", "gru_frames_per_step=3", "qformer_frames_per_token=3"])
+    text = capsys.readouterr().out
+    assert "2 item(s) per history), memory settings {'gru_frames_per_step': 3, 'qformer_frames_per_token': 3}" in text
+    assert [r[0] for r in _table_rows(text, "| memory |")] == ["none", "gru", "qformer"]
+    with pytest.raises(SystemExit, match="KEY one of"):
+        bench.main(["--quick", "--part", "train", "--memory-set", "gru_frames=3"])
     with pytest.raises(SystemExit, match="needs --drawn-histories"):
         bench.main(["--quick", "--part", "train", "--items-per-history", "2"])

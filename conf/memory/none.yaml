@@ -13,6 +13,7 @@ qformer_queries: 8
 qformer_layers: 8
 qformer_heads: 8
 qformer_width: 256
+qformer_frames_per_token: 1  # qformer: k consecutive frames side by side per key token, 1/k the tokens (1: one frame a token)
 max_events: 4  # event_oracle only
 force_window: false
 force_window_s: 0.9  # TA-VLA: 10 wrench taps over 0.9 s

@@ -175,22 +175,33 @@ class QFormerHistoryEncoder(nn.Module):
     """Q learnable queries cross-attending to the frame tokens in `layers` blocks: (B, Q, width).
 
     Frame tokens are Linear(frame) + Linear(Fourier(absolute index)), like the Force-VAE's input, so the
-    two encoders see the history the same way and differ in objective (end-to-end vs. frozen VAE)."""
+    two encoders see the history the same way and differ in objective (end-to-end vs. frozen VAE).
+    `frames_per_token` k > 1: a token is k consecutive frames side by side (the index its first frame's;
+    padding frames inside a token read as zeros), so the queries attend to 1/k as many tokens."""
 
     def __init__(self, in_dim: int = 6, queries: int = 8, layers: int = 8, heads: int = 8, width: int = 256,
-                 max_frames: int = 3000, fourier_bands: int = 32, fourier_max_freq: float = 1500.0):
+                 max_frames: int = 3000, fourier_bands: int = 32, fourier_max_freq: float = 1500.0,
+                 frames_per_token: int = 1):
         super().__init__()
-        self.num_tokens, self.out_dim = queries, width
+        if frames_per_token < 1:
+            raise ValueError(f"memory.qformer_frames_per_token: expected >= 1, got {frames_per_token}")
+        self.num_tokens, self.out_dim, self.frames_per_token = queries, width, frames_per_token
         self.max_frames, self.bands, self.max_freq = max_frames, fourier_bands, fourier_max_freq
-        self.frame_proj = nn.Linear(in_dim, width)
+        self.frame_proj = nn.Linear(in_dim * frames_per_token, width)
         self.pos_proj = nn.Linear(2 * fourier_bands + 1, width)
         self.queries = nn.Parameter(torch.randn(queries, width) * 0.02)
         self.blocks = nn.ModuleList(Block(width, width, heads, width // heads, 4, 0.0) for _ in range(layers))
         self.norm = nn.LayerNorm(width)
 
     def forward(self, frames: Tensor, mask: Tensor) -> Tensor:
+        k = self.frames_per_token
+        if k > 1:
+            pad = -frames.shape[1] % k
+            frames = F.pad(frames * mask[..., None], (0, 0, 0, pad))
+            frames = frames.reshape(frames.shape[0], -1, k * frames.shape[2])
+            mask = F.pad(mask, (0, pad)).reshape(mask.shape[0], -1, k).any(-1)
         B, T, _ = frames.shape
-        index = torch.arange(T, device=frames.device).expand(B, T)
+        index = (torch.arange(T, device=frames.device) * k).expand(B, T)
         pos = fourier_features(index, self.max_frames, self.bands, self.max_freq, "log")
         dtype = self.frame_proj.weight.dtype
         u = torch.cat([frames.to(dtype), pos.to(dtype)], dim=-1)

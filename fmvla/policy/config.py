@@ -44,6 +44,7 @@ class MemoryConfig:
     qformer_layers: int = 8
     qformer_heads: int = 8
     qformer_width: int = 256
+    qformer_frames_per_token: int = 1  # k frames side by side per key token (1: the paper's one frame a token)
     max_events: int = 4  # count oracle: counts above this share one code
     force_window: bool = False
     force_window_s: float = 0.9

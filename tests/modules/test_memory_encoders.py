@@ -207,3 +207,23 @@ def test_qformer_keys_and_values_from_the_narrow_input_equal_projecting_each_lay
     assert torch.allclose(fast, ref, atol=1e-10)
     for name, grad in ref_grads.items():
         assert torch.allclose(fast_grads[name], grad, atol=1e-9), name
+
+
+def test_qformer_with_k_frames_per_token_ignores_padding_and_reads_every_frame():
+    torch.manual_seed(0)
+    enc = QFormerHistoryEncoder(6, queries=4, layers=2, heads=2, width=32, frames_per_token=3).double().eval()
+    x, mask = _padded([25, 7, 1, 9], seed=3)
+    x = x.double()
+    out = enc(x, mask)
+    assert out.shape == (4, 4, 32)
+    x2 = x.clone()
+    x2[~mask] = 100.0  # padding, also inside an item's last token (7 = 2 tokens + 1 frame), must not matter
+    torch.testing.assert_close(enc(x2, mask), out, atol=1e-10, rtol=0)
+    longer = torch.cat([x, torch.randn(4, 5, 6, dtype=torch.float64)], dim=1)  # more padding after the batch
+    torch.testing.assert_close(enc(longer, torch.cat([mask, torch.zeros(4, 5, dtype=torch.bool)], 1)), out,
+                               atol=1e-10, rtol=0)
+    x3 = x.clone()
+    x3[1, 6] += 1.0  # the last valid frame of a partial token is read
+    assert not torch.allclose(enc(x3, mask)[1], out[1])
+    with pytest.raises(ValueError, match="qformer_frames_per_token"):
+        QFormerHistoryEncoder(6, frames_per_token=0)

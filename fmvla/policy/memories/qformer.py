@@ -17,4 +17,4 @@ class QFormerMemory(MemoryKind):
     def build(self, cfg, vae) -> nn.Module:
         m = self.memory
         return QFormerHistoryEncoder(WRENCH_DIM, m.qformer_queries, m.qformer_layers, m.qformer_heads,
-                                     m.qformer_width)
+                                     m.qformer_width, frames_per_token=m.qformer_frames_per_token)
