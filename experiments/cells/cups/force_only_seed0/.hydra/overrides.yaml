@@ -1,0 +1,9 @@
+- +experiment=paper/force_only
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.vae_checkpoint=/work/wt-s47v/outputs/s47/vae3_clip3/checkpoints/last.ckpt
+- ckpt_path=outputs/cells/cups/force_only_seed0/checkpoints/last.ckpt
