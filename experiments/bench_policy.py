@@ -63,7 +63,7 @@ import yaml
 from torch import nn
 
 from fmvla.config import memory_config, memory_names, memory_rows
-from fmvla.data.vla_dataset import LONG_HISTORY_FIELDS
+from fmvla.data.vla_dataset import LONG_HISTORY_FIELDS, check_items_per_history
 from fmvla.eval.table import ROW_BY_ID
 from fmvla.lit.schedules import adamw_with_warmup
 from fmvla.modules.force_vae import ForceVAE, ForceVAEConfig
@@ -744,10 +744,13 @@ def main(argv=None) -> dict:
     sizes.drawn_histories = args.drawn_histories
     if args.items_per_history != 1 and not args.drawn_histories:
         raise SystemExit("--items-per-history: needs --drawn-histories (groups share a drawn pre-pad)")
-    if args.items_per_history < 1 or sizes.batch % args.items_per_history:
-        raise SystemExit(f"--items-per-history {args.items_per_history}: must be >= 1 and divide the batch {sizes.batch}")
+    try:
+        check_items_per_history(args.items_per_history, sizes.batch)
+    except ValueError as e:
+        raise SystemExit(f"--items-per-history: {e}") from None
     sizes.items_per_history = args.items_per_history
-    sizes.memory.update(parse_memory_settings(args.memory_set))
+    memory_settings = parse_memory_settings(args.memory_set)
+    sizes.memory.update(memory_settings)
     setup = Setup(device, sizes, amp=args.autocast, quick=args.quick, budget_s=args.budget_s)
 
     def repeats(key: str) -> int:
@@ -774,7 +777,7 @@ def main(argv=None) -> dict:
                  f"longest {int(lengths.max())}, {sizes.items_per_history} item(s) per history), "
                  if lengths is not None
                  else f"{sizes.history_frames}-frame histories, ")
-              + (f"memory settings {parse_memory_settings(args.memory_set)}, " if args.memory_set else "")
+              + (f"memory settings {memory_settings}, " if memory_settings else "")
               + f"median of up to {repeats('train')} rounds (a row sits out "
               f"once its steps took {args.budget_s:g} s) after {warmup('train')} warm-up steps "
               f"({time.perf_counter() - start:.0f} s)")

@@ -818,6 +818,13 @@ class VLAWindowDataset(Dataset):
         return state
 
 
+def check_items_per_history(items_per_history: int, batch_size: int) -> None:
+    """data.items_per_history must be >= 1 and divide the batch (a batch is whole groups)."""
+    if items_per_history < 1 or batch_size % items_per_history:
+        raise ValueError(f"data.items_per_history={items_per_history} must be >= 1 and divide "
+                         f"data.batch_size={batch_size}")
+
+
 class HistoryGroupBatchSampler(Sampler):
     """Batches of (item, history group) pairs: `batch_size // items_per_history` anchor items drawn by
     `weights`, each with `items_per_history - 1` more items of the anchor's demo (drawn by the weights within
@@ -825,9 +832,7 @@ class HistoryGroupBatchSampler(Sampler):
 
     def __init__(self, weights: torch.Tensor, demo_ends: np.ndarray, batch_size: int, items_per_history: int,
                  num_batches: int, seed: int = 0):
-        if items_per_history < 1 or batch_size % items_per_history:
-            raise ValueError(f"data.items_per_history={items_per_history} must be >= 1 and divide "
-                             f"data.batch_size={batch_size}")
+        check_items_per_history(items_per_history, batch_size)
         self.weights, self.ends = weights.double(), np.asarray(demo_ends)
         self.batch_size, self.per_history, self.num_batches = int(batch_size), int(items_per_history), int(num_batches)
         self.generator = torch.Generator().manual_seed(seed)

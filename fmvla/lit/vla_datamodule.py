@@ -24,6 +24,7 @@ from fmvla.data.vla_dataset import (
     EventSampling,
     VLAWindowDataset,
     WindowConfig,
+    check_items_per_history,
     fit_vla_normalizers,
     normalizers_state_dict,
     vla_collate,
@@ -136,9 +137,7 @@ class VLADataModule(L.LightningDataModule):
                              f"cached (memory=fm_vae, force_only, state_only); memory {self.memory.name} has "
                              f"encoder={self.memory.encoder}, which trains with the policy: set it to 0")
         self.items_per_history = int(items_per_history)
-        if self.items_per_history < 1 or self.batch_size % self.items_per_history:
-            raise ValueError(f"data.items_per_history={items_per_history} must be >= 1 and divide "
-                             f"data.batch_size={self.batch_size}")
+        check_items_per_history(self.items_per_history, self.batch_size)
         if self.items_per_history > 1 and not (kind is not None and kind.shares_history_prefixes):
             sharing = [name for name in registered() if kind_class(name).shares_history_prefixes]
             raise ValueError(f"data.items_per_history={self.items_per_history}: memory {self.memory.name} "
