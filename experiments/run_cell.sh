@@ -9,7 +9,8 @@
 # true-progress diagnostic). force_only / fm_vla need FORCE_VAE=<Force-VAE checkpoint>, state_only STATE_VAE=<...>
 # (the three-task VAEs: experiments/run_vae.sh force|state). Resumable: rerun the same line after a stop
 # (the dataset continues from its parts, training from last.ckpt with its clock). Environment: PY (default
-# .venv/bin/python), one torch thread; run at most two side by side on 2 cores.
+# .venv/bin/python), STEPS (a step budget instead of the clock, below), one torch thread; run at most two side by
+# side on 2 cores.
 set -euo pipefail
 TASK=${1:?usage: experiments/run_cell.sh TASK ROW [SEED]}
 ROW=${2:?usage: experiments/run_cell.sh TASK ROW [SEED]}
@@ -38,8 +39,19 @@ case "$ROW" in
   fm_qformer) MEMORY_ARGS=("memory.qformer_frames_per_token=${QFORMER_FRAMES_PER_TOKEN:-3}") ;;
 esac
 
-CELL=experiments/cells/$TASK/${ROW}_seed$SEED
-RUN=outputs/cells/$TASK/${ROW}_seed$SEED
+# STEPS=<n>: a step budget instead of the preset's clock (e.g. an architecture row at the steps FM-VLA reached in
+# its 60 min); such a cell is kept apart from the clock-budgeted ones: experiments/cells_steps/<task>/<row>_seed<s>_steps<n>
+CELLS=cells
+NAME=${ROW}_seed$SEED
+BUDGET_ARGS=()
+if [ -n "${STEPS:-}" ]; then
+  [[ "$STEPS" =~ ^[1-9][0-9]*$ ]] || { echo "run_cell.sh: STEPS='$STEPS' is not a positive step count" >&2; exit 2; }
+  CELLS=cells_steps
+  NAME=${NAME}_steps$STEPS
+  BUDGET_ARGS=("trainer.max_steps=$STEPS" "trainer.max_time=00:12:00:00")  # the clock only as a cap (and a record)
+fi
+CELL=experiments/$CELLS/$TASK/$NAME
+RUN=outputs/$CELLS/$TASK/$NAME
 if [ -e "$CELL" ]; then echo "$CELL exists: this cell is done"; exit 0; fi
 
 ensure_data "$TASK"
@@ -47,6 +59,6 @@ RESUME=()
 [ -f "$RUN/checkpoints/last.ckpt" ] && RESUME=("ckpt_path=$RUN/checkpoints/last.ckpt")
 if [ ! -f "$RUN/eval/metrics.json" ]; then
   "$PY" train.py "+experiment=$EXPERIMENT" "task=$TASK" "+preset=sim_$TASK" "seed=$SEED" "data.files=[$DATA]" \
-      torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
+      torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "${BUDGET_ARGS[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
 fi
-"$PY" -m fmvla.eval.archive "$RUN" --into "experiments/cells/$TASK"
+"$PY" -m fmvla.eval.archive "$RUN" --into "experiments/$CELLS/$TASK"

@@ -41,6 +41,17 @@ def test_an_archived_cell_is_not_run_again(tmp_path):
     assert not (tmp_path / "data").exists()
 
 
+def test_a_step_budget_is_checked_and_kept_apart(tmp_path):
+    proc = _run(tmp_path, "cups", "fm_gru", "0", env={"STEPS": "18k"})
+    assert proc.returncode == 2 and "STEPS='18k' is not a positive step count" in proc.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
+    # the clock-budgeted cell of the same row and seed does not count as the step-budgeted one, and back
+    (tmp_path / "experiments" / "cells" / "cups" / "fm_gru_seed0").mkdir(parents=True)
+    (tmp_path / "experiments" / "cells_steps" / "cups" / "fm_gru_seed0_steps18000").mkdir(parents=True)
+    proc = _run(tmp_path, "cups", "fm_gru", "0", env={"STEPS": "18000"})
+    assert proc.returncode == 0 and "cells_steps/cups/fm_gru_seed0_steps18000 exists" in proc.stdout
+
+
 def test_run_vae_names_an_unknown_vae_before_anything_starts(tmp_path):
     proc = _run(tmp_path, "torque", script="run_vae.sh")
     assert proc.returncode == 2 and "unknown VAE 'torque' (force, state)" in proc.stderr
