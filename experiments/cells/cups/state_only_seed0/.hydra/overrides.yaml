@@ -1,0 +1,8 @@
+- +experiment=paper/state_only
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.vae_checkpoint=outputs/vae3/state/checkpoints/last.ckpt

@@ -1,0 +1,7 @@
+- +experiment=diagnostic/event_oracle
+- task=wipe
+- +preset=sim_wipe
+- seed=0
+- data.files=[data/wipe_dart_reach.hdf5]
+- torch_threads=1
+- evaluation.videos=0
