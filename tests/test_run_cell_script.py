@@ -45,9 +45,15 @@ def test_a_step_budget_is_checked_and_kept_apart(tmp_path):
     proc = _run(tmp_path, "cups", "fm_gru", "0", env={"STEPS": "18k"})
     assert proc.returncode == 2 and "STEPS='18k' is not a positive step count" in proc.stderr
     assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
-    # the clock-budgeted cell of the same row and seed does not count as the step-budgeted one, and back
+    # the clock-budgeted cell of the same row and seed does not count as the step-budgeted one: the script goes
+    # on to the dataset (sim_data.sh's ensure_data, which this empty folder cannot run), and back
     (tmp_path / "experiments" / "cells" / "cups" / "fm_gru_seed0").mkdir(parents=True)
+    proc = _run(tmp_path, "cups", "fm_gru", "0", env={"STEPS": "18000"})
+    assert proc.returncode != 0 and "exists" not in proc.stdout and "sim_data.sh" in proc.stderr
+    (tmp_path / "experiments" / "cells" / "cups" / "fm_gru_seed0").rmdir()
     (tmp_path / "experiments" / "cells_steps" / "cups" / "fm_gru_seed0_steps18000").mkdir(parents=True)
+    proc = _run(tmp_path, "cups", "fm_gru", "0")
+    assert proc.returncode != 0 and "exists" not in proc.stdout and "sim_data.sh" in proc.stderr
     proc = _run(tmp_path, "cups", "fm_gru", "0", env={"STEPS": "18000"})
     assert proc.returncode == 0 and "cells_steps/cups/fm_gru_seed0_steps18000 exists" in proc.stdout
 
