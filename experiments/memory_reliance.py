@@ -7,8 +7,10 @@ that ignores the memory scores the same either way. Same flow time and noise for
 repeat), windows spread evenly over the validation demos, grouped by the events so far.
 
   python experiments/memory_reliance.py --run outputs/<stage-2 run> [--ckpt best|last|PATH] [--items 256]
-      [--split valid|train] [--swap memory|state_window]
+      [--split valid|train] [--swap memory|state_window] [--partner other_count|same_count]
 --swap state_window swaps FM-VLA's short state-window token instead (the recent motion, not the count).
+--partner same_count swaps in the memory of a window of another demo with the same count: a policy that reads
+only the count from its memory scores the same; one that reads its demo's own trajectory from it does not.
 """
 
 from __future__ import annotations
@@ -36,12 +38,16 @@ def item_count(item: dict) -> int:
 
 
 SWAPS = ("memory", "state_window")  # what is swapped: the long memory's features, or the short state-window token's taps
+PARTNERS = ("other_count", "same_count")  # whose memory is swapped in: another count's, or another demo's at this count
 
 
 @torch.no_grad()
-def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "memory") -> list[dict]:
+def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "memory",
+             partner: str = "other_count") -> list[dict]:
     if swap not in SWAPS:
         raise ValueError(f"memory_reliance: swap={swap!r}, expected one of {SWAPS}")
+    if partner not in PARTNERS:
+        raise ValueError(f"memory_reliance: partner={partner!r}, expected one of {PARTNERS}")
     if (model.memory if swap == "memory" else model.state_window_proj) is None:
         raise ValueError(f"memory_reliance: the policy has no {swap} input to swap (memory.encoder / memory.state_window)")
     rng = np.random.default_rng(seed)
@@ -49,28 +55,34 @@ def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "m
     chosen = [dataset[int(i)] for i in index]
     batches = [vla_collate([item]) for item in chosen]
     counts = np.array([item_count(item) for item in chosen])
+    demos = np.array([dataset.locate(int(i))[0] for i in index])
     if swap == "memory":
         key, values = "memory_latent", [model.memory.features(b) for b in batches]
     else:
         key, values = "state_window", [b["state_window"] for b in batches]
     rows = []
     for j, batch in enumerate(batches):
-        others = np.flatnonzero(counts != counts[j])
+        if partner == "other_count":
+            others = np.flatnonzero(counts != counts[j])
+        else:
+            others = np.flatnonzero((counts == counts[j]) & (demos != demos[j]))
         if not len(others):
             continue
-        other = values[int(rng.choice(others))]
+        k = int(rng.choice(others))
+        other = values[k]
         losses = {"own": 0.0, "swapped": 0.0}
         for r in range(repeats):
             for name, value in (("own", values[j]), ("swapped", other)):
                 gen = torch.Generator().manual_seed(seed * 100003 + j * 101 + r)  # paired: same t and noise
                 loss, _ = model.loss(dict(batch, **{key: value}), generator=gen)
                 losses[name] += float(loss) / repeats
-        rows.append({"count": int(counts[j]), **losses})
+        rows.append({"window": int(index[j]), "count": int(counts[j]), "demo": int(demos[j]),
+                     "partner_count": int(counts[k]), "partner_demo": int(demos[k]), **losses})
     return rows
 
 
 def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, split: str = "valid",
-            swap: str = "memory") -> list[dict]:
+            swap: str = "memory", partner: str = "other_count") -> list[dict]:
     """The Stage-2 data config (cfg.data of the run) and a checkpoint -> one row per window of `split`
     (valid: held-out demos; train: the demos it was trained on, as training reads them, pre-pad included:
     reliance there far above the held-out one is a policy that tells its training demos apart by memory)."""
@@ -80,13 +92,14 @@ def measure(data_cfg, ckpt, items: int = 256, repeats: int = 4, seed: int = 0, s
     datamodule.setup("fit")
     model = load_policy(ckpt).model.eval()
     dataset = datamodule.valid_set if split == "valid" else datamodule.train_set
-    return reliance(model, dataset, items, repeats, seed, swap)
+    return reliance(model, dataset, items, repeats, seed, swap, partner)
 
 
-def summarise(rows: list[dict]) -> str:
+def summarise(rows: list[dict], partner: str = "other_count") -> str:
     """Per group: mean losses, their ratio, and the paired difference's mean +- its standard error (the
     windows differ far more between each other than the two memories do, so only the pairing resolves it)."""
-    lines = ["| events so far | windows | loss, own memory | loss, another count's memory | ratio "
+    whose = "another count's" if partner == "other_count" else "another demo's, same count,"
+    lines = [f"| events so far | windows | loss, own memory | loss, {whose} memory | ratio "
              "| difference (+- s.e.) |", "| --- | --- | --- | --- | --- | --- |"]
     groups = [("0", [r for r in rows if r["count"] == 0]), (">= 1", [r for r in rows if r["count"] >= 1]),
               ("all", rows)]
@@ -110,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="valid", choices=("valid", "train"), help="held-out or training demos")
     ap.add_argument("--swap", default="memory", choices=SWAPS,
                     help="swap the long memory (default) or the short state-window token's taps")
+    ap.add_argument("--partner", default="other_count", choices=PARTNERS,
+                    help="swap in another count's memory (default) or another demo's at the same count")
     ap.add_argument("--repeats", type=int, default=4, help="flow times and noises per window")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -120,11 +135,13 @@ def main(argv=None) -> int:
     ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
     torch.set_num_threads(1)
     try:
-        rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap)
+        rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap,
+                       args.partner)
     except ValueError as e:  # a checkpoint without the input to swap, windows without event counts
         raise SystemExit(f"{e} ({ckpt})") from None
-    print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each, {args.swap} swapped")
-    print(summarise(rows))
+    print(f"{ckpt}: {len(rows)} {args.split} windows, {args.repeats} flow draws each, {args.swap} swapped "
+          f"({args.partner})")
+    print(summarise(rows, args.partner))
     return 0
 
 

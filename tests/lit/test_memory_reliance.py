@@ -25,8 +25,13 @@ def test_swapping_the_memory_changes_nothing_through_a_zero_projector_and_someth
     assert trained and {r["count"] for r in trained} >= {0, 1}  # windows before and after a click
     assert all(np.isfinite(r["own"]) and np.isfinite(r["swapped"]) for r in trained)
     assert any(abs(r["swapped"] - r["own"]) > 1e-7 for r in trained)  # a trained projector passes the memory on
+    assert all(r["partner_count"] != r["count"] for r in trained)
     on_train = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, split="train")
     assert on_train and [r["own"] for r in on_train] != [r["own"] for r in trained]  # other windows: other losses
+    same = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, split="train", partner="same_count")
+    assert same and all(r["partner_count"] == r["count"] and r["partner_demo"] != r["demo"] for r in same)
+    own = {r["window"]: r["own"] for r in on_train}  # the same window and draws: the same own-memory loss
+    assert all(r["own"] == own[r["window"]] for r in same)
     window = memory_reliance.measure(cfg.data, ckpt, items=12, repeats=2, swap="state_window")
     assert [r["own"] for r in window] == [r["own"] for r in trained]  # the same windows and draws ...
     assert [r["swapped"] for r in window] != [r["swapped"] for r in trained]  # ... another input swapped
