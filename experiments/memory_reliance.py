@@ -27,14 +27,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from fmvla.data.vla_dataset import vla_collate  # noqa: E402
 from fmvla.policy.runtime import load_policy  # noqa: E402
+from fmvla.tasks.registry import MEMORY_EVENT  # noqa: E402
 from fmvla.training import build  # noqa: E402
 
 
 def item_count(item: dict) -> int:
-    counts = [int(v) for v in item["events_so_far"].values() if int(v) >= 0]
-    if not counts:
-        raise ValueError("memory_reliance: the windows carry no event counts (events_so_far)")
-    return counts[0]
+    """The window's count so far of its task's memory event (buttons clicks, wipe rounds, cups lifts)."""
+    event = MEMORY_EVENT.get(item["task"])
+    count = item["events_so_far"].get(event)
+    if count is None or int(count) < 0:
+        raise ValueError(f"memory_reliance: the {item['task']} windows carry no count of {event!r} "
+                         f"(events_so_far has {sorted(item['events_so_far'])})")
+    return int(count)
 
 
 SWAPS = ("memory", "state_window")  # what is swapped: the long memory's features, or the short state-window token's taps
@@ -55,7 +59,7 @@ def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "m
     chosen = [dataset[int(i)] for i in index]
     batches = [vla_collate([item]) for item in chosen]
     counts = np.array([item_count(item) for item in chosen])
-    demos = np.array([dataset.locate(int(i))[0] for i in index])
+    demos = np.array([f"{item['path']}:{item['demo']}" for item in chosen])
     if swap == "memory":
         key, values = "memory_latent", [model.memory.features(b) for b in batches]
     else:
@@ -76,8 +80,8 @@ def reliance(model, dataset, items: int, repeats: int, seed: int, swap: str = "m
                 gen = torch.Generator().manual_seed(seed * 100003 + j * 101 + r)  # paired: same t and noise
                 loss, _ = model.loss(dict(batch, **{key: value}), generator=gen)
                 losses[name] += float(loss) / repeats
-        rows.append({"window": int(index[j]), "count": int(counts[j]), "demo": int(demos[j]),
-                     "partner_count": int(counts[k]), "partner_demo": int(demos[k]), **losses})
+        rows.append({"window": int(index[j]), "count": int(counts[j]), "demo": str(demos[j]),
+                     "partner_count": int(counts[k]), "partner_demo": str(demos[k]), **losses})
     return rows
 
 

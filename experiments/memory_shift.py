@@ -4,13 +4,16 @@ distance to the nearest training-demo window's tokens.
 
 A memory whose input follows the policy's own motion (a joint-state history) can drift away from every
 demonstration once the rollout differs from the demos; one that stays quiet off contact (a wrench history)
-need not. The distances are Euclidean in the projected memory tokens (what the action expert reads, so the
-directions it ignores weigh nothing); `ratio` is a rollout's median nearest distance over the held-out
-windows' median (1: as in distribution as an unseen demo).
+need not. The distances are Euclidean in the projected memory tokens (the expert's input, so each direction
+weighs as much as the projector passes it on); the training windows are read as the held-out ones and the
+rollouts are, without training's pre-pad draws. `ratio` is a rollout's median nearest distance over the held-out
+windows' median (1: as close to the training demos as an unseen demo); it is also given over the first and the
+last third of a rollout's re-plans (a drift after a stall shows in the last third only).
 
   python experiments/memory_shift.py --run outputs/<stage-2 run> [--ckpt best|last|PATH] [--trials 3]
       [--items 512] [--seed-start SEED]
-Rollouts use the run's evaluation settings (execute_steps, temperatures, unstick_s) and its protocol's seeds.
+Rollouts use the run's evaluation settings (fmvla.eval.after_training.evaluation_settings: execute_steps,
+temperatures, unstick_s ...) and targets, `--trials` each, from the protocol's first seed.
 """
 
 from __future__ import annotations
@@ -25,17 +28,24 @@ from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fmvla.data.vla_dataset import vla_collate  # noqa: E402
+from fmvla.data.vla_dataset import VLAWindowDataset, vla_collate  # noqa: E402
+from fmvla.eval.after_training import evaluation_settings  # noqa: E402
 from fmvla.eval.runner import (  # noqa: E402
     DEMO_SEED_LIMIT,
+    _check_targets,
+    _facts,
     _init_eval_worker,
     _run_eval_trial,
+    _validate,
+    check_seeds_disjoint,
     eval_env_kwargs,
+    normalize_trials,
     plan_trials,
-    task_protocol,
 )
-from fmvla.policy.runtime import load_policy  # noqa: E402
 from fmvla.training import build  # noqa: E402
+
+POLICY_SETTINGS = ("temporal_ensemble", "hold_latch_mm", "sample_temperature", "gripper_temperature",
+                   "gripper_hold_s", "unstick_s")  # what _init_eval_worker reads besides execute_steps
 
 
 @torch.no_grad()
@@ -45,79 +55,87 @@ def demo_tokens(model, dataset, items: int) -> np.ndarray:
     return np.stack([model.memory(vla_collate([dataset[int(i)]])).flatten().numpy() for i in index])
 
 
-@torch.no_grad()
-def rollout_tokens(ckpt: Path, eval_cfg: dict, trials: int, seed_start: int | None,
-                   max_episode_s: float | None = None) -> list[dict]:
-    """Run `trials` rollouts per target with the run's evaluation settings; each record gains `tokens`
-    (re-plans, flattened projected memory tokens)."""
-    policy = load_policy(ckpt, "cpu")
-    env_kwargs, protocol = task_protocol(policy)
-    targets = sorted(int(t) for t in protocol["trials"])
-    start = int(seed_start if seed_start is not None else protocol.get("seed_start", DEMO_SEED_LIMIT))
-    settings = {k: eval_cfg.get(k) for k in ("temporal_ensemble", "hold_latch_mm", "gripper_temperature",
-                                             "gripper_hold_s", "unstick_s")}
-    settings.update(execute_steps=int(eval_cfg["execute_steps"]), horizon=int(policy.cfg.horizon),
-                    sample_temperature=float(eval_cfg.get("sample_temperature", 1.0)), compile=False,
-                    policy_server=None)
-    kwargs = eval_env_kwargs(policy, env_kwargs, 0, max_episode_s or eval_cfg.get("max_episode_s"))
-    state = _init_eval_worker(str(ckpt), "cpu", policy.task, kwargs, settings)
-    live = state["policy"]
-    tokens: list[np.ndarray] = []
-    build_batch = live._batch
-
-    def recording_batch(instruction: str) -> dict:  # the batch each re-plan reads, and its memory tokens
-        batch = build_batch(instruction)
-        tokens.append(live.model.memory(batch).flatten().numpy())
-        return batch
-
-    live._batch = recording_batch
-    records = []
-    for job in plan_trials({t: trials for t in targets}, start, 0):
-        tokens.clear()
-        record = _run_eval_trial(state, job)
-        records.append({**record, "tokens": np.stack(tokens)})
-    return records
-
-
-def nearest(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+def nearest_distance(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Each point's Euclidean distance to its nearest reference point."""
     p, r = points.astype(np.float64), reference.astype(np.float64)
     d2 = (p ** 2).sum(1)[:, None] - 2 * p @ r.T + (r ** 2).sum(1)[None]
     return np.sqrt(np.maximum(d2, 0).min(1))
 
 
+@torch.no_grad()
 def measure(cfg, ckpt: Path, trials: int, items: int, seed_start: int | None = None,
             max_episode_s: float | None = None) -> dict:
     """A Stage-2 run's config (its data and evaluation) and checkpoint -> the held-out windows' median nearest
-    distance and one record per rollout (its outcome, re-plans, `ratio`, `beyond_p95`)."""
-    datamodule = build(cfg.data)
-    datamodule.setup("fit")
-    model = load_policy(ckpt).model.eval()
+    distance and one record per rollout (its outcome, `replans`, per-re-plan `distances`, `ratio`, `beyond_p95`)."""
+    ckpt = Path(ckpt)
+    settings = evaluation_settings(cfg)
+    facts = _facts(ckpt)
+    targets = sorted(normalize_trials(settings["trials"] or facts["protocol"]["trials"]))
+    plan = {t: int(trials) for t in targets}
+    start = int(seed_start if seed_start is not None else facts["protocol"].get("seed_start", DEMO_SEED_LIMIT))
+    _validate(settings["execute_steps"], facts["horizon"], 1, 0)
+    _check_targets(facts["task"], facts["env_kwargs"], plan)
+    jobs = plan_trials(plan, start, 0)
+    check_seeds_disjoint([j["seed"] for j in jobs], facts["data_files"])  # a demo's layout would bias the distances
+    env_kwargs = eval_env_kwargs(facts.pop("policy"), facts["env_kwargs"], 0,
+                                 max_episode_s if max_episode_s is not None else settings["max_episode_s"])
+    worker = {k: settings[k] for k in POLICY_SETTINGS}
+    worker.update(execute_steps=settings["execute_steps"], horizon=facts["horizon"], compile=False, policy_server=None)
+    state = _init_eval_worker(str(ckpt), "cpu", facts["task"], env_kwargs, worker)
+    live = state["policy"]
+    model = live.model
     if model.memory is None:
         raise ValueError(f"memory_shift: {ckpt} has no long memory (memory.encoder) to measure")
-    train = demo_tokens(model, datamodule.train_set, items)
+
+    datamodule = build(cfg.data)
+    datamodule.setup("fit")
+    train_windows = VLAWindowDataset(datamodule.paths, "train", datamodule.window, datamodule.normalizers,
+                                     train=False, seed=datamodule.seed)  # no pre-pad: read as the rollouts are
+    train = demo_tokens(model, train_windows, items)
     valid = demo_tokens(model, datamodule.valid_set, items)
-    held_out = nearest(valid, train)
-    records = rollout_tokens(ckpt, OmegaConf.to_container(cfg.evaluation, resolve=True), trials, seed_start,
-                             max_episode_s)
-    base = float(np.median(held_out))
-    for r in records:
-        d = nearest(r.pop("tokens"), train)
-        r.update(median_nn=float(np.median(d)), ratio=float(np.median(d)) / base,
-                 beyond_p95=float((d > np.quantile(held_out, 0.95)).mean()), replans=len(d))
-    return {"held_out_median_nn": base, "train_windows": len(train), "held_out_windows": len(valid),
+    held_out = nearest_distance(valid, train)
+    held_out_median = float(np.median(held_out))
+    if held_out_median <= 0:
+        raise ValueError(f"memory_shift: {ckpt}'s memory tokens are the same for every window (a zero projector?): "
+                         "there is no distribution to leave")
+
+    readings: list[np.ndarray] = []
+    build_batch = live._batch
+
+    def recording_batch(instruction: str) -> dict:  # the batch each re-plan reads, and its memory tokens
+        batch = build_batch(instruction)
+        readings.append(model.memory(batch).flatten().numpy())
+        return batch
+
+    live._batch = recording_batch
+    records = []
+    for job in jobs:
+        readings.clear()
+        record = _run_eval_trial(state, job)
+        if not readings:
+            raise ValueError(f"memory_shift: trial seed {job['seed']} ended before its first re-plan "
+                             f"({record['reason']})")
+        d = nearest_distance(np.stack(readings), train)
+        third = max(1, len(d) // 3)
+        record.update(replans=len(d), distances=d.tolist(), ratio=float(np.median(d)) / held_out_median,
+                      ratio_first_third=float(np.median(d[:third])) / held_out_median,
+                      ratio_last_third=float(np.median(d[-third:])) / held_out_median,
+                      beyond_p95=float((d > np.quantile(held_out, 0.95)).mean()))
+        records.append(record)
+    return {"held_out_median_nn": held_out_median, "train_windows": len(train), "held_out_windows": len(valid),
             "records": records}
 
 
 def summarise(result: dict) -> str:
     lines = [f"held-out demo windows: median nearest distance {result['held_out_median_nn']:.3f} "
              f"({result['held_out_windows']} windows against {result['train_windows']} training windows)",
-             "| trial seed | target | outcome | re-plans | median nearest / held-out | share beyond held-out p95 |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "| trial seed | target | outcome | re-plans | median nearest / held-out | first third | last third "
+             "| share beyond held-out p95 |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in result["records"]:
         outcome = "success" if r["success"] else f"{r['reason']} ({r['detail']})" if r.get("detail") else r["reason"]
         lines.append(f"| {r['seed']} | {r['target']} | {outcome} | {r['replans']} | {r['ratio']:.2f} "
-                     f"| {r['beyond_p95']:.2f} |")
+                     f"| {r['ratio_first_third']:.2f} | {r['ratio_last_third']:.2f} | {r['beyond_p95']:.2f} |")
     ratios = [r["ratio"] for r in result["records"]]
     lines.append(f"median over rollouts: ratio {np.median(ratios):.2f}, share beyond p95 "
                  f"{np.median([r['beyond_p95'] for r in result['records']]):.2f}")
