@@ -119,10 +119,24 @@ def summarise(rows: list[dict], partner: str = "other_count") -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_run_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--run", required=True, help="a Stage-2 run folder (its .hydra/config.yaml builds the data)")
     ap.add_argument("--ckpt", default="best", help="best | last | a checkpoint path")
+
+
+def stage2_run(args, tool: str):
+    """--run and --ckpt -> (the run's config, the checkpoint's path); a folder that is no train.py run exits."""
+    run = Path(args.run)
+    config = run / ".hydra" / "config.yaml"
+    if not config.is_file():
+        raise SystemExit(f"{tool}: {config} not found (--run must be a train.py run folder)")
+    ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
+    return OmegaConf.load(config), ckpt
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_run_arguments(ap)
     ap.add_argument("--items", type=int, default=256, help="windows, spread evenly over the split")
     ap.add_argument("--split", default="valid", choices=("valid", "train"), help="held-out or training demos")
     ap.add_argument("--swap", default="memory", choices=SWAPS,
@@ -132,14 +146,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=4, help="flow times and noises per window")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    run = Path(args.run)
-    config = run / ".hydra" / "config.yaml"
-    if not config.is_file():
-        raise SystemExit(f"memory_reliance: {config} not found (--run must be a train.py run folder)")
-    ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
+    cfg, ckpt = stage2_run(args, "memory_reliance")
     torch.set_num_threads(1)
     try:
-        rows = measure(OmegaConf.load(config).data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap,
+        rows = measure(cfg.data, ckpt, args.items, args.repeats, args.seed, args.split, args.swap,
                        args.partner)
     except ValueError as e:  # a checkpoint without the input to swap, windows without event counts
         raise SystemExit(f"{e} ({ckpt})") from None

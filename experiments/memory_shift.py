@@ -24,9 +24,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from memory_reliance import add_run_arguments, stage2_run  # noqa: E402  (the two tools read a run alike)
 
 from fmvla.data.vla_dataset import VLAWindowDataset, vla_collate  # noqa: E402
 from fmvla.eval.after_training import evaluation_settings  # noqa: E402
@@ -144,19 +145,15 @@ def summarise(result: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--run", required=True, help="a Stage-2 run folder (its .hydra/config.yaml builds the data)")
-    ap.add_argument("--ckpt", default="best", help="best | last | a checkpoint path")
+    add_run_arguments(ap)
     ap.add_argument("--trials", type=int, default=3, help="rollouts per target")
     ap.add_argument("--items", type=int, default=512, help="demo windows per split, spread evenly")
     ap.add_argument("--seed-start", type=int, default=None, help="first trial seed (default: the protocol's)")
     args = ap.parse_args(argv)
-    run = Path(args.run)
-    if not (run / ".hydra" / "config.yaml").is_file():
-        raise SystemExit(f"memory_shift: {run / '.hydra' / 'config.yaml'} not found (--run must be a train.py run)")
-    ckpt = Path(args.ckpt) if args.ckpt not in ("best", "last") else run / "checkpoints" / f"{args.ckpt}.ckpt"
+    cfg, ckpt = stage2_run(args, "memory_shift")
     torch.set_num_threads(1)
     try:
-        result = measure(OmegaConf.load(run / ".hydra" / "config.yaml"), ckpt, args.trials, args.items, args.seed_start)
+        result = measure(cfg, ckpt, args.trials, args.items, args.seed_start)
     except ValueError as e:
         raise SystemExit(f"{e}") from None
     print(f"{ckpt}: {args.trials} rollouts per target")
