@@ -1,0 +1,12 @@
+- +experiment=paper/fm_gru
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.gru_frames_per_step=3
+- data.items_per_history=1
+- trainer.max_steps=18000
+- trainer.max_time=00:12:00:00
+- ckpt_path=outputs/cells_steps/cups/fm_gru_seed0_steps18000/checkpoints/last.ckpt

@@ -1,0 +1,11 @@
+- +experiment=paper/fm_qformer
+- task=cups
+- +preset=sim_cups
+- seed=0
+- data.files=[data/cups_dart_reach_left.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.qformer_frames_per_token=3
+- trainer.max_steps=18000
+- trainer.max_time=00:12:00:00
+- ckpt_path=outputs/cells_steps/cups/fm_qformer_seed0_steps18000/checkpoints/last.ckpt
