@@ -83,8 +83,7 @@ def measure(cfg, ckpt: Path, trials: int, items: int, seed_start: int | None = N
     worker = {k: settings[k] for k in POLICY_SETTINGS}
     worker.update(execute_steps=settings["execute_steps"], horizon=facts["horizon"], compile=False, policy_server=None)
     state = _init_eval_worker(str(ckpt), "cpu", facts["task"], env_kwargs, worker)
-    live = state["policy"]
-    model = live.model
+    model = state["policy"].model
     if model.memory is None:
         raise ValueError(f"memory_shift: {ckpt} has no long memory (memory.encoder) to measure")
 
@@ -100,29 +99,25 @@ def measure(cfg, ckpt: Path, trials: int, items: int, seed_start: int | None = N
         raise ValueError(f"memory_shift: {ckpt}'s memory tokens are the same for every window (a zero projector?): "
                          "there is no distribution to leave")
 
-    readings: list[np.ndarray] = []
-    build_batch = live._batch
-
-    def recording_batch(instruction: str) -> dict:  # the batch each re-plan reads, and its memory tokens
-        batch = build_batch(instruction)
-        readings.append(model.memory(batch).flatten().numpy())
-        return batch
-
-    live._batch = recording_batch
+    readings: list[np.ndarray] = []  # the memory tokens the expert read, once per re-plan (its context tokens)
+    hook = model.memory.register_forward_hook(lambda _module, _args, out: readings.append(out.flatten().numpy()))
     records = []
-    for job in jobs:
-        readings.clear()
-        record = _run_eval_trial(state, job)
-        if not readings:
-            raise ValueError(f"memory_shift: trial seed {job['seed']} ended before its first re-plan "
-                             f"({record['reason']})")
-        d = nearest_distance(np.stack(readings), train)
-        third = max(1, len(d) // 3)
-        record.update(replans=len(d), distances=d.tolist(), ratio=float(np.median(d)) / held_out_median,
-                      ratio_first_third=float(np.median(d[:third])) / held_out_median,
-                      ratio_last_third=float(np.median(d[-third:])) / held_out_median,
-                      beyond_p95=float((d > np.quantile(held_out, 0.95)).mean()))
-        records.append(record)
+    try:
+        for job in jobs:
+            readings.clear()
+            record = _run_eval_trial(state, job)
+            if not readings:
+                raise ValueError(f"memory_shift: trial seed {job['seed']} ended before its first re-plan "
+                                 f"({record['reason']})")
+            d = nearest_distance(np.stack(readings), train)
+            third = max(1, len(d) // 3)
+            record.update(replans=len(d), distances=d.tolist(), ratio=float(np.median(d)) / held_out_median,
+                          ratio_first_third=float(np.median(d[:third])) / held_out_median,
+                          ratio_last_third=float(np.median(d[-third:])) / held_out_median,
+                          beyond_p95=float((d > np.quantile(held_out, 0.95)).mean()))
+            records.append(record)
+    finally:
+        hook.remove()
     return {"held_out_median_nn": held_out_median, "train_windows": len(train), "held_out_windows": len(valid),
             "records": records}
 
