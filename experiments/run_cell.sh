@@ -4,6 +4,10 @@
 #   preset's 36-trial evaluation) -> the cell archived into experiments/cells/<task>/<row>_seed<seed>.
 #
 #   experiments/run_cell.sh TASK ROW [SEED]        e.g. experiments/run_cell.sh cups pi05 0
+#   VARIANT=NAME experiments/run_cell.sh TASK ROW SEED OVERRIDE...   a lever measured against the recipe, e.g.
+#       VARIANT=cache4 FORCE_VAE=... experiments/run_cell.sh buttons fm_vla 0 data.memory_cache_draws=4
+#   (extra Hydra overrides need a VARIANT name: such a cell is kept apart, in experiments/cells_variants/<task>/
+#   <row>_seed<seed>_<NAME>, so it never enters the recipe's Table 1)
 #
 # ROW: a Table-1 row (pi05 ta_vla pi_mem force_only state_only fm_gru fm_qformer fm_vla) or event_oracle (the
 # true-progress diagnostic). force_only / fm_vla need FORCE_VAE=<Force-VAE checkpoint>, state_only STATE_VAE=<...>
@@ -15,6 +19,7 @@ set -euo pipefail
 TASK=${1:?usage: experiments/run_cell.sh TASK ROW [SEED]}
 ROW=${2:?usage: experiments/run_cell.sh TASK ROW [SEED]}
 SEED=${3:-0}
+EXTRA=("${@:4}")
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL=${MUJOCO_GL:-egl} WANDB_MODE=${WANDB_MODE:-offline}
@@ -50,6 +55,19 @@ if [ -n "${STEPS:-}" ]; then
   NAME=${NAME}_steps$STEPS
   BUDGET_ARGS=("trainer.max_steps=$STEPS" "trainer.max_time=00:12:00:00")  # the clock only as a cap (and a record)
 fi
+if [ ${#EXTRA[@]} -gt 0 ] || [ -n "${VARIANT:-}" ]; then
+  [ ${#EXTRA[@]} -gt 0 ] || { echo "run_cell.sh: VARIANT='${VARIANT}' without overrides: name the overrides that make it a variant" >&2; exit 2; }
+  [[ "${VARIANT:-}" =~ ^[A-Za-z0-9][A-Za-z0-9_-]*$ ]] || {
+    echo "run_cell.sh: overrides '${EXTRA[*]}' need VARIANT=<name> (letters, digits, _ or -): a variant's cell is kept apart from the recipe's" >&2; exit 2; }
+  for o in "${EXTRA[@]}"; do
+    case "$o" in
+      hydra.*|seed=*|task=*|data.files=*|+experiment=*|+preset=*|ckpt_path=*)
+        echo "run_cell.sh: override '$o' is set by the script itself (task, row, seed, data, run folder)" >&2; exit 2 ;;
+    esac
+  done
+  CELLS=cells_variants
+  NAME=${NAME}_$VARIANT
+fi
 CELL=experiments/$CELLS/$TASK/$NAME
 RUN=outputs/$CELLS/$TASK/$NAME
 if [ -e "$CELL" ]; then echo "$CELL exists: this cell is done"; exit 0; fi
@@ -59,6 +77,6 @@ RESUME=()
 [ -f "$RUN/checkpoints/last.ckpt" ] && RESUME=("ckpt_path=$RUN/checkpoints/last.ckpt")
 if [ ! -f "$RUN/eval/metrics.json" ]; then
   "$PY" train.py "+experiment=$EXPERIMENT" "task=$TASK" "+preset=sim_$TASK" "seed=$SEED" "data.files=[$DATA]" \
-      torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "${BUDGET_ARGS[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
+      torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "${BUDGET_ARGS[@]}" "${EXTRA[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
 fi
 "$PY" -m fmvla.eval.archive "$RUN" --into "experiments/$CELLS/$TASK"

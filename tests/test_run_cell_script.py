@@ -64,3 +64,23 @@ def test_run_vae_names_an_unknown_vae_before_anything_starts(tmp_path):
     proc = _run(tmp_path, script="run_vae.sh")
     assert proc.returncode != 0 and "usage: experiments/run_vae.sh force|state" in proc.stderr
     assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
+
+
+def test_extra_overrides_need_a_variant_name_and_are_kept_apart(tmp_path):
+    vae = {"FORCE_VAE": "/nonexistent/vae.ckpt"}
+    proc = _run(tmp_path, "buttons", "fm_vla", "0", "data.memory_cache_draws=4", env=vae)
+    assert proc.returncode == 2 and "need VARIANT=<name>" in proc.stderr and "data.memory_cache_draws=4" in proc.stderr
+    proc = _run(tmp_path, "buttons", "fm_vla", "0", "data.memory_cache_draws=4", env={**vae, "VARIANT": "cache 4"})
+    assert proc.returncode == 2 and "need VARIANT=<name>" in proc.stderr
+    proc = _run(tmp_path, "buttons", "fm_vla", "0", env={**vae, "VARIANT": "cache4"})
+    assert proc.returncode == 2 and "VARIANT='cache4' without overrides" in proc.stderr
+    proc = _run(tmp_path, "buttons", "pi05", "0", "hydra.run.dir=/tmp/x", env={"VARIANT": "moved"})
+    assert proc.returncode == 2 and "'hydra.run.dir=/tmp/x' is set by the script itself" in proc.stderr
+    assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
+    # the recipe's cell of that row and seed is not the variant's: the script goes on to the dataset, and back
+    (tmp_path / "experiments" / "cells" / "buttons" / "fm_vla_seed0").mkdir(parents=True)
+    proc = _run(tmp_path, "buttons", "fm_vla", "0", "data.memory_cache_draws=4", env={**vae, "VARIANT": "cache4"})
+    assert proc.returncode != 0 and "exists" not in proc.stdout and "sim_data.sh" in proc.stderr
+    (tmp_path / "experiments" / "cells_variants" / "buttons" / "fm_vla_seed0_cache4").mkdir(parents=True)
+    proc = _run(tmp_path, "buttons", "fm_vla", "0", "data.memory_cache_draws=4", env={**vae, "VARIANT": "cache4"})
+    assert proc.returncode == 0 and "cells_variants/buttons/fm_vla_seed0_cache4 exists" in proc.stdout
