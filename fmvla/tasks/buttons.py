@@ -85,6 +85,9 @@ class ButtonsEnv(BimanualWrenchEnv):
         self._right_on_press = False  # the right hand touched the cap during the press now under way
         self._armed = True
         self.max_depth = 0.0
+        self.short_presses = 0  # presses that moved the cap and let it back to rest without a click
+        self._press_under_way = False
+        self._press_clicked = False
 
     def button_depth(self) -> float:
         """How far the cap is pushed in (m). Hidden internal: never part of the observation."""
@@ -102,16 +105,22 @@ class ButtonsEnv(BimanualWrenchEnv):
         # it last rose to rest.
         if depth > PRESS_STARTED and not self._right_on_press:
             self._right_on_press = self._right_hand_on_cap()
+        if depth > PRESS_STARTED:
+            self._press_under_way = True
         if self._armed and depth >= self.click_depth:
             if self._right_on_press:
                 self.click_times.append(self.episode_time)
             else:
                 self.other_clicks += 1
             self._armed = False
+            self._press_clicked = True
         elif not self._armed and depth <= self.rearm_depth:
             self._armed = True
         if depth <= PRESS_STARTED:
             self._right_on_press = False
+            if self._press_under_way and not self._press_clicked:
+                self.short_presses += 1
+            self._press_under_way = self._press_clicked = False
         if not self._right_pressed and depth > self.rearm_depth:
             self._right_pressed = self._right_on_press
 
@@ -132,6 +141,17 @@ class ButtonsEnv(BimanualWrenchEnv):
         return button_instruction(self.target)
 
     # ---------------------------------------------------------------- outcome
+    def failure_detail(self):
+        # a timeout or undercount is either a policy that never pushed the cap or one that pushed it short of the
+        # click: the wrench then shows a contact although nothing counted, which a force memory may read as a press
+        if self.outcome is not None and self.outcome[0]:
+            return None
+        if self.max_depth <= PRESS_STARTED:
+            return "button never pressed"
+        if self.short_presses:
+            return "a press stopped short of the click"
+        return None
+
     def _task_started(self):
         # Standing still with an open gripper only means "done" after the right hand has pressed.
         return self._right_pressed

@@ -108,6 +108,17 @@ def test_soft_tap_is_not_counted(buttons_env, buttons_env_kwargs):
     assert buttons_env.max_depth > 0.004  # the cap really moved...
     assert len(ep.event_times["click"]) == 0  # ...but never past the click depth
     assert not ep.success and ep.failure_reason == "undercount"
+    assert buttons_env.short_presses == 1 and buttons_env.failure_detail() == "a press stopped short of the click"
+
+
+def test_a_button_never_pushed_is_named_and_full_presses_are_not_short(buttons_env, buttons_env_kwargs):
+    buttons_env.reset(seed=3)
+    for _ in range(5):
+        buttons_env.step(np.zeros(ACTION_DIM))
+    assert buttons_env.max_depth <= 0.001 and buttons_env.failure_detail() == "button never pressed"
+    ep = run_expert(buttons_env, buttons_env_kwargs, seed=9, target=2, presses=3)  # every press clicks
+    assert ep.failure_reason == "overcount" and buttons_env.short_presses == 0
+    assert buttons_env.failure_detail() is None
 
 
 def test_overcount_fails_with_its_reason_and_ends_early(buttons_env, buttons_env_kwargs):
