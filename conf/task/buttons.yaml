@@ -38,6 +38,9 @@ expert:  # fmvla.tasks.buttons_expert.ButtonsExpertConfig: ranges are drawn per 
   hold_s: [0.05, 0.3]
   push_ramp: [0.002, 0.004]
   transit_speed: 0.25
+  tap_share: 0.0  # chance per press of a tap short of the click first, then the press: contacts that did not count
+  tap_depth: [0.0015, 0.003]  # m of cap travel of such a tap
+  tap_descent_speed: [0.04, 0.06]  # m/s, slow: a fast descent overshoots by a few mm
   action_noise: {std: 0.0, corr_s: 0.5, duty: 1.0, burst_s: 1.0, phases: null}  # DART: perturb the executed position commands (action units) in these expert phases (null: all), record the clean ones (fmvla.tasks.demo_noise)
 
 eval:  # the paper's protocol: 6 trials per N, seeds disjoint from every demo seed

@@ -24,6 +24,9 @@ ASSETS = Path(__file__).parent / "assets"
 COUNT_WORDS = {1: "once", 2: "twice", 3: "three times"}
 CAP_TOP_HEIGHT = 0.058  # m above the button base: the cap's top surface at rest
 PRESS_STARTED = 0.001  # m of cap travel: a press is under way (and over once the cap is back above it)
+# m of cap travel in and out of a push for counting short presses: the closed fingers at the hover hold the cap
+# near PRESS_STARTED, and it rises slowly after a press, so a wide band keeps that chatter from counting
+PUSH_IN, PUSH_OUT = 0.003, 0.002
 
 
 def button_instruction(target: int) -> str:
@@ -85,7 +88,7 @@ class ButtonsEnv(BimanualWrenchEnv):
         self._right_on_press = False  # the right hand touched the cap during the press now under way
         self._armed = True
         self.max_depth = 0.0
-        self.short_presses = 0  # presses that moved the cap and let it back to rest without a click
+        self.short_presses = 0  # pushes past PUSH_IN that let the cap back up past PUSH_OUT without a click
         self._press_under_way = False
         self._press_clicked = False
 
@@ -105,7 +108,7 @@ class ButtonsEnv(BimanualWrenchEnv):
         # it last rose to rest.
         if depth > PRESS_STARTED and not self._right_on_press:
             self._right_on_press = self._right_hand_on_cap()
-        if depth > PRESS_STARTED:
+        if depth > PUSH_IN:
             self._press_under_way = True
         if self._armed and depth >= self.click_depth:
             if self._right_on_press:
@@ -118,6 +121,7 @@ class ButtonsEnv(BimanualWrenchEnv):
             self._armed = True
         if depth <= PRESS_STARTED:
             self._right_on_press = False
+        if depth <= PUSH_OUT:
             if self._press_under_way and not self._press_clicked:
                 self.short_presses += 1
             self._press_under_way = self._press_clicked = False
@@ -146,7 +150,7 @@ class ButtonsEnv(BimanualWrenchEnv):
         # click: the wrench then shows a contact although nothing counted, which a force memory may read as a press
         if self.outcome is not None and self.outcome[0]:
             return None
-        if self.max_depth <= PRESS_STARTED:
+        if self.max_depth <= PUSH_IN:  # resting the fingers on the cap moves it ~1 mm
             return "button never pressed"
         if self.short_presses:
             return "a press stopped short of the click"

@@ -28,12 +28,22 @@ class ButtonsExpertConfig:
     hold_s: tuple[float, float] = (0.05, 0.3)
     push_ramp: tuple[float, float] = (0.002, 0.004)  # m of extra OSC goal lead per step while pressing
     transit_speed: float = 0.25  # m/s
+    # chance, per press, that a tap short of the click comes first (then back to the hover, a dwell, and the press):
+    # demos in which a contact that did not click is followed by another press (0: none, the paper's expert)
+    tap_share: float = 0.0
+    tap_depth: tuple[float, float] = (0.0015, 0.003)  # m of cap travel of such a tap, below the click depth
+    tap_descent_speed: tuple[float, float] = (0.04, 0.06)  # m/s: slow, since a fast descent overshoots by mm
     presses: int | None = None  # None: the instruction's N (tests override it: overcount, soft taps)
     press_depth: float | None = None  # m; None: click depth + extra_depth (tests: a soft tap)
 
     @classmethod
     def from_dict(cls, cfg: dict | None) -> ButtonsExpertConfig:
-        return dataclass_from_dict(cls, cfg, "expert")
+        out = dataclass_from_dict(cls, cfg, "expert")
+        if not 0.0 <= out.tap_share <= 1.0:
+            raise ValueError(f"expert.tap_share: a chance per press in [0, 1], got {out.tap_share}")
+        if not 0.0 < out.tap_depth[0] <= out.tap_depth[1]:
+            raise ValueError(f"expert.tap_depth: need 0 < low <= high (m), got {list(out.tap_depth)}")
+        return out
 
 
 class ButtonsExpert(PhaseExpert):
@@ -53,8 +63,18 @@ class ButtonsExpert(PhaseExpert):
         self.hold_target = hand_pos(env, "right")
         plan = [("start", self._wait(self.seconds(*cfg.start_delay_s))), ("close", self._close()),
                 ("to_hover", self._goto(self.hover))]
+        if cfg.tap_share and cfg.tap_depth[1] >= env.click_depth:
+            raise ValueError(f"expert.tap_depth: a tap must stay below the click depth {env.click_depth} m, "
+                             f"got up to {cfg.tap_depth[1]}")
         for i in range(self.presses):
             depth = cfg.press_depth if cfg.press_depth is not None else env.click_depth + u(*cfg.extra_depth)
+            if cfg.tap_share and self.rng.random() < cfg.tap_share:  # no draw at 0: the paper's demos unchanged
+                plan += [
+                    (f"tap_dwell_{i}", self._wait(self.seconds(*cfg.hover_dwell_s))),
+                    (f"tap_{i}", self._press(u(*cfg.tap_depth), u(*cfg.tap_descent_speed), cfg.push_ramp[0],
+                                             self.seconds(*cfg.hold_s))),
+                    (f"tap_lift_{i}", self._goto(self.hover)),
+                ]
             plan += [
                 (f"dwell_{i}", self._wait(self.seconds(*cfg.hover_dwell_s))),
                 (f"press_{i}", self._press(depth, u(*cfg.descent_speed), u(*cfg.push_ramp), self.seconds(*cfg.hold_s))),

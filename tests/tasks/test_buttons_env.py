@@ -115,7 +115,7 @@ def test_a_button_never_pushed_is_named_and_full_presses_are_not_short(buttons_e
     buttons_env.reset(seed=3)
     for _ in range(5):
         buttons_env.step(np.zeros(ACTION_DIM))
-    assert buttons_env.max_depth <= 0.001 and buttons_env.failure_detail() == "button never pressed"
+    assert buttons_env.max_depth <= 0.003 and buttons_env.failure_detail() == "button never pressed"
     ep = run_expert(buttons_env, buttons_env_kwargs, seed=9, target=2, presses=3)  # every press clicks
     assert ep.failure_reason == "overcount" and buttons_env.short_presses == 0
     assert buttons_env.failure_detail() is None
@@ -165,3 +165,15 @@ def test_hover_looks_the_same_after_0_1_2_presses_but_wrench_history_differs(but
         peaks.append(int(np.sum(above[1:] & ~above[:-1])))
     assert peaks == [0, 1, 2]
     env.close()
+
+
+def test_tap_demos_tap_short_of_the_click_and_then_press(buttons_env, buttons_env_kwargs):
+    ep = run_expert(buttons_env, buttons_env_kwargs, seed=11, target=2, tap_share=1.0)
+    assert ep.success, ep.failure_reason
+    assert len(ep.event_times["click"]) == 2 and buttons_env.short_presses == 2  # a tap before each press
+    phases = [name for name, _start in ep.info["phases"]]
+    assert phases.index("tap_0") < phases.index("press_0") < phases.index("tap_1") < phases.index("press_1")
+    with pytest.raises(ValueError, match="expert.tap_depth: a tap must stay below the click depth"):
+        run_expert(buttons_env, buttons_env_kwargs, seed=11, target=1, tap_share=0.5, tap_depth=[0.004, 0.010])
+    with pytest.raises(ValueError, match=r"expert.tap_share: a chance per press in \[0, 1\]"):
+        run_expert(buttons_env, buttons_env_kwargs, seed=11, target=1, tap_share=1.5)
