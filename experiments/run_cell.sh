@@ -7,7 +7,8 @@
 #   VARIANT=NAME experiments/run_cell.sh TASK ROW SEED OVERRIDE...   a lever measured against the recipe, e.g.
 #       VARIANT=cache4 FORCE_VAE=... experiments/run_cell.sh buttons fm_vla 0 data.memory_cache_draws=4
 #   (extra Hydra overrides need a VARIANT name: such a cell is kept apart, in experiments/cells_variants/<task>/
-#   <row>_seed<seed>_<NAME>, so it never enters the recipe's Table 1)
+#   <row>_seed<seed>_<NAME>, so it never enters the recipe's Table 1; `data.files=[...]` among them trains on those
+#   files, which must exist, instead of the column's set)
 #
 # ROW: a Table-1 row (pi05 ta_vla pi_mem force_only state_only fm_gru fm_qformer fm_vla) or event_oracle (the
 # true-progress diagnostic). force_only / fm_vla need FORCE_VAE=<Force-VAE checkpoint>, state_only STATE_VAE=<...>
@@ -61,8 +62,10 @@ if [ ${#EXTRA[@]} -gt 0 ] || [ -n "${VARIANT:-}" ]; then
     echo "run_cell.sh: overrides '${EXTRA[*]}' need VARIANT=<name> (letters, digits, _ or -): a variant's cell is kept apart from the recipe's" >&2; exit 2; }
   for o in "${EXTRA[@]}"; do
     case "$o" in
-      hydra.*|seed=*|task=*|data.files=*|+experiment=*|+preset=*|ckpt_path=*)
-        echo "run_cell.sh: override '$o' is set by the script itself (task, row, seed, data, run folder)" >&2; exit 2 ;;
+      hydra.*|seed=*|task=*|+experiment=*|+preset=*|ckpt_path=*)
+        echo "run_cell.sh: override '$o' is set by the script itself (task, row, seed, run folder)" >&2; exit 2 ;;
+      data.files=*)  # a variant's own demos (e.g. other expert settings): they must exist, nothing is generated for them
+        DATA_OVERRIDE=$o ;;
     esac
   done
   CELLS=cells_variants
@@ -72,11 +75,19 @@ CELL=experiments/$CELLS/$TASK/$NAME
 RUN=outputs/$CELLS/$TASK/$NAME
 if [ -e "$CELL" ]; then echo "$CELL exists: this cell is done"; exit 0; fi
 
-ensure_data "$TASK"
+if [ -n "${DATA_OVERRIDE:-}" ]; then
+  for f in $(echo "${DATA_OVERRIDE#data.files=}" | tr -d '[]' | tr ',' ' '); do
+    [ -f "$f" ] || { echo "run_cell.sh: $DATA_OVERRIDE: no file $f (a variant's data is not generated here)" >&2; exit 2; }
+  done
+  DATA_ARG=()
+else
+  ensure_data "$TASK"
+  DATA_ARG=("data.files=[$DATA]")
+fi
 RESUME=()
 [ -f "$RUN/checkpoints/last.ckpt" ] && RESUME=("ckpt_path=$RUN/checkpoints/last.ckpt")
 if [ ! -f "$RUN/eval/metrics.json" ]; then
-  "$PY" train.py "+experiment=$EXPERIMENT" "task=$TASK" "+preset=sim_$TASK" "seed=$SEED" "data.files=[$DATA]" \
+  "$PY" train.py "+experiment=$EXPERIMENT" "task=$TASK" "+preset=sim_$TASK" "seed=$SEED" "${DATA_ARG[@]}" \
       torch_threads=1 evaluation.videos=0 "${MEMORY_ARGS[@]}" "${BUDGET_ARGS[@]}" "${EXTRA[@]}" "hydra.run.dir=$RUN" "${RESUME[@]}"
 fi
 "$PY" -m fmvla.eval.archive "$RUN" --into "experiments/$CELLS/$TASK"

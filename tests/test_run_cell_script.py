@@ -76,6 +76,8 @@ def test_extra_overrides_need_a_variant_name_and_are_kept_apart(tmp_path):
     assert proc.returncode == 2 and "VARIANT='cache4' without overrides" in proc.stderr
     proc = _run(tmp_path, "buttons", "pi05", "0", "hydra.run.dir=/tmp/x", env={"VARIANT": "moved"})
     assert proc.returncode == 2 and "'hydra.run.dir=/tmp/x' is set by the script itself" in proc.stderr
+    proc = _run(tmp_path, "buttons", "pi05", "0", "data.files=[data/buttons_taps.hdf5]", env={"VARIANT": "taps"})
+    assert proc.returncode == 2 and "no file data/buttons_taps.hdf5 (a variant's data is not generated here)" in proc.stderr
     assert not (tmp_path / "data").exists() and not (tmp_path / "outputs").exists()
     # the recipe's cell of that row and seed is not the variant's: the script goes on to the dataset, and back
     (tmp_path / "experiments" / "cells" / "buttons" / "fm_vla_seed0").mkdir(parents=True)
