@@ -115,7 +115,9 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     assert [(r["seed"], r["target"]) for r in trials] == [(1_000_000, 1), (1_000_001, 2)]
     assert all(set(r["events"]) == {"click"} and r["steps"] > 0 for r in trials)
     assert all(r["success"] or r["reason"] in ("timeout", "undercount", "overcount") for r in trials)
-    assert all(r["detail"] is None for r in trials)  # buttons: the click count says how far a trial got
+    # buttons: a failure says whether the cap was pushed at all (a few seconds of a tiny policy rarely do)
+    assert all(r["detail"] in (None, "button never pressed", "a press stopped short of the click") for r in trials)
+    assert all(r["detail"] is None for r in trials if r["success"])
     assert all(0.0 <= r["longest_still_s"] <= r["duration_s"] for r in trials)
     # the trial records are what fmvla.eval.outcomes reads to compare arms of runs
     (arm,), seeds = compare({"pi05": [load_evaluation(out)]})
