@@ -1,0 +1,8 @@
+- +experiment=paper/pi_mem
+- task=buttons
+- +preset=sim_buttons
+- seed=0
+- data.files=[data/buttons.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- ckpt_path=outputs/cells/buttons/pi_mem_seed0/checkpoints/last.ckpt

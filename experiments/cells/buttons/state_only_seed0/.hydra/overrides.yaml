@@ -1,0 +1,9 @@
+- +experiment=paper/state_only
+- task=buttons
+- +preset=sim_buttons
+- seed=0
+- data.files=[data/buttons.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.vae_checkpoint=/work/wt-s49/outputs/vae3/state/checkpoints/last.ckpt
+- ckpt_path=outputs/cells/buttons/state_only_seed0/checkpoints/last.ckpt

@@ -1,0 +1,7 @@
+- +experiment=paper/ta_vla
+- task=buttons
+- +preset=sim_buttons
+- seed=0
+- data.files=[data/buttons.hdf5]
+- torch_threads=1
+- evaluation.videos=0
