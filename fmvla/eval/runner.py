@@ -245,7 +245,7 @@ def _run_eval_trial(state: dict, job: dict) -> dict:
               "detail": None if success else env.failure_detail(),
               "events": {k: int(v) for k, v in env.task_event_counts().items()},
               "duration_s": float(env.episode_time), "steps": int(env.timestep), "instruction": env.instruction,
-              "longest_still_s": float(env.longest_still_s),
+              "longest_still_s": float(env.longest_still_s), **env.trial_counts(),
               "video": None, "wrench_plot": None}
     # chunk_dual's relative share, hold_latch_mm's latched one, gripper_hold_s's replaced gripper commands,
     # unstick_s's re-plans out of a stall

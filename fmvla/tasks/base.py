@@ -186,6 +186,11 @@ class BimanualWrenchEnv(TwoArmEnv):
         whether the tool was ever picked up); written to the trial record. None: nothing to add."""
         return None
 
+    def trial_counts(self) -> dict[str, int]:
+        """Counts of what a trial did besides its events, for its record in success and failure alike (buttons:
+        presses that stopped short of the click). {}: nothing to add."""
+        return {}
+
     @property
     def longest_still_s(self) -> float:
         """The longest stretch so far (s) that counted towards the still rule (`_update_stillness`): how near

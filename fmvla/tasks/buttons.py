@@ -137,6 +137,9 @@ class ButtonsEnv(BimanualWrenchEnv):
     def event_times(self) -> dict[str, list[float]]:
         return {"click": list(self.click_times)}
 
+    def trial_counts(self):
+        return {"short_presses": int(self.short_presses)}
+
     def visible_object_state(self):
         return np.concatenate([self.sim.data.body_xpos[self._button_body], self.sim.data.body_xquat[self._button_body]])
 

@@ -118,6 +118,8 @@ def test_eval_entry_rolls_out_the_protocol_and_writes_every_output(pi05_ckpt, tm
     # buttons: a failure says whether the cap was pushed at all (a few seconds of a tiny policy rarely do)
     assert all(r["detail"] in (None, "button never pressed", "a press stopped short of the click") for r in trials)
     assert all(r["detail"] is None for r in trials if r["success"])
+    assert all(r["short_presses"] >= 0 for r in trials)  # counted in every trial, successes too
+    assert all(r["short_presses"] > 0 for r in trials if r["detail"] == "a press stopped short of the click")
     assert all(0.0 <= r["longest_still_s"] <= r["duration_s"] for r in trials)
     # the trial records are what fmvla.eval.outcomes reads to compare arms of runs
     (arm,), seeds = compare({"pi05": [load_evaluation(out)]})

@@ -171,6 +171,7 @@ def test_tap_demos_tap_short_of_the_click_and_then_press(buttons_env, buttons_en
     ep = run_expert(buttons_env, buttons_env_kwargs, seed=11, target=2, tap_share=1.0)
     assert ep.success, ep.failure_reason
     assert len(ep.event_times["click"]) == 2 and buttons_env.short_presses == 2  # a tap before each press
+    assert buttons_env.trial_counts() == {"short_presses": 2}  # what an evaluation's trial record keeps
     phases = [name for name, _start in ep.info["phases"]]
     assert phases.index("tap_0") < phases.index("press_0") < phases.index("tap_1") < phases.index("press_1")
     with pytest.raises(ValueError, match="expert.tap_depth: a tap must stay below the click depth"):
