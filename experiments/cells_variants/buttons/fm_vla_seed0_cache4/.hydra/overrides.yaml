@@ -1,0 +1,9 @@
+- +experiment=paper/fm_vla
+- task=buttons
+- +preset=sim_buttons
+- seed=0
+- data.files=[data/buttons.hdf5]
+- torch_threads=1
+- evaluation.videos=0
+- memory.vae_checkpoint=/work/wt-s47v/outputs/s47/vae3_clip3/checkpoints/last.ckpt
+- data.memory_cache_draws=4
